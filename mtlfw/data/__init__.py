@@ -1,0 +1,1 @@
+"""Data sets (synthetic world, Argoverse 2), transforms, collate and the DataModule."""

@@ -1,0 +1,299 @@
+"""Submanifold, strided and inverse sparse 3D convolutions (spconv-compatible modules).
+
+All three are one primitive, :func:`gather_gemm`: for every output row gather the K input
+rows named by the kernel map (a zero row where there is none), lay them side by side as a
+(N_out, K*C_in) block and multiply by the (K*C_in, C_out) weight in one GEMM, in row chunks
+so the gathered block stays small. The input gradient is the same primitive over the
+transposed table (a gather, never a scatter-add), so forward and backward are deterministic
+and run in parallel on any device torch supports.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from mtlfw.ops import native
+from mtlfw.ops.kernel_map import KernelMap, _triple, build_conv_map, build_subm_map
+from mtlfw.ops.sparse_tensor import SparseTensor
+
+#: rows of the gathered (rows, K*C_in) block per GEMM; bounds memory and keeps it in cache
+CHUNK_ROWS = 4096
+
+
+def _gemm_rows(x: Tensor, table: Tensor, w2: Tensor, chunk: int = CHUNK_ROWS) -> Tensor:
+    """out[j] = concat_k(xpad[table[j, k]]) @ w2, with xpad = x plus a trailing zero row."""
+    n_out, k = table.shape
+    xp = torch.cat([x, x.new_zeros(1, x.shape[1])], dim=0)
+    out = x.new_empty(n_out, w2.shape[1])
+    kc = k * x.shape[1]
+    for s in range(0, n_out, chunk):
+        t = table[s : s + chunk].reshape(-1)
+        cols = xp.index_select(0, t).view(-1, kc)
+        torch.mm(cols, w2, out=out[s : s + chunk])
+    return out
+
+
+def _weight_grad(x: Tensor, table: Tensor, g: Tensor, chunk: int = CHUNK_ROWS) -> Tensor:
+    """sum over rows of cols^T @ g, recomputing the gathered block chunk by chunk."""
+    n_out, k = table.shape
+    xp = torch.cat([x, x.new_zeros(1, x.shape[1])], dim=0)
+    kc = k * x.shape[1]
+    gw = x.new_zeros(kc, g.shape[1])
+    for s in range(0, n_out, chunk):
+        cols = xp.index_select(0, table[s : s + chunk].reshape(-1)).view(-1, kc)
+        gw.addmm_(cols.t(), g[s : s + chunk])
+    return gw
+
+
+def _use_native(x: Tensor) -> bool:
+    return x.dtype == torch.float32 and native.usable(x)
+
+
+def _forward(x: Tensor, table: Tensor, w2: Tensor) -> Tensor:
+    if _use_native(x):
+        return native.gather_gemm(x, table, w2.view(table.shape[1], x.shape[1], w2.shape[1]))
+    return _gemm_rows(x, table, w2)
+
+
+class _GatherGemm(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, w2: Tensor, table: Tensor, table_t: Tensor) -> Tensor:
+        ctx.save_for_backward(x, w2, table, table_t)
+        return _forward(x, table, w2)
+
+    @staticmethod
+    def backward(ctx: Any, g: Tensor):  # type: ignore[override]
+        x, w2, table, table_t = ctx.saved_tensors
+        g = g.contiguous()
+        gx = gw = None
+        k = table.shape[1]
+        cin, cout = x.shape[1], g.shape[1]
+        if ctx.needs_input_grad[0]:
+            # dx[i] = sum_k g[table_t[i, k]] @ W_k^T
+            w2t = w2.view(k, cin, cout).transpose(1, 2).reshape(k * cout, cin)
+            gx = _forward(g, table_t, w2t)
+        if ctx.needs_input_grad[1]:
+            if _use_native(x):
+                gw = native.gather_wgrad(x, table, g).view(k * cin, cout)
+            else:
+                gw = _weight_grad(x, table, g)
+        return gx, gw, None, None
+
+
+def gather_gemm(x: Tensor, weight2d: Tensor, kmap: KernelMap, transpose: bool = False) -> Tensor:
+    """Apply a kernel map: x (N_in, C_in), weight2d (K*C_in, C_out) -> (N_out, C_out).
+
+    With ``transpose=True`` the map is used backwards (outputs are the map's input sites),
+    which is the inverse convolution.
+    """
+    table, table_t = (kmap.table_t, kmap.table) if transpose else (kmap.table, kmap.table_t)
+    if x.shape[0] != table_t.shape[0]:
+        raise ValueError(f"kernel map expects {table_t.shape[0]} input rows, got features of shape {tuple(x.shape)}")
+    return _GatherGemm.apply(x, weight2d, table, table_t)
+
+
+class SparseModule(nn.Module):
+    """Marker base class: modules that take and return a :class:`SparseTensor`."""
+
+
+class _SparseConvBase(SparseModule):
+    """Shared parameters. Weight layout is spconv 2.x's: (C_out, kz, ky, kx, C_in)."""
+
+    subm = False
+    inverse = False
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int | tuple[int, int, int] = 3,
+        stride: int | tuple[int, int, int] = 1,
+        padding: int | tuple[int, int, int] = 0,
+        dilation: int | tuple[int, int, int] = 1,
+        groups: int = 1,
+        bias: bool = True,
+        indice_key: str | None = None,
+        algo: Any = None,
+        name: str | None = None,
+    ) -> None:
+        super().__init__()
+        if in_channels <= 0 or out_channels <= 0:
+            raise ValueError(f"{type(self).__name__}: channels must be positive, got {in_channels} -> {out_channels}")
+        self.in_channels = int(in_channels)
+        self.out_channels = int(out_channels)
+        self.kernel_size = _triple(kernel_size, "kernel_size")
+        self.stride = _triple(stride, "stride")
+        self.padding = _triple(padding, "padding")
+        self.dilation = _triple(dilation, "dilation")
+        if self.dilation != (1, 1, 1):
+            raise NotImplementedError(f"{type(self).__name__}: only dilation 1 is supported, got {self.dilation}")
+        if groups != 1:
+            raise NotImplementedError(f"{type(self).__name__}: only groups=1 is supported, got {groups}")
+        if any(k <= 0 for k in self.kernel_size) or any(s <= 0 for s in self.stride) or any(p < 0 for p in self.padding):
+            raise ValueError(
+                f"{type(self).__name__}: bad geometry kernel_size={self.kernel_size}, stride={self.stride}, padding={self.padding}"
+            )
+        self.indice_key = indice_key
+        self.weight = nn.Parameter(torch.empty(self.out_channels, *self.kernel_size, self.in_channels))
+        self.bias = nn.Parameter(torch.empty(self.out_channels)) if bias else None
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # the same fan-in rule as nn.Conv3d
+        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
+        if self.bias is not None:
+            fan_in = self.in_channels * math.prod(self.kernel_size)
+            bound = 1 / math.sqrt(fan_in)
+            nn.init.uniform_(self.bias, -bound, bound)
+
+    @property
+    def num_offsets(self) -> int:
+        return math.prod(self.kernel_size)
+
+    def weight2d(self) -> Tensor:
+        """(K*C_in, C_out) view of the weight, rows ordered (offset, input channel)."""
+        return self.weight.permute(1, 2, 3, 4, 0).reshape(self.num_offsets * self.in_channels, self.out_channels)
+
+    def _check_input(self, x: SparseTensor) -> None:
+        if not isinstance(x, SparseTensor):
+            raise TypeError(f"{type(self).__name__} expects a SparseTensor, got {type(x).__name__}")
+        if x.features.shape[1] != self.in_channels:
+            raise ValueError(
+                f"{type(self).__name__}(indice_key={self.indice_key!r}) expects {self.in_channels} input channels, "
+                f"got features of shape {tuple(x.features.shape)}"
+            )
+
+    def _conv(self, x: SparseTensor, kmap: KernelMap, transpose: bool) -> SparseTensor:
+        out_idx, out_shape = (kmap.in_indices, kmap.in_spatial_shape) if transpose else (kmap.out_indices, kmap.out_spatial_shape)
+        w2 = self.weight2d().to(x.features.dtype)
+        f = gather_gemm(x.features, w2, kmap, transpose=transpose)
+        if self.bias is not None:
+            f = f + self.bias.to(f.dtype)
+        return SparseTensor(f, out_idx, out_shape, x.batch_size, x.indice_dict, validate=False)
+
+    def extra_repr(self) -> str:
+        s = f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}"
+        if not self.subm and not self.inverse:
+            s += f", stride={self.stride}, padding={self.padding}"
+        if self.bias is None:
+            s += ", bias=False"
+        if self.indice_key is not None:
+            s += f", indice_key={self.indice_key!r}"
+        return s
+
+
+class SubMConv3d(_SparseConvBase):
+    """Submanifold convolution: output sites = input sites, so sparsity never dilates.
+
+    Input (N, C_in) on sites S -> output (N, C_out) on the same sites, in the same order.
+    The kernel map is cached in ``x.indice_dict`` under ``indice_key`` (or, without a key,
+    under the kernel size and the identity of the site tensor), so all submanifold layers of
+    one resolution share one neighbour search.
+    """
+
+    subm = True
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int | tuple[int, int, int] = 3, stride: Any = 1,
+                 padding: Any = 0, dilation: Any = 1, groups: int = 1, bias: bool = True, indice_key: str | None = None,
+                 algo: Any = None, name: str | None = None) -> None:
+        super().__init__(in_channels, out_channels, kernel_size, 1, 0, dilation, groups, bias, indice_key, algo, name)
+        if any(k % 2 == 0 for k in self.kernel_size):
+            raise ValueError(f"SubMConv3d needs odd kernel sizes, got {self.kernel_size}")
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        self._check_input(x)
+        key = self.indice_key if self.indice_key is not None else ("subm", self.kernel_size, x.spatial_shape)
+        kmap = x.indice_dict.get(key)
+        if kmap is not None and not kmap.subm:
+            raise ValueError(
+                f"SubMConv3d: indice_key {key!r} already holds the map of a strided SparseConv3d; "
+                "use a separate key for submanifold layers"
+            )
+        # a cached map is valid only for the very site tensor it was built on
+        if kmap is None or kmap.in_indices is not x.indices or kmap.kernel_size != self.kernel_size:
+            kmap = build_subm_map(x.indices, x.spatial_shape, self.kernel_size)
+            x.indice_dict[key] = kmap
+        return self._conv(x, kmap, transpose=False)
+
+
+class SparseConv3d(_SparseConvBase):
+    """Regular sparse convolution (usually strided): an output site is active wherever any
+    input site falls under the kernel. Input (N, C_in) on a (D, H, W) grid -> (M, C_out) on
+    the ``floor((D + 2p - k) / s) + 1`` grid. With ``indice_key`` the map is stored so that a
+    :class:`SparseInverseConv3d` with the same key can invert it."""
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        self._check_input(x)
+        kmap = build_conv_map(x.indices, x.spatial_shape, self.kernel_size, self.stride, self.padding)
+        if self.indice_key is not None:
+            x.indice_dict[self.indice_key] = kmap
+        return self._conv(x, kmap, transpose=False)
+
+
+class SparseInverseConv3d(_SparseConvBase):
+    """Inverse of the :class:`SparseConv3d` stored under ``indice_key``: maps its output
+    sites back onto its input sites (restoring resolution and site order), with the same
+    kernel size. Input (M, C_in) -> (N, C_out)."""
+
+    inverse = True
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int | tuple[int, int, int] = 3,
+                 indice_key: str | None = None, bias: bool = True, algo: Any = None, name: str | None = None) -> None:
+        if indice_key is None:
+            raise ValueError("SparseInverseConv3d needs the indice_key of the SparseConv3d it inverts")
+        super().__init__(in_channels, out_channels, kernel_size, 1, 0, 1, 1, bias, indice_key, algo, name)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        self._check_input(x)
+        kmap = x.indice_dict.get(self.indice_key)
+        if kmap is None or kmap.subm:
+            have = sorted(str(k) for k in x.indice_dict if isinstance(k, str))
+            what = "holds a submanifold map" if kmap is not None else "has no forward map"
+            raise KeyError(
+                f"SparseInverseConv3d(indice_key={self.indice_key!r}): the key {what}; it needs the map of a "
+                f"SparseConv3d with the same indice_key run earlier on this tensor's history. Keys present: {have}"
+            )
+        if kmap.kernel_size != self.kernel_size:
+            raise ValueError(
+                f"SparseInverseConv3d(indice_key={self.indice_key!r}) has kernel_size {self.kernel_size} but the "
+                f"convolution it inverts used {kmap.kernel_size}"
+            )
+        if kmap.out_indices.shape[0] != x.indices.shape[0]:
+            raise ValueError(
+                f"SparseInverseConv3d(indice_key={self.indice_key!r}): input has {x.indices.shape[0]} sites but the "
+                f"forward convolution produced {kmap.out_indices.shape[0]}"
+            )
+        return self._conv(x, kmap, transpose=True)
+
+
+class SparseSequential(nn.Sequential, SparseModule):
+    """Like spconv's: sparse modules get the SparseTensor, any other module (BatchNorm1d, ReLU,
+    Dropout, ...) is applied to its ``.features``."""
+
+    def forward(self, x: Any) -> Any:  # type: ignore[override]
+        for m in self:
+            if isinstance(m, SparseModule) or not isinstance(x, SparseTensor):
+                x = m(x)
+            else:
+                x = x.replace_feature(m(x.features))
+        return x
+
+
+class SparseBatchNorm(SparseModule):
+    """BatchNorm1d over the active sites' features."""
+
+    def __init__(self, num_features: int, eps: float = 1e-3, momentum: float = 0.01) -> None:
+        super().__init__()
+        self.bn = nn.BatchNorm1d(num_features, eps=eps, momentum=momentum)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return x.replace_feature(self.bn(x.features))
+
+
+class SparseReLU(SparseModule):
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return x.replace_feature(torch.relu(x.features))

@@ -1,0 +1,68 @@
+"""Sparse -> dense conversions: the full grid, BEV height compression and pillar scatter."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from mtlfw.ops.sparse_tensor import SparseTensor
+
+
+def to_dense(x: SparseTensor) -> Tensor:
+    """(B, C, D, H, W) zero-filled grid with the active sites' features; differentiable."""
+    b = x.batch_size
+    d, h, w = x.spatial_shape
+    c = x.features.shape[1]
+    idx = x.indices.long()
+    flat = x.features.new_zeros(b * d * h * w, c)
+    keys = ((idx[:, 0] * d + idx[:, 1]) * h + idx[:, 2]) * w + idx[:, 3]
+    flat = flat.index_copy(0, keys, x.features)
+    return flat.view(b, d, h, w, c).permute(0, 4, 1, 2, 3).contiguous()
+
+
+def height_compression(x: SparseTensor) -> Tensor:
+    """BEV map (B, C*D, H, W): the dense grid with channels and height folded together.
+
+    Channel ``c * D + z`` holds channel c at height slice z, as OpenPCDet's HeightCompression.
+    """
+    dense = to_dense(x)
+    b, c, d, h, w = dense.shape
+    return dense.view(b, c * d, h, w)
+
+
+def pillar_scatter(features: Tensor, coords: Tensor, batch_size: int, bev_shape: Sequence[int]) -> Tensor:
+    """Scatter pillar features onto a dense BEV canvas.
+
+    Args:
+        features: (P, C) one row per pillar.
+        coords: (P, 3) int (batch, y, x) or (P, 4) int (batch, z, y, x) with z ignored.
+        batch_size: B.
+        bev_shape: (H, W) of the canvas.
+    Returns:
+        (B, C, H, W); cells without a pillar are zero. Differentiable in ``features``.
+    """
+    if features.ndim != 2 or coords.ndim != 2 or coords.shape[0] != features.shape[0] or coords.shape[1] not in (3, 4):
+        raise ValueError(
+            f"pillar_scatter: expected features (P, C) and coords (P, 3|4), got {tuple(features.shape)} and {tuple(coords.shape)}"
+        )
+    h, w = (int(s) for s in bev_shape)
+    c = coords.long()
+    b, y, x = c[:, 0], c[:, -2], c[:, -1]
+    if c.shape[0] and (
+        b.min() < 0 or b.max() >= batch_size or y.min() < 0 or y.max() >= h or x.min() < 0 or x.max() >= w
+    ):
+        raise ValueError(
+            f"pillar_scatter: coords outside the canvas: batch in [{int(b.min())}, {int(b.max())}] (B={batch_size}), "
+            f"y in [{int(y.min())}, {int(y.max())}] (H={h}), x in [{int(x.min())}, {int(x.max())}] (W={w})"
+        )
+    keys = (b * h + y) * w + x
+    if keys.numel() and torch.unique(keys).numel() != keys.numel():
+        raise ValueError("pillar_scatter: two pillars share one (batch, y, x) cell; pillars must be unique")
+    canvas = features.new_zeros(batch_size * h * w, features.shape[1])
+    canvas = canvas.index_copy(0, keys, features)
+    return canvas.view(batch_size, h, w, -1).permute(0, 3, 1, 2).contiguous()
+
+
+__all__ = ["height_compression", "pillar_scatter", "to_dense"]

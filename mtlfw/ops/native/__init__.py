@@ -1,0 +1,180 @@
+"""Optional compiled CPU kernels, built on first use with the system C compiler.
+
+The shared library is compiled from ``gather_gemm.c`` (plain C + pthreads, no Python or
+torch headers, so it builds in about a second) into a cache directory
+(``$MTLFW_CACHE_DIR`` or ``~/.cache/mtlfw``), keyed by the source, flags and machine. It is
+called through ctypes, which releases the GIL. Nothing here is required: when no compiler
+is found, the build fails, or ``MTLFW_NATIVE=0`` is set, the pure-PyTorch path is used and
+gives the same numbers (checked in the tests).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+
+_SRCS = [Path(__file__).with_name(n) for n in ("gather_gemm.c", "kernel_map.c")]
+_FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-pthread"]
+_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+_tried = False
+_error: str | None = None
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("MTLFW_CACHE_DIR", Path.home() / ".cache" / "mtlfw")) / "native"
+
+
+def _cpu_id() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("model name", "flags")):
+                    return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _build() -> ctypes.CDLL:
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if cc is None:
+        raise RuntimeError("no C compiler found (set CC)")
+    src = b"".join(p.read_bytes() for p in _SRCS)
+    tag = hashlib.sha256(src + " ".join(_FLAGS).encode() + platform.machine().encode() + _cpu_id().encode()).hexdigest()[:16]
+    out = _cache_dir() / f"gather_gemm_{tag}.so"
+    if not out.exists():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
+            tmp_so = Path(tmp) / out.name
+            res = subprocess.run([cc, *_FLAGS, *map(str, _SRCS), "-o", str(tmp_so)], check=False, capture_output=True, text=True)
+            if res.returncode != 0:
+                raise RuntimeError(f"{cc} failed: {res.stderr.strip()[:2000]}")
+            os.replace(tmp_so, out)  # atomic: concurrent builders agree
+    lib = ctypes.CDLL(str(out))
+    i64, p = ctypes.c_int64, ctypes.c_void_p
+    lib.mtlfw_gather_gemm.argtypes = [p, i64, i64, p, i64, i64, p, i64, p, ctypes.c_int]
+    lib.mtlfw_gather_gemm.restype = None
+    lib.mtlfw_gather_wgrad.argtypes = [p, i64, i64, p, i64, i64, p, i64, p, ctypes.c_int]
+    lib.mtlfw_gather_wgrad.restype = None
+    lib.mtlfw_threads_used.argtypes = [ctypes.c_int, i64]
+    lib.mtlfw_threads_used.restype = ctypes.c_int
+    lib.mtlfw_subm_table.argtypes = [p, i64, p, p, p]
+    lib.mtlfw_subm_table.restype = ctypes.c_int
+    lib.mtlfw_conv_table.argtypes = [p, i64, p, p, p, p, p, p, p]
+    lib.mtlfw_conv_table.restype = i64
+    return lib
+
+
+def get_lib() -> ctypes.CDLL | None:
+    """The compiled library, or None when native kernels are disabled or unavailable."""
+    global _lib, _tried, _error
+    if os.environ.get("MTLFW_NATIVE", "1") == "0":
+        return None
+    if _tried:
+        return _lib
+    with _lock:
+        if not _tried:
+            try:
+                _lib = _build()
+            except Exception as e:  # noqa: BLE001 - optional speed-up, fall back to torch
+                _error = str(e)
+                log.warning("mtlfw native CPU kernels unavailable, using the PyTorch path: %s", e)
+            _tried = True
+    return _lib
+
+
+def available() -> bool:
+    return get_lib() is not None
+
+
+def build_error() -> str | None:
+    get_lib()
+    return _error
+
+
+def usable(*tensors: torch.Tensor) -> bool:
+    """True when the native kernel can serve these tensors (CPU float32 / int64)."""
+    if not all(t.device.type == "cpu" for t in tensors):
+        return False
+    return get_lib() is not None
+
+
+def _ptr(t: torch.Tensor) -> int:
+    return t.data_ptr()
+
+
+def gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor) -> torch.Tensor:
+    """out[j] = sum_k x[table[j, k]] @ w3[k]; x (N_in, C_in) f32, table (N_out, K) i64, w3 (K, C_in, C_out)."""
+    lib = get_lib()
+    assert lib is not None
+    x = x.contiguous()
+    table = table.contiguous()
+    w3 = w3.contiguous()
+    n_out, k = table.shape
+    out = x.new_empty(n_out, w3.shape[2])
+    lib.mtlfw_gather_gemm(_ptr(x), x.shape[0], x.shape[1], _ptr(table), n_out, k, _ptr(w3), w3.shape[2], _ptr(out),
+                          torch.get_num_threads())
+    return out
+
+
+def gather_wgrad(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """gw[k] = sum_j x[table[j, k]]^T g[j]; returns (K, C_in, C_out)."""
+    lib = get_lib()
+    assert lib is not None
+    x = x.contiguous()
+    table = table.contiguous()
+    g = g.contiguous()
+    n_out, k = table.shape
+    nt = lib.mtlfw_threads_used(torch.get_num_threads(), n_out)
+    bufs = x.new_zeros(nt, k, x.shape[1], g.shape[1])
+    lib.mtlfw_gather_wgrad(_ptr(x), x.shape[0], x.shape[1], _ptr(table), n_out, k, _ptr(g), g.shape[1], _ptr(bufs),
+                           torch.get_num_threads())
+    return bufs.sum(0) if nt > 1 else bufs[0]
+
+
+def _i64(vals) -> torch.Tensor:
+    return torch.tensor(list(vals), dtype=torch.long)
+
+
+def subm_table(indices: torch.Tensor, spatial_shape, kernel_size) -> torch.Tensor:
+    """(N, K) int64 submanifold gather table (see mtlfw.ops.kernel_map), N = none."""
+    lib = get_lib()
+    assert lib is not None
+    coords = indices.to(torch.int32).contiguous()
+    n = coords.shape[0]
+    k = kernel_size[0] * kernel_size[1] * kernel_size[2]
+    table = torch.empty(n, k, dtype=torch.long)
+    shape, ks = _i64(spatial_shape), _i64(kernel_size)
+    if lib.mtlfw_subm_table(_ptr(coords), n, _ptr(shape), _ptr(ks), _ptr(table)) != 0:
+        raise MemoryError(f"mtlfw native subm_table: allocation failed for {n} sites")
+    return table
+
+
+def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, stride, padding):
+    """Transposed table (N, K) with output ids in first-appearance order (-1 = none), and the
+    (M,) output keys on the output grid."""
+    lib = get_lib()
+    assert lib is not None
+    coords = indices.to(torch.int32).contiguous()
+    n = coords.shape[0]
+    k = kernel_size[0] * kernel_size[1] * kernel_size[2]
+    table_t = torch.empty(n, k, dtype=torch.long)
+    keys = torch.empty(max(n * k, 1), dtype=torch.long)
+    args = [_i64(spatial_shape), _i64(out_shape), _i64(kernel_size), _i64(stride), _i64(padding)]
+    m = lib.mtlfw_conv_table(_ptr(coords), n, *(_ptr(a) for a in args), _ptr(table_t), _ptr(keys))
+    if m < 0:
+        raise MemoryError(f"mtlfw native conv_table: allocation failed for {n} sites")
+    return table_t, keys[:m].clone()

@@ -1,0 +1,196 @@
+/* Fused gather-GEMM kernels for sparse convolution on the CPU (float32).
+ *
+ * out[j, :] = sum_k sum_c X[table[j, k], c] * W[k, c, :]     (table entries >= n_in: none)
+ *
+ * No im2col block is materialised and only the valid (j, k) pairs cost FLOPs. Output
+ * channels are processed in register blocks of 16/32/64 so the accumulators stay in
+ * vector registers; rows are split over pthreads. Results equal the pure-PyTorch path
+ * up to float summation order.
+ */
+#include <pthread.h>
+#include <stdint.h>
+#include <string.h>
+
+#define R64 2
+#define R32 2
+#define R16 1
+
+typedef struct {
+    const float *x; int64_t n_in; int64_t cin;
+    const int64_t *table; int64_t k;
+    const float *w; int64_t cout;
+    float *out; int64_t row0, row1;
+    /* weight-gradient mode */
+    const float *g; float *gw;
+} job_t;
+
+/* Rows are processed in tiles of TILE. Within a tile the loop runs over kernel offsets
+ * outermost, so the (C_in x OB) weight slice of one offset stays in L1 while every row of
+ * the tile that has a neighbour at that offset is accumulated: the valid rows are
+ * compacted first, then handled R at a time (R accumulator rows of OB channels in vector
+ * registers, one weight load serving R rows). Only valid pairs cost FLOPs. */
+#define TILE 128
+#define DEFINE_BLOCK(R, OB)                                                            \
+static void fwd_tile_##R##_##OB(const job_t *J, int64_t ob, int64_t t0, int64_t t1,   \
+                                 float *buf) {                                         \
+    const int64_t cin = J->cin, cout = J->cout, K = J->k;                              \
+    const int64_t nt = t1 - t0;                                                        \
+    int rows[TILE];                                                                    \
+    const float *xs[TILE];                                                             \
+    for (int64_t q = 0; q < nt * OB; ++q) buf[q] = 0.f;                                \
+    for (int64_t k = 0; k < K; ++k) {                                                  \
+        int cnt = 0;                                                                   \
+        for (int64_t j = 0; j < nt; ++j) {                                             \
+            const int64_t i = J->table[(t0 + j) * K + k];                              \
+            if (i < J->n_in) { rows[cnt] = (int)j; xs[cnt] = J->x + i * cin; ++cnt; }  \
+        }                                                                              \
+        if (!cnt) continue;                                                            \
+        const float *wk = J->w + k * cin * cout + ob;                                  \
+        int p = 0;                                                                     \
+        for (; p + R <= cnt; p += R) {                                                 \
+            float acc[R][OB];                                                          \
+            for (int r = 0; r < R; ++r)                                                \
+                for (int o = 0; o < OB; ++o) acc[r][o] = buf[rows[p + r] * OB + o];    \
+            for (int64_t c = 0; c < cin; ++c) {                                        \
+                const float *wr = wk + c * cout;                                       \
+                for (int r = 0; r < R; ++r) {                                          \
+                    const float xv = xs[p + r][c];                                     \
+                    for (int o = 0; o < OB; ++o) acc[r][o] += xv * wr[o];              \
+                }                                                                      \
+            }                                                                          \
+            for (int r = 0; r < R; ++r)                                                \
+                for (int o = 0; o < OB; ++o) buf[rows[p + r] * OB + o] = acc[r][o];    \
+        }                                                                              \
+        for (; p < cnt; ++p) {                                                         \
+            float acc[OB];                                                             \
+            for (int o = 0; o < OB; ++o) acc[o] = buf[rows[p] * OB + o];               \
+            for (int64_t c = 0; c < cin; ++c) {                                        \
+                const float *wr = wk + c * cout;                                       \
+                const float xv = xs[p][c];                                             \
+                for (int o = 0; o < OB; ++o) acc[o] += xv * wr[o];                     \
+            }                                                                          \
+            for (int o = 0; o < OB; ++o) buf[rows[p] * OB + o] = acc[o];               \
+        }                                                                              \
+    }                                                                                  \
+    for (int64_t j = 0; j < nt; ++j)                                                   \
+        memcpy(J->out + (t0 + j) * cout + ob, buf + j * OB, sizeof(float) * OB);       \
+}
+DEFINE_BLOCK(R64, 64)
+DEFINE_BLOCK(R32, 32)
+DEFINE_BLOCK(R16, 16)
+DEFINE_BLOCK(1, 8)
+DEFINE_BLOCK(1, 1)
+
+static void fwd_rows(const job_t *J) {
+    const int64_t cout = J->cout;
+    float buf[TILE * 64];
+    for (int64_t t0 = J->row0; t0 < J->row1; t0 += TILE) {
+        const int64_t t1 = t0 + TILE < J->row1 ? t0 + TILE : J->row1;
+        int64_t ob = 0;
+        for (; ob + 64 <= cout; ob += 64) fwd_tile_R64_64(J, ob, t0, t1, buf);
+        for (; ob + 32 <= cout; ob += 32) fwd_tile_R32_32(J, ob, t0, t1, buf);
+        for (; ob + 16 <= cout; ob += 16) fwd_tile_R16_16(J, ob, t0, t1, buf);
+        for (; ob + 8 <= cout; ob += 8) fwd_tile_1_8(J, ob, t0, t1, buf);
+        for (; ob < cout; ob += 1) fwd_tile_1_1(J, ob, t0, t1, buf);
+    }
+}
+
+/* gw[k, c, o] += X[table[j,k], c] * g[j, o]; each thread owns its own gw buffer. Same
+ * tiling as the forward: per offset, the valid rows of a tile are compacted, then a
+ * (CB x OB) block of gw_k stays in registers while all of them are accumulated. */
+#define DEFINE_WBLOCK(CB, OB)                                                          \
+static void wgrad_block_##CB##_##OB(const float **xs, const float **gs, int cnt,       \
+                                     float *gwk, int64_t cout, int64_t c0, int64_t ob) {\
+    float acc[CB][OB];                                                                 \
+    for (int a = 0; a < CB; ++a)                                                       \
+        for (int o = 0; o < OB; ++o) acc[a][o] = gwk[(c0 + a) * cout + ob + o];        \
+    for (int p = 0; p < cnt; ++p) {                                                    \
+        const float *gr = gs[p] + ob;                                                  \
+        const float *xr = xs[p] + c0;                                                  \
+        for (int a = 0; a < CB; ++a) {                                                 \
+            const float xv = xr[a];                                                    \
+            for (int o = 0; o < OB; ++o) acc[a][o] += xv * gr[o];                      \
+        }                                                                              \
+    }                                                                                  \
+    for (int a = 0; a < CB; ++a)                                                       \
+        for (int o = 0; o < OB; ++o) gwk[(c0 + a) * cout + ob + o] = acc[a][o];        \
+}
+DEFINE_WBLOCK(4, 64)
+DEFINE_WBLOCK(4, 32)
+DEFINE_WBLOCK(4, 16)
+DEFINE_WBLOCK(1, 16)
+DEFINE_WBLOCK(1, 1)
+
+static void wgrad_rows(const job_t *J) {
+    const int64_t cin = J->cin, cout = J->cout, K = J->k;
+    const float *xs[TILE], *gs[TILE];
+    for (int64_t t0 = J->row0; t0 < J->row1; t0 += TILE) {
+        const int64_t t1 = t0 + TILE < J->row1 ? t0 + TILE : J->row1;
+        for (int64_t k = 0; k < K; ++k) {
+            int cnt = 0;
+            for (int64_t j = t0; j < t1; ++j) {
+                const int64_t i = J->table[j * K + k];
+                if (i < J->n_in) { xs[cnt] = J->x + i * cin; gs[cnt] = J->g + j * cout; ++cnt; }
+            }
+            if (!cnt) continue;
+            float *gwk = J->gw + k * cin * cout;
+            int64_t ob = 0;
+            for (; ob + 16 <= cout; ob += 16) {
+                const int64_t w = cout - ob >= 64 ? 64 : cout - ob >= 32 ? 32 : 16;
+                int64_t c0 = 0;
+                for (; c0 + 4 <= cin; c0 += 4) {
+                    if (w == 64) wgrad_block_4_64(xs, gs, cnt, gwk, cout, c0, ob);
+                    else if (w == 32) wgrad_block_4_32(xs, gs, cnt, gwk, cout, c0, ob);
+                    else wgrad_block_4_16(xs, gs, cnt, gwk, cout, c0, ob);
+                }
+                for (; c0 < cin; ++c0)
+                    for (int64_t o = ob; o < ob + w; o += 16) wgrad_block_1_16(xs, gs, cnt, gwk, cout, c0, o);
+                ob += w - 16;
+            }
+            for (; ob < cout; ++ob)
+                for (int64_t c0 = 0; c0 < cin; ++c0) wgrad_block_1_1(xs, gs, cnt, gwk, cout, c0, ob);
+        }
+    }
+}
+
+static void *fwd_thread(void *p) { fwd_rows((const job_t *)p); return NULL; }
+static void *wgrad_thread(void *p) { wgrad_rows((const job_t *)p); return NULL; }
+
+#define MAX_THREADS 256
+
+static void run(job_t *base, int nthreads, int64_t n_rows, void *(*fn)(void *), float *gw_bufs) {
+    if (nthreads < 1) nthreads = 1;
+    if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
+    if (n_rows < 256 * nthreads) nthreads = 1;
+    job_t jobs[MAX_THREADS];
+    pthread_t th[MAX_THREADS];
+    int64_t per = (n_rows + nthreads - 1) / nthreads;
+    for (int t = 0; t < nthreads; ++t) {
+        jobs[t] = *base;
+        jobs[t].row0 = t * per;
+        jobs[t].row1 = (t + 1) * per < n_rows ? (t + 1) * per : n_rows;
+        if (gw_bufs) jobs[t].gw = gw_bufs + (int64_t)t * base->k * base->cin * base->cout;
+    }
+    for (int t = 1; t < nthreads; ++t) pthread_create(&th[t], NULL, fn, &jobs[t]);
+    fn(&jobs[0]);
+    for (int t = 1; t < nthreads; ++t) pthread_join(th[t], NULL);
+}
+
+int mtlfw_threads_used(int nthreads, int64_t n_rows) {
+    if (nthreads < 1) nthreads = 1;
+    if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
+    return n_rows < 256 * nthreads ? 1 : nthreads;
+}
+
+void mtlfw_gather_gemm(const float *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out,
+                       int64_t k, const float *w, int64_t cout, float *out, int nthreads) {
+    job_t J = {x, n_in, cin, table, k, w, cout, out, 0, n_out, NULL, NULL};
+    run(&J, nthreads, n_out, fwd_thread, NULL);
+}
+
+/* gw_bufs: nthreads_used * k * cin * cout floats, zeroed by the caller; the caller sums them */
+void mtlfw_gather_wgrad(const float *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out,
+                        int64_t k, const float *g, int64_t cout, float *gw_bufs, int nthreads) {
+    job_t J = {x, n_in, cin, table, k, NULL, cout, NULL, 0, n_out, g, NULL};
+    run(&J, nthreads, n_out, wgrad_thread, gw_bufs);
+}

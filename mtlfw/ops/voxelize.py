@@ -1,0 +1,171 @@
+"""Voxelization: points -> one voxel per occupied cell, with the point -> voxel index."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from mtlfw.ops.sparse_tensor import SparseTensor
+
+
+@dataclass
+class Voxels:
+    """Output of :class:`Voxelizer`.
+
+    features: (V, C) mean of the kept points' values (x, y, z and extra channels).
+    coords: (V, 4) int32 (batch, z, y, x), sorted by frame, then z, y, x.
+    num_points: (V,) int32 points averaged into each voxel (after the per-voxel cap).
+    point2voxel: (N,) int64 voxel row of every input point, -1 where the point is outside
+        the range or was dropped by a cap.
+    spatial_shape: (D, H, W).
+    batch_size: B.
+    """
+
+    features: Tensor
+    coords: Tensor
+    num_points: Tensor
+    point2voxel: Tensor
+    spatial_shape: tuple[int, int, int]
+    batch_size: int
+
+    def to_sparse(self) -> SparseTensor:
+        return SparseTensor(self.features, self.coords, self.spatial_shape, self.batch_size, validate=False)
+
+
+class Voxelizer:
+    """Mean voxelization over a point-cloud range.
+
+    Args:
+        voxel_size: (vx, vy, vz) metres.
+        point_cloud_range: (x_min, y_min, z_min, x_max, y_max, z_max) metres; a point is in
+            range when ``min <= p < max`` on every axis.
+        max_voxels: per-frame cap on voxels, or None. When a frame has more occupied cells,
+            the voxels kept are those whose *first point comes earliest in that frame's point
+            order* (the rule of spconv's PointToVoxel / OpenPCDet's voxel generator), so the
+            choice is deterministic and independent of the device.
+        max_points_per_voxel: cap on points averaged into one voxel, or None; the first points
+            in input order are kept, the rest are marked -1 in ``point2voxel``.
+
+    The grid is (D, H, W) = ceil((max - min) / voxel_size) along (z, y, x).
+    """
+
+    def __init__(
+        self,
+        voxel_size: Sequence[float],
+        point_cloud_range: Sequence[float],
+        max_voxels: int | None = None,
+        max_points_per_voxel: int | None = None,
+    ) -> None:
+        if len(voxel_size) != 3 or any(v <= 0 for v in voxel_size):
+            raise ValueError(f"voxel_size must be three positive metres (x, y, z), got {list(voxel_size)}")
+        if len(point_cloud_range) != 6 or any(point_cloud_range[i + 3] <= point_cloud_range[i] for i in range(3)):
+            raise ValueError(
+                f"point_cloud_range must be (x_min, y_min, z_min, x_max, y_max, z_max) with min < max, got {list(point_cloud_range)}"
+            )
+        if max_voxels is not None and max_voxels <= 0:
+            raise ValueError(f"max_voxels must be a positive count or None, got {max_voxels}")
+        if max_points_per_voxel is not None and max_points_per_voxel <= 0:
+            raise ValueError(f"max_points_per_voxel must be a positive count or None, got {max_points_per_voxel}")
+        self.voxel_size = tuple(float(v) for v in voxel_size)
+        self.point_cloud_range = tuple(float(v) for v in point_cloud_range)
+        self.max_voxels = max_voxels
+        self.max_points_per_voxel = max_points_per_voxel
+        gx, gy, gz = (round((point_cloud_range[i + 3] - point_cloud_range[i]) / voxel_size[i], 6) for i in range(3))
+        import math
+
+        self.grid_size = (math.ceil(gx), math.ceil(gy), math.ceil(gz))  # (x, y, z)
+        self.spatial_shape = (self.grid_size[2], self.grid_size[1], self.grid_size[0])  # (D, H, W)
+
+    def __call__(self, points: Tensor | Sequence[Tensor], batch_idx: Tensor | None = None) -> Voxels:
+        """Voxelize one frame (N, 3+F), a list of frames, or stacked points with ``batch_idx`` (N,)."""
+        if isinstance(points, (list, tuple)):
+            if len(points) == 0:
+                raise ValueError("Voxelizer: got an empty list of frames")
+            for i, p in enumerate(points):
+                _check_points(p, f"points[{i}]")
+            if len({p.shape[1] for p in points}) != 1:
+                raise ValueError(f"Voxelizer: frames have different channel counts {[p.shape[1] for p in points]}")
+            batch_idx = torch.cat([torch.full((p.shape[0],), i, dtype=torch.long, device=p.device) for i, p in enumerate(points)])
+            batch_size = len(points)
+            points = torch.cat(list(points), dim=0)
+        else:
+            _check_points(points, "points")
+            if batch_idx is None:
+                batch_idx = torch.zeros(points.shape[0], dtype=torch.long, device=points.device)
+                batch_size = 1
+            else:
+                if batch_idx.shape != (points.shape[0],):
+                    raise ValueError(f"Voxelizer: batch_idx must be ({points.shape[0]},), got {tuple(batch_idx.shape)}")
+                batch_idx = batch_idx.long()
+                batch_size = int(batch_idx.max()) + 1 if batch_idx.numel() else 1
+        return self._voxelize(points, batch_idx, batch_size)
+
+    def _voxelize(self, points: Tensor, batch_idx: Tensor, batch_size: int) -> Voxels:
+        device = points.device
+        n = points.shape[0]
+        lo = torch.tensor(self.point_cloud_range[:3], device=device, dtype=points.dtype)
+        vs = torch.tensor(self.voxel_size, device=device, dtype=points.dtype)
+        gsz = torch.tensor(self.grid_size, device=device)
+        cell = torch.floor((points[:, :3] - lo) / vs).long()  # (N, 3) x, y, z
+        inside = ((cell >= 0) & (cell < gsz)).all(dim=1) & torch.isfinite(points[:, :3]).all(dim=1)
+        d, h, w = self.spatial_shape
+        key = ((batch_idx * d + cell[:, 2]) * h + cell[:, 1]) * w + cell[:, 0]
+        big = batch_size * d * h * w
+        key = torch.where(inside, key, torch.full_like(key, big))  # out-of-range sorts last
+        # stable sort keeps input order inside a voxel: rank = position among its voxel's points
+        skey, order = torch.sort(key, stable=True)
+        new_voxel = torch.ones(n, dtype=torch.bool, device=device)
+        new_voxel[1:] = skey[1:] != skey[:-1]
+        vid_sorted = torch.cumsum(new_voxel.long(), 0) - 1
+        keep_sorted = skey < big
+        if self.max_points_per_voxel is not None:
+            starts = torch.nonzero(new_voxel).squeeze(1)
+            rank = torch.arange(n, device=device) - starts[vid_sorted]
+            keep_sorted &= rank < self.max_points_per_voxel
+        nvox = int(vid_sorted[keep_sorted].max()) + 1 if bool(keep_sorted.any()) else 0
+        vkeys = torch.full((nvox,), big, dtype=torch.long, device=device)
+        first = torch.full((nvox,), n, dtype=torch.long, device=device)
+        if nvox:
+            vk = vid_sorted[keep_sorted]
+            vkeys[vk] = skey[keep_sorted]
+            first.scatter_reduce_(0, vk, order[keep_sorted], reduce="amin")
+        vbatch = vkeys // (d * h * w)
+        if self.max_voxels is not None and nvox:
+            keep_vox = torch.zeros(nvox, dtype=torch.bool, device=device)
+            for b in range(batch_size):
+                sel = torch.nonzero(vbatch == b).squeeze(1)
+                if sel.numel() > self.max_voxels:
+                    sel = sel[torch.argsort(first[sel], stable=True)[: self.max_voxels]]
+                keep_vox[sel] = True
+            remap = torch.cumsum(keep_vox.long(), 0) - 1
+            keep_sorted &= keep_vox[vid_sorted.clamp(max=nvox - 1)] if nvox else keep_sorted
+            vid_sorted = remap[vid_sorted.clamp(max=nvox - 1)]
+            vkeys = vkeys[keep_vox]
+            nvox = int(keep_vox.sum())
+        point2voxel = torch.full((n,), -1, dtype=torch.long, device=device)
+        point2voxel[order[keep_sorted]] = vid_sorted[keep_sorted]
+        kept = point2voxel >= 0
+        pv = point2voxel[kept]
+        counts = torch.zeros(nvox, dtype=points.dtype, device=device).index_add_(0, pv, torch.ones_like(pv, dtype=points.dtype))
+        feats = torch.zeros(nvox, points.shape[1], dtype=points.dtype, device=device).index_add_(0, pv, points[kept])
+        feats = feats / counts.clamp(min=1).unsqueeze(1)
+        r = vkeys
+        x = r % w
+        r = r // w
+        y = r % h
+        r = r // h
+        z = r % d
+        b = r // d
+        coords = torch.stack([b, z, y, x], dim=1).int()
+        return Voxels(feats, coords, counts.int(), point2voxel, self.spatial_shape, batch_size)
+
+
+def _check_points(p: Tensor, name: str) -> None:
+    if not isinstance(p, Tensor) or p.ndim != 2 or p.shape[1] < 3 or not p.is_floating_point():
+        raise ValueError(
+            f"Voxelizer: {name} must be a float (N, 3+F) tensor of x, y, z[, features], got "
+            f"{getattr(p, 'dtype', type(p))} of shape {tuple(getattr(p, 'shape', ()))}"
+        )

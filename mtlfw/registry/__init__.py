@@ -1,0 +1,21 @@
+"""Registries for every pluggable part of mtlfw, and plugin discovery."""
+
+from mtlfw.registry.plugins import ENTRY_POINT_GROUP, PluginError, load_plugins
+from mtlfw.registry.registry import Registry, RegistryError
+
+BACKBONES = Registry("backbone")
+HEADS = Registry("head")
+BALANCERS = Registry("balancer")
+DATASETS = Registry("dataset")
+
+__all__ = [
+    "BACKBONES",
+    "BALANCERS",
+    "DATASETS",
+    "ENTRY_POINT_GROUP",
+    "HEADS",
+    "PluginError",
+    "Registry",
+    "RegistryError",
+    "load_plugins",
+]

@@ -1,0 +1,30 @@
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+AV2_ROOT = Path(os.environ.get("MTLFW_AV2_ROOT", REPO.parent / "shared" / "data" / "av2"))
+AV2_LOG = AV2_ROOT / "sensor" / "val" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
+FRONT_RANGE = (0.0, -40.0, -1.5, 70.4, 40.0, 4.0)
+
+
+@pytest.fixture(scope="session")
+def av2_log() -> Path:
+    if not AV2_LOG.is_dir():
+        pytest.skip(f"Argoverse 2 log not found at {AV2_LOG}")
+    return AV2_LOG
+
+
+@pytest.fixture(scope="session")
+def av2_sweeps(av2_log):
+    from mtlfw.data.av2 import read_lidar_sweep
+
+    files = sorted((av2_log / "sensors" / "lidar").glob("*.feather"))
+    return [torch.from_numpy(read_lidar_sweep(f)) for f in files]
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)

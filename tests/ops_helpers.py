@@ -1,0 +1,47 @@
+"""Shared helpers for the sparse-op tests."""
+
+import contextlib
+
+import torch
+
+from mtlfw.ops.sparse_tensor import linear_keys
+
+
+def random_sites(n, shape, batch_size=2, generator=None):
+    """Unique random (batch, z, y, x) int32 sites."""
+    g = generator
+    c = torch.stack(
+        [torch.randint(0, batch_size, (n,), generator=g)] + [torch.randint(0, s, (n,), generator=g) for s in shape], 1
+    )
+    return torch.unique(c, dim=0).int()
+
+
+def sort_by_site(indices, features, spatial_shape):
+    keys = linear_keys(indices, spatial_shape)
+    order = keys.argsort()
+    return keys[order], features[order]
+
+
+def assert_same_sparse(ours, ref, rtol=1e-4):
+    """Same site set (any order) and features within ``rtol`` of the reference's scale."""
+    assert tuple(ours.spatial_shape) == tuple(int(s) for s in ref.spatial_shape)
+    ka, fa = sort_by_site(ours.indices, ours.features, ours.spatial_shape)
+    kb, fb = sort_by_site(ref.indices, ref.features, ours.spatial_shape)
+    assert ka.shape == kb.shape, f"{ka.numel()} sites vs reference {kb.numel()}"
+    assert torch.equal(ka, kb), "site sets differ"
+    scale = fb.abs().max().clamp(min=1e-12)
+    err = ((fa - fb).abs().max() / scale).item()
+    assert err <= rtol, f"relative feature error {err:.3g} > {rtol}"
+    return err
+
+
+@contextlib.contextmanager
+def single_thread():
+    """spconv's CPU kernels race when torch runs more than one intra-op thread (its results
+    then change from run to run), so the reference is always run single-threaded."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)

@@ -1,0 +1,172 @@
+"""Gradients of the sparse convs against dense conv3d references, gradcheck, native = torch
+path, and a small sparse network that trains on the CPU."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+from ops_helpers import random_sites
+from torch import nn
+
+import mtlfw.ops.conv as conv_mod
+from mtlfw import ops
+from mtlfw.ops import native
+
+
+def _read_at(dense, idx):
+    i = idx.long()
+    return dense[i[:, 0], :, i[:, 1], i[:, 2], i[:, 3]]
+
+
+def _dense_weight(layer):
+    # ours: (C_out, kz, ky, kx, C_in) -> conv3d: (C_out, C_in, kz, ky, kx)
+    return layer.weight.permute(0, 4, 1, 2, 3)
+
+
+def _grads_vs_dense(layer, x_feat, idx, shape, batch, dense_fn):
+    f1 = x_feat.clone().requires_grad_(True)
+    y = layer(ops.SparseTensor(f1, idx, shape, batch))
+    g_out = torch.randn_like(y.features)
+    (y.features * g_out).sum().backward()
+    gw_ours = layer.weight.grad.clone()
+    layer.weight.grad = None
+
+    f2 = x_feat.clone().requires_grad_(True)
+    dense_in = ops.SparseTensor(f2, idx, shape, batch).dense()
+    out_dense = dense_fn(dense_in, _dense_weight(layer))
+    ref = _read_at(out_dense, y.indices)
+    (ref * g_out).sum().backward()
+    gw_ref = layer.weight.grad.clone()
+    layer.weight.grad = None
+
+    def rel(a, b):
+        return ((a - b).abs().max() / b.abs().max().clamp(min=1e-12)).item()
+
+    assert rel(y.features, ref) < 1e-4
+    assert rel(f1.grad, f2.grad) < 1e-4
+    assert rel(gw_ours, gw_ref) < 1e-4
+    return y
+
+
+@pytest.mark.parametrize("ksize", [3, (3, 1, 1), 5])
+def test_subm_conv_grads_equal_dense_conv3d(ksize):
+    shape = (7, 9, 8)
+    idx = random_sites(150, shape, 2)
+    layer = ops.SubMConv3d(3, 4, ksize, bias=False)
+    pad = tuple(k // 2 for k in layer.kernel_size)
+    x = torch.randn(idx.shape[0], 3)
+    y = _grads_vs_dense(layer, x, idx, shape, 2, lambda d, w: F.conv3d(d, w, padding=pad))
+    assert torch.equal(y.indices, idx)
+
+
+@pytest.mark.parametrize(
+    "ksize,stride,padding", [(3, 2, 1), (3, 2, 0), ((3, 1, 1), (2, 1, 1), 0), (2, 2, 0), (3, 1, 1)]
+)
+def test_strided_conv_grads_equal_dense_conv3d_at_active_sites(ksize, stride, padding):
+    shape = (9, 10, 11)
+    idx = random_sites(200, shape, 2)
+    layer = ops.SparseConv3d(3, 4, ksize, stride, padding, bias=False)
+    x = torch.randn(idx.shape[0], 3)
+    y = _grads_vs_dense(
+        layer, x, idx, shape, 2, lambda d, w: F.conv3d(d, w, stride=layer.stride, padding=layer.padding)
+    )
+    # the active output sites are exactly where the dense receptive field touches an input
+    occ = ops.SparseTensor(torch.ones(idx.shape[0], 1), idx, shape, 2).dense()
+    reach = F.conv3d(occ, torch.ones(1, 1, *layer.kernel_size), stride=layer.stride, padding=layer.padding)
+    assert int((reach > 0).sum()) == y.indices.shape[0]
+
+
+def test_inverse_conv_grads_equal_dense_transposed_conv():
+    shape = (9, 10, 11)
+    idx = random_sites(200, shape, 1)
+    down = ops.SparseConv3d(3, 4, 3, 2, 1, bias=False, indice_key="d")
+    up = ops.SparseInverseConv3d(4, 2, 3, indice_key="d", bias=False)
+    x = ops.SparseTensor(torch.randn(idx.shape[0], 3), idx, shape, 1)
+    with torch.no_grad():
+        mid = down(x)
+    h = mid.features.clone().requires_grad_(True)
+    y = up(mid.replace_feature(h))
+    g = torch.randn_like(y.features)
+    (y.features * g).sum().backward()
+    # dense reference: transposed conv of the coarse grid, read at the fine input sites
+    h2 = mid.features.clone().requires_grad_(True)
+    coarse = ops.SparseTensor(h2, mid.indices, mid.spatial_shape, 1).dense()
+    w = up.weight.detach().clone().requires_grad_(True)
+    out_pad = tuple(s - ((c - 1) * 2 - 2 + 3) for s, c in zip(shape, mid.spatial_shape))
+    # conv_transpose3d weight layout: (C_in, C_out, kz, ky, kx)
+    fine = F.conv_transpose3d(coarse, w.permute(4, 0, 1, 2, 3), stride=2, padding=1, output_padding=out_pad)
+    ref = _read_at(fine, idx)
+    (ref * g).sum().backward()
+    assert torch.allclose(y.features, ref, rtol=1e-4, atol=1e-5)
+    assert torch.allclose(h.grad, h2.grad, rtol=1e-4, atol=1e-5)
+    assert torch.allclose(up.weight.grad, w.grad, rtol=1e-4, atol=1e-5)
+
+
+def test_gradcheck_all_three_convs():
+    from torch.func import functional_call
+
+    shape = (5, 6, 5)
+    idx = random_sites(40, shape, 1)
+    sub = ops.SubMConv3d(2, 3, 3, bias=True).double()
+    down = ops.SparseConv3d(3, 2, 3, 2, 1, bias=False, indice_key="g").double()
+    up = ops.SparseInverseConv3d(2, 2, 3, indice_key="g", bias=True).double()
+
+    def fn(feat, w1, w2, w3):
+        x = ops.SparseTensor(feat, idx, shape, 1)
+        y = functional_call(sub, {"weight": w1, "bias": sub.bias}, (x,))
+        z = functional_call(down, {"weight": w2}, (y,))
+        return functional_call(up, {"weight": w3, "bias": up.bias}, (z,)).features
+
+    feat = torch.randn(idx.shape[0], 2, dtype=torch.float64, requires_grad=True)
+    ws = [m.weight.detach().clone().requires_grad_(True) for m in (sub, down, up)]
+    assert torch.autograd.gradcheck(fn, (feat, *ws), eps=1e-6, atol=1e-6)
+
+
+@pytest.mark.skipif(not native.available(), reason="no C compiler for the native kernels")
+@pytest.mark.parametrize("cin,cout", [(4, 16), (16, 16), (32, 64), (64, 64), (128, 64), (7, 13), (3, 100)])
+def test_native_kernels_equal_torch_path(cin, cout, monkeypatch):
+    shape = (12, 30, 30)
+    idx = random_sites(3000, shape, 2)
+    layers = [ops.SubMConv3d(cin, cout, 3, bias=False), ops.SparseConv3d(cin, cout, 3, 2, 1, bias=False)]
+    x = torch.randn(idx.shape[0], cin)
+    for layer in layers:
+        results = []
+        for use in (True, False):
+            monkeypatch.setattr(conv_mod, "_use_native", lambda t, use=use: use and t.dtype == torch.float32)
+            monkeypatch.setattr(native, "usable", lambda *t, use=use: use)
+            f = x.clone().requires_grad_(True)
+            y = layer(ops.SparseTensor(f, idx, shape, 2))
+            (y.features ** 2).sum().backward()
+            results.append((y.indices.clone(), y.features.detach(), f.grad, layer.weight.grad.clone()))
+            layer.weight.grad = None
+        (i1, y1, g1, w1), (i2, y2, g2, w2) = results
+        assert torch.equal(i1, i2)
+        for a, b in ((y1, y2), (g1, g2), (w1, w2)):
+            assert ((a - b).abs().max() / b.abs().max()).item() < 1e-5
+
+
+def test_small_sparse_network_trains_on_cpu():
+    """spconv's CPU build cannot run a backward pass; ours trains."""
+    g = torch.Generator().manual_seed(1)
+    shape = (8, 16, 16)
+    idx = random_sites(700, shape, 2, g)
+    # target: a smooth function of position, per site
+    pos = idx[:, 1:].float() / torch.tensor(shape)
+    target = (torch.sin(6 * pos[:, 0]) + pos[:, 1] - pos[:, 2]).unsqueeze(1)
+    feats = torch.cat([pos, torch.ones(idx.shape[0], 1)], 1)
+    net = ops.SparseSequential(
+        ops.SubMConv3d(4, 16, 3, bias=False, indice_key="s1"), nn.BatchNorm1d(16), nn.ReLU(),
+        ops.SparseConv3d(16, 32, 3, 2, 1, bias=False, indice_key="c2"), nn.BatchNorm1d(32), nn.ReLU(),
+        ops.SubMConv3d(32, 32, 3, bias=False, indice_key="s2"), nn.BatchNorm1d(32), nn.ReLU(),
+        ops.SparseInverseConv3d(32, 16, 3, indice_key="c2", bias=False), nn.BatchNorm1d(16), nn.ReLU(),
+        ops.SubMConv3d(16, 1, 1, bias=True),
+    )
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    losses = []
+    for _ in range(30):
+        y = net(ops.SparseTensor(feats, idx, shape, 2))
+        loss = F.mse_loss(y.features, target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.3 * losses[0], losses

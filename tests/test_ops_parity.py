@@ -1,0 +1,121 @@
+"""Forward parity with spconv 2.x (the reference), identical weights copied across."""
+
+import zlib
+
+import pytest
+import torch
+from ops_helpers import assert_same_sparse, random_sites, single_thread
+from torch import nn
+
+from mtlfw import ops
+from mtlfw.ops.stacks import UNetStack
+
+sp = pytest.importorskip("spconv.pytorch")
+
+SHAPE = (11, 24, 19)
+
+LAYERS = {
+    "subm3": lambda m: m.SubMConv3d(4, 8, 3, bias=False, indice_key="k"),
+    "subm311_bias": lambda m: m.SubMConv3d(4, 8, (3, 1, 1), bias=True),
+    "subm5": lambda m: m.SubMConv3d(3, 5, 5, bias=False),
+    "conv3_s2_p1": lambda m: m.SparseConv3d(4, 8, 3, 2, 1, bias=False),
+    "conv3_s2_p0": lambda m: m.SparseConv3d(4, 8, 3, 2, 0, bias=True),
+    "conv311_s211": lambda m: m.SparseConv3d(4, 8, (3, 1, 1), (2, 1, 1), 0, bias=False),
+    "conv2_s2": lambda m: m.SparseConv3d(4, 6, 2, 2, 0, bias=False),
+    "conv3_s1_p1": lambda m: m.SparseConv3d(4, 6, 3, 1, 1, bias=False),
+    "conv_asym_stride": lambda m: m.SparseConv3d(4, 6, (3, 3, 1), (1, 2, 2), (1, 0, 0), bias=False),
+}
+
+
+def _pair(make):
+    ref = make(sp)
+    ours = make(ops)
+    ours.load_state_dict(ref.state_dict())
+    return ours, ref
+
+
+@pytest.mark.parametrize("name", sorted(LAYERS))
+@pytest.mark.parametrize("density", [0.02, 0.3])
+def test_layer_matches_spconv_on_random_sites(name, density):
+    g = torch.Generator().manual_seed(zlib.crc32(f"{name}{density}".encode()))
+    n = int(density * 2 * SHAPE[0] * SHAPE[1] * SHAPE[2])
+    idx = random_sites(n, SHAPE, 2, g)
+    ours, ref = _pair(LAYERS[name])
+    f = torch.randn(idx.shape[0], ours.in_channels, generator=g)
+    with torch.no_grad(), single_thread():
+        y_ref = ref(sp.SparseConvTensor(f, idx, list(SHAPE), 2))
+    with torch.no_grad():
+        y = ours(ops.SparseTensor(f, idx, SHAPE, 2))
+    assert_same_sparse(y, y_ref)
+
+
+def test_inverse_conv_matches_spconv():
+    idx = random_sites(900, SHAPE, 2)
+    f = torch.randn(idx.shape[0], 4)
+    down_o, down_r = _pair(lambda m: m.SparseConv3d(4, 8, 3, 2, 1, bias=False, indice_key="d"))
+    up_o, up_r = _pair(lambda m: m.SparseInverseConv3d(8, 5, 3, indice_key="d", bias=True))
+    with torch.no_grad(), single_thread():
+        y_ref = up_r(down_r(sp.SparseConvTensor(f, idx, list(SHAPE), 2)))
+    with torch.no_grad():
+        x = ops.SparseTensor(f, idx, SHAPE, 2)
+        y = up_o(down_o(x))
+    assert_same_sparse(y, y_ref)
+    # the inverse restores the original sites in their original order
+    assert y.indices is x.indices
+
+
+def _unet_pair(in_ch=4):
+    ref = UNetStack(sp, in_ch).eval()
+    for mod in ref.modules():  # non-trivial BN statistics so the check covers them
+        if isinstance(mod, nn.BatchNorm1d):
+            mod.running_mean.uniform_(-0.1, 0.1)
+            mod.running_var.uniform_(0.5, 1.5)
+            mod.weight.data.uniform_(0.5, 1.5)
+    ours = UNetStack(ops, in_ch).eval()
+    ours.load_state_dict(ref.state_dict())
+    return ours, ref
+
+
+def test_unet_stack_matches_spconv_on_random_sites():
+    shape = (21, 40, 36)
+    idx = random_sites(6000, shape, 2)
+    f = torch.randn(idx.shape[0], 4)
+    ours, ref = _unet_pair()
+    with torch.no_grad(), single_thread():
+        y_ref = ref(sp.SparseConvTensor(f, idx, list(shape), 2))
+    with torch.no_grad():
+        y = ours(ops.SparseTensor(f, idx, shape, 2))
+    assert_same_sparse(y, y_ref)
+
+
+@pytest.mark.av2
+def test_layers_and_unet_match_spconv_on_av2_sweeps(av2_sweeps):
+    from conftest import FRONT_RANGE
+
+    vox = ops.Voxelizer([0.1, 0.1, 0.1], FRONT_RANGE)
+    v = vox(av2_sweeps)  # both sweeps as a batch of 2
+    assert 50_000 < v.coords.shape[0] < 70_000
+    f = v.features
+    for name in ("subm3", "conv3_s2_p1", "conv311_s211"):
+        ours, ref = _pair(LAYERS[name])
+        with torch.no_grad(), single_thread():
+            y_ref = ref(sp.SparseConvTensor(f, v.coords, list(v.spatial_shape), 2))
+        with torch.no_grad():
+            y = ours(v.to_sparse())
+        assert_same_sparse(y, y_ref)
+    ours, ref = _unet_pair()
+    with torch.no_grad(), single_thread():
+        y_ref = ref(sp.SparseConvTensor(f, v.coords, list(v.spatial_shape), 2))
+    with torch.no_grad():
+        y = ours(v.to_sparse())
+    assert_same_sparse(y, y_ref)
+
+
+def test_spconv_1x_checkpoint_layout_loads():
+    ref = sp.SubMConv3d(3, 5, 3, bias=False)
+    ours = ops.SubMConv3d(3, 5, 3, bias=False)
+    sd = {"weight": ref.weight.detach().permute(1, 2, 3, 4, 0).contiguous()}  # RSCK: (kz, ky, kx, in, out)
+    ops.load_spconv_state_dict(ours, sd, layout="RSCK")
+    assert torch.equal(ours.weight, ref.weight)
+    with pytest.raises(ValueError, match="expects"):
+        ops.load_spconv_state_dict(ours, {"weight": torch.zeros(5, 3, 3, 3, 4)})
