@@ -61,13 +61,16 @@ def _forward(x: Tensor, table: Tensor, w2: Tensor) -> Tensor:
 
 class _GatherGemm(torch.autograd.Function):
     @staticmethod
-    def forward(ctx: Any, x: Tensor, w2: Tensor, table: Tensor, table_t: Tensor) -> Tensor:
-        ctx.save_for_backward(x, w2, table, table_t)
-        return _forward(x, table, w2)
+    def forward(ctx: Any, x: Tensor, w2: Tensor, kmap: KernelMap, transpose: bool) -> Tensor:
+        ctx.save_for_backward(x, w2)
+        ctx.kmap, ctx.transpose = kmap, transpose
+        return _forward(x, kmap.table_t if transpose else kmap.table, w2)
 
     @staticmethod
     def backward(ctx: Any, g: Tensor):  # type: ignore[override]
-        x, w2, table, table_t = ctx.saved_tensors
+        x, w2 = ctx.saved_tensors
+        kmap, transpose = ctx.kmap, ctx.transpose
+        table, table_t = (kmap.table_t, kmap.table) if transpose else (kmap.table, kmap.table_t)
         g = g.contiguous()
         gx = gw = None
         k = table.shape[1]
@@ -90,10 +93,10 @@ def gather_gemm(x: Tensor, weight2d: Tensor, kmap: KernelMap, transpose: bool = 
     With ``transpose=True`` the map is used backwards (outputs are the map's input sites),
     which is the inverse convolution.
     """
-    table, table_t = (kmap.table_t, kmap.table) if transpose else (kmap.table, kmap.table_t)
-    if x.shape[0] != table_t.shape[0]:
-        raise ValueError(f"kernel map expects {table_t.shape[0]} input rows, got features of shape {tuple(x.shape)}")
-    return _GatherGemm.apply(x, weight2d, table, table_t)
+    n_in = kmap.out_indices.shape[0] if transpose else kmap.in_indices.shape[0]
+    if x.shape[0] != n_in:
+        raise ValueError(f"kernel map expects {n_in} input rows, got features of shape {tuple(x.shape)}")
+    return _GatherGemm.apply(x, weight2d, kmap, transpose)
 
 
 class SparseModule(nn.Module):

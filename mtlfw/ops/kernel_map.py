@@ -51,10 +51,15 @@ def conv_output_shape(
 
 @dataclass
 class KernelMap:
-    """A gather table between an input and an output site set (see module docstring)."""
+    """A gather table between an input and an output site set (see module docstring).
+
+    ``table_t`` may be left None for submanifold maps: it is then derived on first use (the
+    offsets are symmetric, so it is ``table`` with the offsets reversed), which keeps
+    inference from paying for it.
+    """
 
     table: Tensor  # (N_out, K) int64, N_in = none
-    table_t: Tensor  # (N_in, K) int64, N_out = none
+    _table_t: Tensor | None  # (N_in, K) int64, N_out = none
     in_indices: Tensor  # (N_in, 4) int32
     out_indices: Tensor  # (N_out, 4) int32
     in_spatial_shape: tuple[int, int, int]
@@ -63,6 +68,12 @@ class KernelMap:
     stride: tuple[int, int, int]
     padding: tuple[int, int, int]
     subm: bool
+
+    @property
+    def table_t(self) -> Tensor:
+        if self._table_t is None:
+            self._table_t = self.table.flip(1).contiguous()
+        return self._table_t
 
     @property
     def num_offsets(self) -> int:
@@ -79,7 +90,7 @@ def build_subm_map(indices: Tensor, spatial_shape: tuple[int, int, int], kernel_
         raise ValueError(f"submanifold convolution needs odd kernel sizes, got {kernel_size}")
     if native.usable(indices):
         table = native.subm_table(indices, spatial_shape, kernel_size)
-        return KernelMap(table, table.flip(1).contiguous(), indices, indices, spatial_shape, spatial_shape, kernel_size,
+        return KernelMap(table, None, indices, indices, spatial_shape, spatial_shape, kernel_size,
                          (1, 1, 1), (0, 0, 0), True)
     device = indices.device
     n = indices.shape[0]
@@ -96,9 +107,8 @@ def build_subm_map(indices: Tensor, spatial_shape: tuple[int, int, int], kernel_
         valid &= (c >= 0) & (c < size)
     nb = keys[:, None] + off_keys[None, :]
     table = _lookup(sorted_keys, perm, nb, valid, n)
-    # symmetric offsets: q = p + o_k  <=>  p = q + o_{K-1-k}
-    table_t = table.flip(1).contiguous()
-    return KernelMap(table, table_t, indices, indices, spatial_shape, spatial_shape, kernel_size, (1, 1, 1), (0, 0, 0), True)
+    # symmetric offsets: q = p + o_k  <=>  p = q + o_{K-1-k}, so table_t is derived lazily
+    return KernelMap(table, None, indices, indices, spatial_shape, spatial_shape, kernel_size, (1, 1, 1), (0, 0, 0), True)
 
 
 def _lookup(sorted_keys: Tensor, perm: Tensor, queries: Tensor, valid: Tensor, missing: int) -> Tensor:
@@ -151,18 +161,6 @@ def build_conv_map(
 
 
 def _build_conv_map_native(indices, spatial_shape, out_shape, kernel_size, stride, padding) -> KernelMap:
-    n = indices.shape[0]
-    table_t, keys = native.conv_table(indices, spatial_shape, out_shape, kernel_size, stride, padding)
-    m = keys.shape[0]
-    k = table_t.shape[1]
-    # renumber outputs in key order, as the PyTorch path does
-    order = torch.argsort(keys)
-    rank = torch.empty_like(order)
-    rank[order] = torch.arange(m)
-    valid = table_t >= 0
-    table_t = torch.where(valid, rank[table_t.clamp(min=0)], torch.full_like(table_t, m))
-    i_idx, k_idx = valid.nonzero(as_tuple=True)
-    table = torch.full((m, k), n, dtype=torch.long)
-    table[table_t[i_idx, k_idx], k_idx] = i_idx
-    return KernelMap(table, table_t, indices, keys_to_indices(keys[order], out_shape), spatial_shape, out_shape,
+    table, table_t, keys = native.conv_table(indices, spatial_shape, out_shape, kernel_size, stride, padding)
+    return KernelMap(table, table_t, indices, keys_to_indices(keys, out_shape), spatial_shape, out_shape,
                      kernel_size, stride, padding, False)

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from mtlfw.ops.sparse_tensor import SparseTensor
+from mtlfw.ops.sparse_tensor import SparseTensor, keys_to_indices
 
 
 @dataclass
@@ -73,10 +74,10 @@ class Voxelizer:
         self.point_cloud_range = tuple(float(v) for v in point_cloud_range)
         self.max_voxels = max_voxels
         self.max_points_per_voxel = max_points_per_voxel
-        gx, gy, gz = (round((point_cloud_range[i + 3] - point_cloud_range[i]) / voxel_size[i], 6) for i in range(3))
-        import math
-
-        self.grid_size = (math.ceil(gx), math.ceil(gy), math.ceil(gz))  # (x, y, z)
+        # rounding first so that 70.4 / 0.1 is 704 cells, not 705
+        self.grid_size = tuple(
+            math.ceil(round((point_cloud_range[i + 3] - point_cloud_range[i]) / voxel_size[i], 6)) for i in range(3)
+        )  # (x, y, z)
         self.spatial_shape = (self.grid_size[2], self.grid_size[1], self.grid_size[0])  # (D, H, W)
 
     def __call__(self, points: Tensor | Sequence[Tensor], batch_idx: Tensor | None = None) -> Voxels:
@@ -106,60 +107,55 @@ class Voxelizer:
     def _voxelize(self, points: Tensor, batch_idx: Tensor, batch_size: int) -> Voxels:
         device = points.device
         n = points.shape[0]
+        d, h, w = self.spatial_shape
         lo = torch.tensor(self.point_cloud_range[:3], device=device, dtype=points.dtype)
         vs = torch.tensor(self.voxel_size, device=device, dtype=points.dtype)
-        gsz = torch.tensor(self.grid_size, device=device)
-        cell = torch.floor((points[:, :3] - lo) / vs).long()  # (N, 3) x, y, z
-        inside = ((cell >= 0) & (cell < gsz)).all(dim=1) & torch.isfinite(points[:, :3]).all(dim=1)
-        d, h, w = self.spatial_shape
+        cell = torch.floor((points[:, :3] - lo) / vs).long()  # (N, 3) as x, y, z
+        inside = ((cell >= 0) & (cell < torch.tensor(self.grid_size, device=device))).all(dim=1)
+        inside &= torch.isfinite(points[:, :3]).all(dim=1)
         key = ((batch_idx * d + cell[:, 2]) * h + cell[:, 1]) * w + cell[:, 0]
         big = batch_size * d * h * w
-        key = torch.where(inside, key, torch.full_like(key, big))  # out-of-range sorts last
-        # stable sort keeps input order inside a voxel: rank = position among its voxel's points
+        key = torch.where(inside, key, torch.full_like(key, big))  # out of range sorts last
+
+        # a stable sort groups points by cell and keeps input order inside each cell
         skey, order = torch.sort(key, stable=True)
-        new_voxel = torch.ones(n, dtype=torch.bool, device=device)
-        new_voxel[1:] = skey[1:] != skey[:-1]
-        vid_sorted = torch.cumsum(new_voxel.long(), 0) - 1
-        keep_sorted = skey < big
+        is_start = torch.ones(n, dtype=torch.bool, device=device)
+        is_start[1:] = skey[1:] != skey[:-1]
+        group = torch.cumsum(is_start.long(), 0) - 1  # cell group of each sorted point
+        starts = torch.nonzero(is_start).squeeze(1)
+        keep = skey < big
         if self.max_points_per_voxel is not None:
-            starts = torch.nonzero(new_voxel).squeeze(1)
-            rank = torch.arange(n, device=device) - starts[vid_sorted]
-            keep_sorted &= rank < self.max_points_per_voxel
-        nvox = int(vid_sorted[keep_sorted].max()) + 1 if bool(keep_sorted.any()) else 0
-        vkeys = torch.full((nvox,), big, dtype=torch.long, device=device)
-        first = torch.full((nvox,), n, dtype=torch.long, device=device)
-        if nvox:
-            vk = vid_sorted[keep_sorted]
-            vkeys[vk] = skey[keep_sorted]
-            first.scatter_reduce_(0, vk, order[keep_sorted], reduce="amin")
-        vbatch = vkeys // (d * h * w)
-        if self.max_voxels is not None and nvox:
-            keep_vox = torch.zeros(nvox, dtype=torch.bool, device=device)
-            for b in range(batch_size):
-                sel = torch.nonzero(vbatch == b).squeeze(1)
-                if sel.numel() > self.max_voxels:
-                    sel = sel[torch.argsort(first[sel], stable=True)[: self.max_voxels]]
-                keep_vox[sel] = True
-            remap = torch.cumsum(keep_vox.long(), 0) - 1
-            keep_sorted &= keep_vox[vid_sorted.clamp(max=nvox - 1)] if nvox else keep_sorted
-            vid_sorted = remap[vid_sorted.clamp(max=nvox - 1)]
-            vkeys = vkeys[keep_vox]
-            nvox = int(keep_vox.sum())
+            keep &= torch.arange(n, device=device) - starts[group] < self.max_points_per_voxel
+
+        gkey = skey[starts]
+        gvalid = gkey < big
+        if self.max_voxels is not None:
+            # per frame, keep the cells whose first point comes earliest in input order
+            first = order[starts]  # stable sort: the group's first element is its earliest point
+            frame = gkey // (d * h * w)
+            rank_order = torch.argsort(frame * (n + 1) + first)
+            fsorted = frame[rank_order]
+            fstart = torch.ones_like(fsorted, dtype=torch.bool)
+            fstart[1:] = fsorted[1:] != fsorted[:-1]
+            fgroup_start = torch.nonzero(fstart).squeeze(1)
+            pos_in_frame = torch.arange(fsorted.numel(), device=device) - fgroup_start[torch.cumsum(fstart.long(), 0) - 1]
+            within = torch.empty_like(gvalid)
+            within[rank_order] = pos_in_frame < self.max_voxels
+            gvalid &= within
+            keep &= gvalid[group]
+
+        vox_id = torch.cumsum(gvalid.long(), 0) - 1  # kept cells keep their key order
         point2voxel = torch.full((n,), -1, dtype=torch.long, device=device)
-        point2voxel[order[keep_sorted]] = vid_sorted[keep_sorted]
+        point2voxel[order[keep]] = vox_id[group[keep]]
+        vkeys = gkey[gvalid]
+        nvox = vkeys.numel()
         kept = point2voxel >= 0
         pv = point2voxel[kept]
-        counts = torch.zeros(nvox, dtype=points.dtype, device=device).index_add_(0, pv, torch.ones_like(pv, dtype=points.dtype))
+        ones = torch.ones(pv.numel(), dtype=points.dtype, device=device)
+        counts = torch.zeros(nvox, dtype=points.dtype, device=device).index_add_(0, pv, ones)
         feats = torch.zeros(nvox, points.shape[1], dtype=points.dtype, device=device).index_add_(0, pv, points[kept])
         feats = feats / counts.clamp(min=1).unsqueeze(1)
-        r = vkeys
-        x = r % w
-        r = r // w
-        y = r % h
-        r = r // h
-        z = r % d
-        b = r // d
-        coords = torch.stack([b, z, y, x], dim=1).int()
+        coords = keys_to_indices(vkeys, self.spatial_shape)
         return Voxels(feats, coords, counts.int(), point2voxel, self.spatial_shape, batch_size)
 
 

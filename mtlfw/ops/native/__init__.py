@@ -27,6 +27,9 @@ log = logging.getLogger(__name__)
 
 _SRCS = [Path(__file__).with_name(n) for n in ("gather_gemm.c", "kernel_map.c")]
 _FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-pthread"]
+if platform.machine().lower() in ("x86_64", "amd64"):
+    # GCC defaults to 256-bit vectors on AVX-512 parts; the kernels are FMA-bound, so ask for 512
+    _FLAGS.insert(2, "-mprefer-vector-width=512")
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _tried = False
@@ -71,10 +74,12 @@ def _build() -> ctypes.CDLL:
     lib.mtlfw_gather_wgrad.restype = None
     lib.mtlfw_threads_used.argtypes = [ctypes.c_int, i64]
     lib.mtlfw_threads_used.restype = ctypes.c_int
-    lib.mtlfw_subm_table.argtypes = [p, i64, p, p, p]
+    lib.mtlfw_subm_table.argtypes = [p, i64, p, p, p, p, ctypes.c_int]
     lib.mtlfw_subm_table.restype = ctypes.c_int
     lib.mtlfw_conv_table.argtypes = [p, i64, p, p, p, p, p, p, p]
     lib.mtlfw_conv_table.restype = i64
+    lib.mtlfw_conv_finish.argtypes = [p, i64, i64, p, i64, p]
+    lib.mtlfw_conv_finish.restype = None
     return lib
 
 
@@ -158,14 +163,17 @@ def subm_table(indices: torch.Tensor, spatial_shape, kernel_size) -> torch.Tenso
     k = kernel_size[0] * kernel_size[1] * kernel_size[2]
     table = torch.empty(n, k, dtype=torch.long)
     shape, ks = _i64(spatial_shape), _i64(kernel_size)
-    if lib.mtlfw_subm_table(_ptr(coords), n, _ptr(shape), _ptr(ks), _ptr(table)) != 0:
+    rc = lib.mtlfw_subm_table(_ptr(coords), n, _ptr(shape), _ptr(ks), _ptr(table), None, torch.get_num_threads())
+    if rc == -2:
+        raise ValueError(f"submanifold kernel {tuple(kernel_size)} has more than 343 offsets")
+    if rc != 0:
         raise MemoryError(f"mtlfw native subm_table: allocation failed for {n} sites")
     return table
 
 
 def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, stride, padding):
-    """Transposed table (N, K) with output ids in first-appearance order (-1 = none), and the
-    (M,) output keys on the output grid."""
+    """Strided-conv tables: (table (M, K), table_t (N, K), sorted output keys (M,)), with
+    outputs numbered in key order."""
     lib = get_lib()
     assert lib is not None
     coords = indices.to(torch.int32).contiguous()
@@ -177,4 +185,10 @@ def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, str
     m = lib.mtlfw_conv_table(_ptr(coords), n, *(_ptr(a) for a in args), _ptr(table_t), _ptr(keys))
     if m < 0:
         raise MemoryError(f"mtlfw native conv_table: allocation failed for {n} sites")
-    return table_t, keys[:m].clone()
+    keys = keys[:m]
+    sorted_keys, order = torch.sort(keys)
+    rank = torch.empty_like(order)
+    rank[order] = torch.arange(m)
+    table = torch.empty(m, k, dtype=torch.long)
+    lib.mtlfw_conv_finish(_ptr(table_t), n, k, _ptr(rank), m, _ptr(table))
+    return table, table_t, sorted_keys

@@ -11,8 +11,8 @@
 #include <stdint.h>
 #include <string.h>
 
-#define R64 2
-#define R32 2
+#define R64 4
+#define R32 4
 #define R16 1
 
 typedef struct {
@@ -22,14 +22,20 @@ typedef struct {
     float *out; int64_t row0, row1;
     /* weight-gradient mode */
     const float *g; float *gw;
+    /* tiles of TILE rows are handed out dynamically: rows differ in neighbour count */
+    int64_t *next_tile;
 } job_t;
+
+#define TILE 128
+static inline int64_t take_tile(const job_t *J) {
+    return __atomic_fetch_add(J->next_tile, TILE, __ATOMIC_RELAXED);
+}
 
 /* Rows are processed in tiles of TILE. Within a tile the loop runs over kernel offsets
  * outermost, so the (C_in x OB) weight slice of one offset stays in L1 while every row of
  * the tile that has a neighbour at that offset is accumulated: the valid rows are
  * compacted first, then handled R at a time (R accumulator rows of OB channels in vector
  * registers, one weight load serving R rows). Only valid pairs cost FLOPs. */
-#define TILE 128
 #define DEFINE_BLOCK(R, OB)                                                            \
 static void fwd_tile_##R##_##OB(const job_t *J, int64_t ob, int64_t t0, int64_t t1,   \
                                  float *buf) {                                         \
@@ -48,6 +54,10 @@ static void fwd_tile_##R##_##OB(const job_t *J, int64_t ob, int64_t t0, int64_t 
         const float *wk = J->w + k * cin * cout + ob;                                  \
         int p = 0;                                                                     \
         for (; p + R <= cnt; p += R) {                                                 \
+            if (p + 2 * R <= cnt)                                                      \
+                for (int r = 0; r < R; ++r)                                            \
+                    for (int64_t c = 0; c < cin; c += 16)                              \
+                        __builtin_prefetch(xs[p + R + r] + c);                         \
             float acc[R][OB];                                                          \
             for (int r = 0; r < R; ++r)                                                \
                 for (int o = 0; o < OB; ++o) acc[r][o] = buf[rows[p + r] * OB + o];    \
@@ -84,7 +94,7 @@ DEFINE_BLOCK(1, 1)
 static void fwd_rows(const job_t *J) {
     const int64_t cout = J->cout;
     float buf[TILE * 64];
-    for (int64_t t0 = J->row0; t0 < J->row1; t0 += TILE) {
+    for (int64_t t0 = take_tile(J); t0 < J->row1; t0 = take_tile(J)) {
         const int64_t t1 = t0 + TILE < J->row1 ? t0 + TILE : J->row1;
         int64_t ob = 0;
         for (; ob + 64 <= cout; ob += 64) fwd_tile_R64_64(J, ob, t0, t1, buf);
@@ -124,7 +134,7 @@ DEFINE_WBLOCK(1, 1)
 static void wgrad_rows(const job_t *J) {
     const int64_t cin = J->cin, cout = J->cout, K = J->k;
     const float *xs[TILE], *gs[TILE];
-    for (int64_t t0 = J->row0; t0 < J->row1; t0 += TILE) {
+    for (int64_t t0 = take_tile(J); t0 < J->row1; t0 = take_tile(J)) {
         const int64_t t1 = t0 + TILE < J->row1 ? t0 + TILE : J->row1;
         for (int64_t k = 0; k < K; ++k) {
             int cnt = 0;
@@ -164,11 +174,12 @@ static void run(job_t *base, int nthreads, int64_t n_rows, void *(*fn)(void *), 
     if (n_rows < 256 * nthreads) nthreads = 1;
     job_t jobs[MAX_THREADS];
     pthread_t th[MAX_THREADS];
-    int64_t per = (n_rows + nthreads - 1) / nthreads;
+    int64_t next_tile = 0;
     for (int t = 0; t < nthreads; ++t) {
         jobs[t] = *base;
-        jobs[t].row0 = t * per;
-        jobs[t].row1 = (t + 1) * per < n_rows ? (t + 1) * per : n_rows;
+        jobs[t].row0 = 0;
+        jobs[t].row1 = n_rows;
+        jobs[t].next_tile = &next_tile;
         if (gw_bufs) jobs[t].gw = gw_bufs + (int64_t)t * base->k * base->cin * base->cout;
     }
     for (int t = 1; t < nthreads; ++t) pthread_create(&th[t], NULL, fn, &jobs[t]);
@@ -184,13 +195,13 @@ int mtlfw_threads_used(int nthreads, int64_t n_rows) {
 
 void mtlfw_gather_gemm(const float *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out,
                        int64_t k, const float *w, int64_t cout, float *out, int nthreads) {
-    job_t J = {x, n_in, cin, table, k, w, cout, out, 0, n_out, NULL, NULL};
+    job_t J = {x, n_in, cin, table, k, w, cout, out, 0, n_out, NULL, NULL, NULL};
     run(&J, nthreads, n_out, fwd_thread, NULL);
 }
 
 /* gw_bufs: nthreads_used * k * cin * cout floats, zeroed by the caller; the caller sums them */
 void mtlfw_gather_wgrad(const float *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out,
                         int64_t k, const float *g, int64_t cout, float *gw_bufs, int nthreads) {
-    job_t J = {x, n_in, cin, table, k, NULL, cout, NULL, 0, n_out, g, NULL};
+    job_t J = {x, n_in, cin, table, k, NULL, cout, NULL, 0, n_out, g, NULL, NULL};
     run(&J, nthreads, n_out, wgrad_thread, gw_bufs);
 }

@@ -4,6 +4,7 @@
  * (batch, D, H, W) grid. Table layouts match mtlfw/ops/kernel_map.py: offsets in row-major
  * (dz, dy, dx) order, "none" written as the caller's sentinel.
  */
+#include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -67,40 +68,99 @@ static inline int64_t hmap_find(const hmap_t *h, int64_t key) {
     }
 }
 
-/* Submanifold: table[j, k] = row at coords[j] + offset_k - centre, or n (none).
- * Returns 0, or -1 on allocation failure. */
-int mtlfw_subm_table(const int32_t *coords, int64_t n, const int64_t *shape /* D,H,W */,
-                     const int64_t *ksize, int64_t *table) {
-    const int64_t D = shape[0], H = shape[1], W = shape[2];
-    const int64_t kz = ksize[0], ky = ksize[1], kx = ksize[2], K = kz * ky * kx;
-    hmap_t h;
-    if (hmap_init(&h, n)) return -1;
-    for (int64_t i = 0; i < n; ++i) {
-        const int32_t *c = coords + 4 * i;
-        int64_t key = ((c[0] * D + c[1]) * H + c[2]) * W + c[3];
-        int64_t v = i;
-        uint64_t s = hslot(&h, key);
-        while (h.keys[s] != -1 && h.keys[s] != key) s = (s + 1) & h.mask;
-        h.keys[s] = key; h.vals[s] = v; (void)v;
+/* Submanifold maps. When the sites are sorted by key (voxelizer and conv outputs always
+ * are), the neighbours at one offset are a monotone sequence of keys, so each offset is a
+ * linear merge-join against the sorted keys; offsets are split over threads. Unsorted
+ * sites fall back to a hash table. Writes table[j, k] and its transpose
+ * table_t[j, K-1-k] (= table[j, k] for symmetric offsets); "none" is n. */
+typedef struct {
+    const int32_t *coords; const int64_t *keys; int64_t n; int64_t D, H, W;
+    int64_t kz, ky, kx; int64_t *table, *table_t; const hmap_t *h;
+    int64_t j0, j1;
+} subm_job_t;
+
+static int64_t lower_bound(const int64_t *a, int64_t n, int64_t q) {
+    int64_t lo = 0, hi = n;
+    while (lo < hi) { const int64_t mid = (lo + hi) / 2; if (a[mid] < q) lo = mid + 1; else hi = mid; }
+    return lo;
+}
+
+#define MAX_K 343 /* up to 7x7x7 kernels */
+static void subm_rows(const subm_job_t *S) {
+    const int64_t K = S->kz * S->ky * S->kx, n = S->n;
+    int64_t dz[MAX_K], dy[MAX_K], dx[MAX_K], off[MAX_K], p[MAX_K];
+    for (int64_t k = 0; k < K; ++k) {
+        dz[k] = k / (S->ky * S->kx) - S->kz / 2;
+        dy[k] = (k / S->kx) % S->ky - S->ky / 2;
+        dx[k] = k % S->kx - S->kx / 2;
+        off[k] = (dz[k] * S->H + dy[k]) * S->W + dx[k];
+        p[k] = (S->h || S->j0 >= n) ? 0 : lower_bound(S->keys, n, S->keys[S->j0] + off[k]);
     }
-    for (int64_t j = 0; j < n; ++j) {
-        const int32_t *c = coords + 4 * j;
-        int64_t *t = table + j * K;
-        int64_t k = 0;
-        for (int64_t a = 0; a < kz; ++a) {
-            const int64_t z = c[1] + a - kz / 2;
-            for (int64_t b = 0; b < ky; ++b) {
-                const int64_t y = c[2] + b - ky / 2;
-                for (int64_t d = 0; d < kx; ++d, ++k) {
-                    const int64_t x = c[3] + d - kx / 2;
-                    if (z < 0 || z >= D || y < 0 || y >= H || x < 0 || x >= W) { t[k] = n; continue; }
-                    const int64_t r = hmap_find(&h, ((c[0] * D + z) * H + y) * W + x);
-                    t[k] = r < 0 ? n : r;
+    for (int64_t j = S->j0; j < S->j1; ++j) {
+        const int32_t *c = S->coords + 4 * j;
+        int64_t *t = S->table + j * K, *tt = S->table_t ? S->table_t + j * K : NULL;
+        for (int64_t k = 0; k < K; ++k) {
+            const int64_t q = S->keys[j] + off[k];
+            int64_t r = n;
+            if (!S->h) {  /* q grows with j: the search position only moves forward */
+                int64_t pk = p[k];
+                while (pk < n && S->keys[pk] < q) ++pk;
+                p[k] = pk;
+            }
+            const int64_t z = c[1] + dz[k], y = c[2] + dy[k], x = c[3] + dx[k];
+            if (z >= 0 && z < S->D && y >= 0 && y < S->H && x >= 0 && x < S->W) {
+                if (S->h) {
+                    const int64_t f = hmap_find(S->h, q);
+                    r = f < 0 ? n : f;
+                } else if (p[k] < n && S->keys[p[k]] == q) {
+                    r = p[k];
                 }
             }
+            t[k] = r;
+            if (tt) tt[K - 1 - k] = r;
         }
     }
-    hmap_free(&h);
+}
+static void *subm_thread(void *p) { subm_rows((const subm_job_t *)p); return NULL; }
+
+int mtlfw_subm_table(const int32_t *coords, int64_t n, const int64_t *shape /* D,H,W */,
+                     const int64_t *ksize, int64_t *table, int64_t *table_t, int nthreads) {
+    const int64_t D = shape[0], H = shape[1], W = shape[2];
+    const int64_t K = ksize[0] * ksize[1] * ksize[2];
+    if (K > MAX_K) return -2;
+    int64_t *keys = (int64_t *)malloc((n > 0 ? n : 1) * sizeof(int64_t));
+    if (!keys) return -1;
+    int sorted = 1;
+    for (int64_t i = 0; i < n; ++i) {
+        const int32_t *c = coords + 4 * i;
+        keys[i] = ((c[0] * D + c[1]) * H + c[2]) * W + c[3];
+        if (i && keys[i] <= keys[i - 1]) sorted = 0;
+    }
+    hmap_t h;
+    int use_hash = !sorted;
+    if (use_hash) {
+        if (hmap_init(&h, n)) { free(keys); return -1; }
+        for (int64_t i = 0; i < n; ++i) {
+            uint64_t s = hslot(&h, keys[i]);
+            while (h.keys[s] != -1 && h.keys[s] != keys[i]) s = (s + 1) & h.mask;
+            h.keys[s] = keys[i]; h.vals[s] = i;
+        }
+    }
+    if (nthreads < 1) nthreads = 1;
+    if (n < 4096) nthreads = 1;
+    subm_job_t jobs[64];
+    pthread_t th[64];
+    if (nthreads > 64) nthreads = 64;
+    for (int t = 0; t < nthreads; ++t) {
+        subm_job_t S = {coords, keys, n, D, H, W, ksize[0], ksize[1], ksize[2], table, table_t,
+                        use_hash ? &h : NULL, n * t / nthreads, n * (t + 1) / nthreads};
+        jobs[t] = S;
+    }
+    for (int t = 1; t < nthreads; ++t) pthread_create(&th[t], NULL, subm_thread, &jobs[t]);
+    subm_rows(&jobs[0]);
+    for (int t = 1; t < nthreads; ++t) pthread_join(th[t], NULL);
+    if (use_hash) hmap_free(&h);
+    free(keys);
     return 0;
 }
 
@@ -142,4 +202,20 @@ int64_t mtlfw_conv_table(const int32_t *coords, int64_t n, const int64_t *in_sha
     }
     hmap_free(&h);
     return m;
+}
+
+/* After mtlfw_conv_table and sorting its keys: rank[id] = position of output id in key
+ * order. Rewrites table_t in place (ids -> ranks, -1 -> m) and fills table (m, K) with the
+ * input row per (output, offset), n = none. */
+void mtlfw_conv_finish(int64_t *table_t, int64_t n, int64_t K, const int64_t *rank, int64_t m,
+                       int64_t *table) {
+    for (int64_t q = 0; q < m * K; ++q) table[q] = n;
+    for (int64_t i = 0; i < n; ++i)
+        for (int64_t k = 0; k < K; ++k) {
+            const int64_t id = table_t[i * K + k];
+            if (id < 0) { table_t[i * K + k] = m; continue; }
+            const int64_t r = rank[id];
+            table_t[i * K + k] = r;
+            table[r * K + k] = i;
+        }
 }

@@ -1,0 +1,332 @@
+"""Sparse-op benchmark: mtlfw.ops against spconv 2.x, same inputs, same process, same threads.
+
+    python benchmarks/bench_ops.py                 # AV2 sweep + 100k synthetic, threads = torch default
+    python benchmarks/bench_ops.py --threads 1 2   # several thread counts
+    python benchmarks/bench_ops.py --quick         # fewer repetitions
+
+Writes benchmarks/results/ops.json and ops.md and prints the markdown table. Times are the
+median of interleaved repetitions (ours, spconv, ours, ...), so machine noise hits both
+alike; the ratio is spconv_time / our_time (> 1: we are faster). spconv's CPU build cannot
+run a backward pass, so forward+backward is ours alone (and dense conv3d where it fits).
+Note: spconv's CPU kernels race with more than one torch thread (their output changes from
+run to run); the timings are still reported at the same thread count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from mtlfw import ops
+from mtlfw.ops import native
+from mtlfw.ops.stacks import UNetStack
+
+FRONT_RANGE = (0.0, -40.0, -1.5, 70.4, 40.0, 4.0)
+FULL_RANGE = (-70.4, -70.4, -1.5, 70.4, 70.4, 4.0)
+AV2_LIDAR = REPO.parent / "shared" / "data" / "av2" / "sensor" / "val" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede" / "sensors" / "lidar"
+
+
+def load_av2():
+    from mtlfw.data.av2 import read_lidar_sweep
+
+    files = sorted(AV2_LIDAR.glob("*.feather"))
+    if not files:
+        return None
+    pts = torch.from_numpy(read_lidar_sweep(files[0]))
+    v = ops.Voxelizer([0.1, 0.1, 0.1], FRONT_RANGE)(pts)
+    return v.features, v.coords, v.spatial_shape
+
+
+def synthetic_sites(n_target: int, seed: int = 0):
+    """LiDAR-like surface voxels on the full-range grid: an undulating ground, walls and
+    box-shaped objects, sampled densely enough to be connected surfaces at 0.1 m, then the
+    ``n_target`` voxels nearest the sensor (so the set stays a coherent scene)."""
+    g = torch.Generator().manual_seed(seed)
+    vox = ops.Voxelizer([0.1, 0.1, 0.1], FULL_RANGE)
+    pts = []
+    m = 12 * n_target
+    x = torch.rand(m, generator=g) * 60 - 30
+    y = torch.rand(m, generator=g) * 60 - 30
+    pts.append(torch.stack([x, y, -1.2 + 0.3 * torch.sin(x / 7) * torch.cos(y / 9)], 1))
+    for _ in range(60):  # walls and boxes
+        cx, cy = (torch.rand(2, generator=g) * 50 - 25).tolist()
+        ln, ht = float(torch.rand(1, generator=g) * 6 + 2), float(torch.rand(1, generator=g) * 2 + 1)
+        k = int(ln * ht * 400)
+        t = torch.rand(k, generator=g) * ln
+        z = torch.rand(k, generator=g) * ht - 1.2
+        pts.append(torch.stack([cx + t, torch.full((k,), cy), z], 1))
+        pts.append(torch.stack([torch.full((k,), cx), cy + t, z], 1))
+    p = torch.cat(pts)
+    v = vox(torch.cat([p, torch.rand(p.shape[0], 1, generator=g)], 1))
+    rng = v.features[:, :2].norm(dim=1)
+    keep = torch.argsort(rng)[:n_target].sort().values
+    return v.features[keep], v.coords[keep], v.spatial_shape
+
+
+def median_time(fn, reps):
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def interleaved(fns: dict, reps: int) -> dict:
+    for fn in fns.values():
+        fn()  # warm-up (and the native build on first use)
+    ts = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            ts[k].append(time.perf_counter() - t)
+    return {k: statistics.median(v) for k, v in ts.items()}
+
+
+def _peak_child(q, lib, train, feats, coords, shape, threads):
+    torch.set_num_threads(threads)
+    if lib == "spconv":
+        import spconv.pytorch as m
+
+        net = UNetStack(m).eval()
+
+        def make():
+            return m.SparseConvTensor(feats, coords, list(shape), 1)
+    else:
+        net = UNetStack(ops).train(train)
+        feats = feats.clone().requires_grad_(train)
+
+        def make():
+            return ops.SparseTensor(feats, coords, shape, 1, validate=False)
+    base = _status_kb("VmRSS")
+    if train:
+        net(make()).features.sum().backward()
+    else:
+        with torch.no_grad():
+            net(make())
+    q.put((_status_kb("VmHWM") - base) / 1024)
+
+
+def peak_mb(lib, train, feats, coords, shape) -> float | None:
+    """Peak resident memory added by one UNet pass, measured in a fresh process (Linux)."""
+    import multiprocessing as mp
+
+    try:
+        _status_kb("VmRSS")
+    except OSError:
+        return None
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_peak_child, args=(q, lib, train, feats, coords, shape, torch.get_num_threads()))
+    p.start()
+    p.join()
+    return q.get() if p.exitcode == 0 and not q.empty() else None
+
+
+def _status_kb(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise OSError(field)
+
+
+def bench_layers(sp, name, feats, coords, shape, reps, rows):
+    n = coords.shape[0]
+    for c in (16, 32, 64):
+        g = torch.Generator().manual_seed(c)
+        x_f = torch.randn(n, c, generator=g)
+        specs = {
+            "subm3": lambda m, c=c: m.SubMConv3d(c, c, 3, bias=False, indice_key="s"),
+            "spconv3_s2": lambda m, c=c: m.SparseConv3d(c, c, 3, 2, 1, bias=False, indice_key="d"),
+        }
+        for lname, make in specs.items():
+            ours = make(ops)
+            ref = make(sp) if sp else None
+            if ref is not None:
+                ours.load_state_dict(ref.state_dict())
+
+            def run_ours(ours=ours, x_f=x_f):
+                with torch.no_grad():
+                    return ours(ops.SparseTensor(x_f, coords, shape, 1, validate=False))
+
+            fns = {"ours": run_ours}
+            if ref is not None:
+                fns["spconv"] = lambda ref=ref, x_f=x_f: _no_grad(ref, sp.SparseConvTensor(x_f, coords, list(shape), 1))
+            t = interleaved(fns, reps)
+            xg = x_f.clone().requires_grad_(True)
+
+            def fwd_bwd(ours=ours, xg=xg):
+                ours(ops.SparseTensor(xg, coords, shape, 1, validate=False)).features.sum().backward()
+
+            t_fb = median_time(fwd_bwd, max(2, reps // 2))
+            t_map = median_time(
+                (lambda: ops.build_subm_map(coords, shape, (3, 3, 3))) if lname == "subm3"
+                else (lambda: ops.build_conv_map(coords, shape, (3, 3, 3), (2, 2, 2), (1, 1, 1))), reps)
+            rows.append(_row(name, f"{lname} {c}->{c}", n, t, t_fb, t_map))
+        # inverse conv, given the forward map (cached in both libraries)
+        down_o = ops.SparseConv3d(c, c, 3, 2, 1, bias=False, indice_key="d")
+        up_o = ops.SparseInverseConv3d(c, c, 3, indice_key="d", bias=False)
+        with torch.no_grad():
+            mid_o = down_o(ops.SparseTensor(x_f, coords, shape, 1, validate=False))
+        fns = {"ours": lambda up_o=up_o, mid_o=mid_o: _no_grad(up_o, mid_o)}
+        if sp:
+            down_r = sp.SparseConv3d(c, c, 3, 2, 1, bias=False, indice_key="d")
+            up_r = sp.SparseInverseConv3d(c, c, 3, indice_key="d", bias=False)
+            up_o.load_state_dict(up_r.state_dict())
+            mid_r = _no_grad(down_r, sp.SparseConvTensor(x_f, coords, list(shape), 1))
+            fns["spconv"] = lambda up_r=up_r, mid_r=mid_r: _no_grad(up_r, mid_r)
+        t = interleaved(fns, reps)
+        hg = mid_o.features.clone().requires_grad_(True)
+        t_fb = median_time(
+            lambda up_o=up_o, mid_o=mid_o, hg=hg: up_o(mid_o.replace_feature(hg)).features.sum().backward(),
+            max(2, reps // 2),
+        )
+        rows.append(_row(name, f"inverse3 {c}->{c}", n, t, t_fb, None))
+        # dense conv3d baseline (forward+backward) where the grid fits comfortably
+        cells = shape[0] * shape[1] * shape[2]
+        if c == 16 and cells * c * 4 * 6 < 8e9:
+            dense_x = ops.SparseTensor(x_f, coords, shape, 1).dense().requires_grad_(True)
+            w = torch.randn(c, c, 3, 3, 3, requires_grad=True)
+            t_dense = median_time(lambda d=dense_x, w=w: F.conv3d(d, w, padding=1).sum().backward(), 1)
+            rows[-3]["dense_conv3d_fwd_bwd_s"] = t_dense
+            del dense_x
+
+
+def _no_grad(m, x):
+    with torch.no_grad():
+        return m(x)
+
+
+def _row(data, layer, n, t, t_fb, t_map):
+    ours, ref = t["ours"], t.get("spconv")
+    return {
+        "data": data, "op": layer, "voxels": n, "ours_fwd_s": ours, "spconv_fwd_s": ref,
+        "ratio_fwd": (ref / ours) if ref else None, "ours_fwd_bwd_s": t_fb, "ours_map_build_s": t_map,
+    }
+
+
+def bench_unet(sp, name, feats, coords, shape, reps, rows):
+    ref = UNetStack(sp).eval() if sp else None
+    ours = UNetStack(ops).eval()
+    if ref is not None:
+        ours.load_state_dict(ref.state_dict())
+    fns = {"ours": lambda: _no_grad(ours, ops.SparseTensor(feats, coords, shape, 1, validate=False))}
+    if ref is not None:
+        fns["spconv"] = lambda: _no_grad(ref, sp.SparseConvTensor(feats, coords, list(shape), 1))
+    t = interleaved(fns, reps)
+    # kernel maps alone: every map the stack builds
+    def maps_only():
+        x = ops.SparseTensor(feats, coords, shape, 1, validate=False)
+        ops.build_subm_map(x.indices, shape, (3, 3, 3))
+        for _ in range(3):
+            km = ops.build_conv_map(x.indices, x.spatial_shape, (3, 3, 3), (2, 2, 2), (1, 1, 1))
+            ops.build_subm_map(km.out_indices, km.out_spatial_shape, (3, 3, 3))
+            x = ops.SparseTensor(feats[:0].new_zeros(km.out_indices.shape[0], 1), km.out_indices, km.out_spatial_shape, 1, validate=False)
+    t_map = median_time(maps_only, reps)
+    train = UNetStack(ops).train()
+    fg = feats.clone().requires_grad_(True)
+    t_fb = median_time(lambda: train(ops.SparseTensor(fg, coords, shape, 1, validate=False)).features.sum().backward(),
+                       max(2, reps // 2))
+    row = _row(name, "UNet3D stack", coords.shape[0], t, t_fb, t_map)
+    row["ours_peak_mb_fwd"] = peak_mb("ours", False, feats, coords, shape)
+    if ref is not None:
+        row["spconv_peak_mb_fwd"] = peak_mb("spconv", False, feats, coords, shape)
+    row["ours_peak_mb_fwd_bwd"] = peak_mb("ours", True, feats, coords, shape)
+    rows.append(row)
+
+
+def fmt(v, unit="ms"):
+    if v is None:
+        return "-"
+    return f"{v * 1e3:.1f}" if unit == "ms" else f"{v:.2f}"
+
+
+def table(rows):
+    head = ("| threads | data | op | voxels | ours fwd ms | spconv fwd ms | spconv/ours | ours fwd+bwd ms | "
+            "map build ms | dense conv3d fwd+bwd ms | peak MB fwd ours / spconv / ours fwd+bwd |")
+    lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
+    for r in rows:
+        peak = "-"
+        if r.get("ours_peak_mb_fwd") is not None:
+            peak = " / ".join(
+                "-" if r.get(k) is None else f"{r[k]:.0f}"
+                for k in ("ours_peak_mb_fwd", "spconv_peak_mb_fwd", "ours_peak_mb_fwd_bwd")
+            )
+        lines.append(
+            f"| {r['threads']} | {r['data']} | {r['op']} | {r['voxels']} | {fmt(r['ours_fwd_s'])} | {fmt(r['spconv_fwd_s'])} | "
+            f"{fmt(r['ratio_fwd'], 'x')} | {fmt(r['ours_fwd_bwd_s'])} | {fmt(r['ours_map_build_s'])} | "
+            f"{fmt(r.get('dense_conv3d_fwd_bwd_s'))} | {peak} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, nargs="*", default=[torch.get_num_threads()])
+    ap.add_argument("--reps", type=int, default=7)
+    ap.add_argument("--quick", action="store_true", help="3 repetitions, UNet stack only")
+    ap.add_argument("--synthetic-voxels", type=int, default=100_000)
+    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
+    args = ap.parse_args(argv)
+    reps = 3 if args.quick else args.reps
+    try:
+        import spconv.pytorch as sp
+    except ImportError:
+        sp = None
+        print("spconv not installed (pip install spconv): timing mtlfw.ops alone")
+    sets = []
+    av2 = load_av2()
+    if av2 is not None:
+        sets.append(("av2 sweep (front view)", *av2))
+    else:
+        print(f"Argoverse 2 sweeps not found under {AV2_LIDAR}; skipping them")
+    sets.append((f"synthetic {args.synthetic_voxels // 1000}k", *synthetic_sites(args.synthetic_voxels)))
+    rows = []
+    for th in args.threads:
+        torch.set_num_threads(th)
+        for name, feats, coords, shape in sets:
+            start = len(rows)
+            bench_unet(sp, name, feats, coords, shape, reps, rows)
+            if not args.quick:
+                bench_layers(sp, name, feats, coords, shape, reps, rows)
+            for r in rows[start:]:
+                r["threads"] = th
+            print(f"done: {name} at {th} thread(s)", flush=True)
+    meta = {
+        "torch": torch.__version__, "spconv": getattr(sys.modules.get("spconv"), "__version__", None),
+        "native_kernels": native.available(), "machine": platform.machine(), "processor": _cpu_name(),
+        "reps": reps, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "ops.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    md = table(rows)
+    (args.out / "ops.md").write_text(f"# mtlfw.ops vs spconv\n\n{json.dumps(meta)}\n\n{md}\n")
+    print(md)
+
+
+def _cpu_name():
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+if __name__ == "__main__":
+    main()
