@@ -1,0 +1,60 @@
+"""The per-frame record every data source produces."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: point-wise label names and their dtype kind; -1 (ints) / NaN (floats) mean "unknown"
+POINT_LABELS = {"fg": "int", "ip": "float", "da": "int", "gc": "int", "gh": "float"}
+DEFAULT_CLASSES = ("VEHICLE", "PEDESTRIAN")
+
+
+@dataclass
+class Frame:
+    """One LiDAR sweep with whatever labels exist for it, in the ego frame (x fwd, y left, z up).
+
+    points: (N, 4) float32 x, y, z, intensity.
+    boxes: (M, 7) float32 (x, y, z_center, l, w, h, yaw); ``box_labels`` (M,) int64 index into
+        ``class_names``.
+    labels: per-point arrays, a subset of :data:`POINT_LABELS`: ``fg``/``da``/``gc`` (N,) int8 in
+        {0, 1} or -1 (unknown), ``ip`` (N, 3) float32 in [0, 1]^3 or NaN (not foreground),
+        ``gh`` (N,) float32 ground height in metres or NaN (unknown). A missing key means the
+        label does not exist for this frame.
+    pose: (4, 4) float64 world_SE3_ego when known.
+    """
+
+    points: np.ndarray
+    boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 7), np.float32))
+    box_labels: np.ndarray = field(default_factory=lambda: np.zeros((0,), np.int64))
+    labels: dict[str, np.ndarray] = field(default_factory=dict)
+    class_names: tuple[str, ...] = DEFAULT_CLASSES
+    pose: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        src = self.meta.get("source", "frame")
+        p = self.points
+        if not isinstance(p, np.ndarray) or p.ndim != 2 or p.shape[1] < 3:
+            raise ValueError(f"{src}: points must be an (N, 3+) array, got shape {getattr(p, 'shape', None)}")
+        n = p.shape[0]
+        if self.boxes.ndim != 2 or self.boxes.shape[1] != 7:
+            raise ValueError(f"{src}: boxes must be (M, 7), got {self.boxes.shape}")
+        if self.box_labels.shape != (self.boxes.shape[0],):
+            raise ValueError(f"{src}: box_labels must be ({self.boxes.shape[0]},), got {self.box_labels.shape}")
+        if self.boxes.shape[0] and (self.box_labels.min() < 0 or self.box_labels.max() >= len(self.class_names)):
+            raise ValueError(f"{src}: box_labels must index class_names {self.class_names}")
+        for k, v in self.labels.items():
+            if k not in POINT_LABELS:
+                raise ValueError(f"{src}: unknown label {k!r}; known: {sorted(POINT_LABELS)}")
+            want = (n, 3) if k == "ip" else (n,)
+            if v.shape != want:
+                raise ValueError(f"{src}: label {k!r} must have shape {want}, got {v.shape}")
+
+    @property
+    def num_points(self) -> int:
+        return self.points.shape[0]

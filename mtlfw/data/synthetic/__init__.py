@@ -1,0 +1,84 @@
+"""The embedded synthetic LiDAR world: every label of every task, deterministic from a seed."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from mtlfw.data.frame import DEFAULT_CLASSES, Frame
+from mtlfw.data.synthetic.lidar import LidarConfig, SpinningLidar
+from mtlfw.data.synthetic.world import World, WorldConfig
+from mtlfw.ops.boxes import box_local_coords, points_in_boxes
+
+__all__ = ["LidarConfig", "SpinningLidar", "World", "WorldConfig", "generate_frame", "make_frame", "sequence"]
+
+
+def _ego_pose(world: World, x: float, y: float, yaw: float) -> np.ndarray:
+    z = float(world.ground_height(np.array([x]), np.array([y]))[0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    pose = np.eye(4)
+    pose[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    pose[:3, 3] = [x, y, z]
+    return pose
+
+
+def make_frame(world: World, lidar: SpinningLidar, ego_xy_yaw: tuple[float, float, float], t: float = 0.0,
+               seed: int = 0, meta: dict | None = None) -> Frame:
+    """Scan ``world`` from ego pose (x, y, yaw) at time ``t`` and derive every label.
+
+    Labels, all from the scene itself: fg = inside an object box; ip = position in that box
+    normalised to [0, 1]^3 (NaN off foreground); da = on the drivable area and not inside an
+    object; gc = a return from the terrain (road, sidewalk or curb face); gh = terrain height
+    at the point's (x, y), in the ego frame (defined everywhere).
+    """
+    pts_w, material, _obj, boxes_w, _ = lidar.scan(world, ego_xy_yaw, t=t, seed=seed)
+    pose = _ego_pose(world, *ego_xy_yaw)
+    rot, trans = pose[:3, :3], pose[:3, 3]
+    xyz = (pts_w[:, :3] - trans) @ rot  # world -> ego
+    points = np.concatenate([xyz, pts_w[:, 3:4]], axis=1).astype(np.float32)
+    yaw = ego_xy_yaw[2]
+    boxes = boxes_w.copy()
+    if boxes.shape[0]:
+        boxes[:, :3] = (boxes[:, :3] - trans) @ rot
+        boxes[:, 6] = np.angle(np.exp(1j * (boxes[:, 6] - yaw)))
+    boxes = boxes.astype(np.float32)
+    # keep boxes that are seen or near: the label set is every object within 100 m
+    near = np.hypot(boxes[:, 0], boxes[:, 1]) <= lidar.config.max_range if boxes.shape[0] else np.zeros(0, bool)
+    boxes, labels = boxes[near], world.object_labels[near]
+    tp = torch.from_numpy(points[:, :3])
+    tb = torch.from_numpy(boxes)
+    inside = points_in_boxes(tp, tb)
+    fg = (inside >= 0).numpy()
+    ip = box_local_coords(tp, tb, inside).numpy().astype(np.float32)
+    gh = (world.ground_height(pts_w[:, 0], pts_w[:, 1]) - trans[2]).astype(np.float32)
+    da = world.on_road(pts_w[:, 0], pts_w[:, 1]) & ~fg
+    gc = material <= 1
+    m = {"source": "synthetic", "world_seed": world.seed, "scan_seed": seed, "time": t}
+    m.update(meta or {})
+    return Frame(
+        points=points, boxes=boxes, box_labels=labels.astype(np.int64),
+        labels={"fg": fg.astype(np.int8), "ip": ip, "da": da.astype(np.int8), "gc": gc.astype(np.int8), "gh": gh},
+        class_names=DEFAULT_CLASSES, pose=pose, meta=m,
+    )
+
+
+def generate_frame(seed: int, beams: int = 64, world_config: WorldConfig | None = None) -> Frame:
+    """One frame of a fresh world drawn from ``seed``, the ego in the main road's right lane."""
+    world = World(seed, world_config)
+    rng = np.random.default_rng([seed, 1])
+    lane = -world.roads[0].width / 4
+    ego = (float(rng.uniform(-3, 3)), lane + float(rng.normal(0, 0.3)), float(rng.normal(0, 0.03)))
+    return make_frame(world, SpinningLidar(LidarConfig(beams=beams)), ego, seed=seed, meta={"seed": seed})
+
+
+def sequence(seed: int, num_frames: int, speed: float = 8.0, dt: float = 0.1, beams: int = 64,
+             world_config: WorldConfig | None = None):
+    """Frames along a trajectory through one world (ego at ``speed`` m/s in the right lane), each
+    with its ego pose in ``Frame.pose`` (world_SE3_ego): for localization experiments."""
+    world = World(seed, world_config)
+    lidar = SpinningLidar(LidarConfig(beams=beams))
+    lane = -world.roads[0].width / 4
+    for i in range(num_frames):
+        t = i * dt
+        yield make_frame(world, lidar, (-20.0 + speed * t, lane, 0.0), t=t, seed=seed * 100003 + i,
+                         meta={"seed": seed, "index": i})

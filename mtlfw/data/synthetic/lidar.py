@@ -1,0 +1,236 @@
+"""A simulated spinning LiDAR that ray-casts a :class:`~mtlfw.data.synthetic.world.World`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mtlfw.data.synthetic.world import World
+
+
+def hdl64_elevations() -> np.ndarray:
+    """64 beams as on a Velodyne HDL-64E: an upper block of 32 from +2.0 to -8.33 deg and a
+    lower block of 32 from -8.83 to -24.9 deg."""
+    return np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)])
+
+
+def hdl32_elevations() -> np.ndarray:
+    """32 beams as on a Velodyne HDL-32E: +10.67 to -30.67 deg in 1.33 deg steps."""
+    return np.linspace(10.67, -30.67, 32)
+
+
+GROUND, NONE = 0, -1
+# intensity by material: ground, curb face, building, pole, trunk, crown, vehicle, pedestrian
+_REFLECTIVITY = np.array([0.12, 0.20, 0.35, 0.45, 0.25, 0.15, 0.55, 0.30])
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    beams: int = 64
+    azimuth_step_deg: float = 0.2
+    mount_height: float = 1.9  # sensor above the ground under the ego origin (m)
+    max_range: float = 100.0
+    range_noise: float = 0.012  # std of the range error (m), clipped at 2.5 sigma
+    dropout: float = 0.04  # base probability that a return is lost
+    far_dropout: float = 0.25  # extra loss probability at max range (grows with range^2)
+    # objects reflect from a body this much inside their labelled box on every side, so that
+    # returns with range noise (clipped at 2.5 sigma) stay inside the box they belong to
+    object_margin: float = 0.05
+
+
+class SpinningLidar:
+    """Casts ``beams x (360 / azimuth_step)`` rays from the sensor and returns the first hit
+    of each against the terrain (with curbs), structures and objects, so nearer surfaces
+    occlude farther ones; then adds range noise and random dropout."""
+
+    def __init__(self, config: LidarConfig | None = None) -> None:
+        self.config = cfg = config or LidarConfig()
+        if cfg.beams == 64:
+            elev = hdl64_elevations()
+        elif cfg.beams == 32:
+            elev = hdl32_elevations()
+        else:
+            raise ValueError(f"LidarConfig.beams must be 32 or 64, got {cfg.beams}")
+        self.elevations = np.deg2rad(elev)
+        n_az = int(round(360.0 / cfg.azimuth_step_deg))
+        self.azimuths = np.arange(n_az) * (2 * np.pi / n_az) - np.pi
+
+    def scan(self, world: World, pose_xy_yaw: tuple[float, float, float], t: float = 0.0, seed: int = 0):
+        """Returns points (N, 4) world-frame x, y, z, intensity, the material of each point
+        (0 ground, 1 curb face, 2 building, 3 pole, 4 trunk, 5 crown, 6 vehicle, 7 pedestrian),
+        the object index of object hits (-1 otherwise), the object boxes at time ``t``, and the
+        sensor origin."""
+        cfg = self.config
+        rng = np.random.default_rng(seed)
+        ex, ey, eyaw = pose_xy_yaw
+        gz = float(world.ground_height(np.array([ex]), np.array([ey]))[0])
+        o = np.array([ex, ey, gz + cfg.mount_height])
+        n_b, n_a = self.elevations.size, self.azimuths.size
+        # small per-revolution azimuth jitter, as a real sensor's firing times wander
+        az = self.azimuths + eyaw + rng.uniform(-0.5, 0.5) * (2 * np.pi / n_a)
+        ce = np.cos(self.elevations)[:, None]
+        d = np.stack(
+            [ce * np.cos(az)[None, :], ce * np.sin(az)[None, :], np.broadcast_to(np.sin(self.elevations)[:, None], (n_b, n_a))],
+            axis=-1,
+        )  # (B, A, 3)
+        t_hit = np.full((n_b, n_a), np.inf)
+        mat = np.full((n_b, n_a), NONE, dtype=np.int64)
+        obj = np.full((n_b, n_a), -1, dtype=np.int64)
+
+        self._ground(world, o, d, t_hit, mat, cfg.max_range)
+        objects = world.objects_at(t)
+        bodies = objects.copy()
+        bodies[:, 3:6] = np.maximum(bodies[:, 3:6] - 2 * cfg.object_margin, 0.05)
+        boxes = [(world.structures, world.materials, None), (bodies, np.where(world.object_labels == 0, 6, 7), True)]
+        for arr, mats, is_obj in boxes:
+            for i in range(arr.shape[0]):
+                self._box(o, d, az, arr[i], int(mats[i]), i if is_obj else -1, t_hit, mat, obj, cfg.max_range)
+        for s in world.spheres_arr:
+            self._sphere(o, d, az, s, t_hit, mat, obj, cfg.max_range)
+
+        hit = np.isfinite(t_hit) & (t_hit <= cfg.max_range)
+        r = t_hit[hit]
+        keep = rng.random(r.size) >= cfg.dropout + cfg.far_dropout * (r / cfg.max_range) ** 2
+        r = r[keep]
+        noise = np.clip(rng.normal(0.0, cfg.range_noise, r.size), -2.5 * cfg.range_noise, 2.5 * cfg.range_noise)
+        dirs = d[hit][keep]
+        pts = o + (r + noise)[:, None] * dirs
+        m = mat[hit][keep]
+        refl = _REFLECTIVITY[m] * (1.0 + 0.3 * np.abs(dirs[:, 2])) / (1.0 + r / 60.0)
+        inten = np.clip(refl + rng.normal(0, 0.02, r.size), 0.0, 1.0)
+        points = np.concatenate([pts, inten[:, None]], axis=1)
+        return points, m, obj[hit][keep], objects, o
+
+    @staticmethod
+    def _ground(world: World, o, d, t_hit, mat, max_range):
+        down = d[..., 2] < -1e-3
+        dd = d[down]
+        dz = dd[:, 2]
+
+        def solve(level):
+            t = (world.base_height(o[0], o[1]) + level - o[2]) / dz
+            for _ in range(6):  # fixed point of o_z + t d_z = base(o + t d) + level
+                t = np.clip(t, 0.0, 2 * max_range)
+                x, y = o[0] + t * dd[:, 0], o[1] + t * dd[:, 1]
+                t = (world.base_height(x, y) + level - o[2]) / dz
+            return t
+
+        t_road = solve(0.0)
+        t_side = solve(world.curb)
+        valid = (t_road > 0) & (t_road < max_range * 1.2)
+        x, y = o[0] + t_side * dd[:, 0], o[1] + t_side * dd[:, 1]
+        side_first = ~world.on_road(x, y) & (t_side > 0)
+        t = np.where(side_first, t_side, t_road)
+        material = np.zeros(dz.size, dtype=np.int64)
+        # over the road at sidewalk level: the ray may meet a curb face before the road surface
+        chk = np.nonzero(~side_first & valid)[0]
+        if chk.size:
+            ts, tr = t_side[chk], t_road[chk]
+            prev = ts.copy()
+            found = np.zeros(chk.size, dtype=bool)
+            lo, hi = ts.copy(), tr.copy()
+            for f in (0.25, 0.5, 0.75, 1.0):
+                tt = ts + f * (tr - ts)
+                x, y = o[0] + tt * dd[chk, 0], o[1] + tt * dd[chk, 1]
+                off = ~world.on_road(x, y) & ~found
+                lo = np.where(off, prev, lo)
+                hi = np.where(off, tt, hi)
+                found |= off
+                prev = tt
+            idx = np.nonzero(found)[0]
+            a, b = lo[idx], hi[idx]
+            for _ in range(12):  # bisect the road edge
+                mid = (a + b) / 2
+                x, y = o[0] + mid * dd[chk[idx], 0], o[1] + mid * dd[chk[idx], 1]
+                off = ~world.on_road(x, y)
+                b = np.where(off, mid, b)
+                a = np.where(off, a, mid)
+            t[chk[idx]] = b
+            material[chk[idx]] = 1
+        ok = (valid | side_first) & (t > 0)
+        sub_t = np.where(ok, t, np.inf)
+        tb = t_hit[down]
+        better = sub_t < tb
+        tb[better] = sub_t[better]
+        t_hit[down] = tb
+        mb = mat[down]
+        mb[better] = material[better]
+        mat[down] = mb
+
+    @staticmethod
+    def _columns(o, az, cx, cy, radius):
+        """Azimuth columns whose rays can pass within ``radius`` of (cx, cy)."""
+        dist = np.hypot(cx - o[0], cy - o[1])
+        if dist <= radius:
+            return np.arange(az.size)
+        center = np.arctan2(cy - o[1], cx - o[0])
+        half = np.arcsin(min(1.0, radius / dist))
+        diff = np.angle(np.exp(1j * (az - center)))
+        return np.nonzero(np.abs(diff) <= half + 1e-9)[0]
+
+    def _box(self, o, d, az, box, material, obj_index, t_hit, mat, obj, max_range):
+        cx, cy, cz, l, w, h, yaw = box
+        if np.hypot(cx - o[0], cy - o[1]) - np.hypot(l, w) / 2 > max_range:
+            return
+        cols = self._columns(o, az, cx, cy, np.hypot(l, w) / 2)
+        if cols.size == 0:
+            return
+        dd = d[:, cols]  # (B, C, 3)
+        c, s = np.cos(yaw), np.sin(yaw)
+        ox, oy, oz = o[0] - cx, o[1] - cy, o[2] - cz
+        lox, loy = ox * c + oy * s, -ox * s + oy * c
+        ldx = dd[..., 0] * c + dd[..., 1] * s
+        ldy = -dd[..., 0] * s + dd[..., 1] * c
+        ldz = dd[..., 2]
+        tn = np.full(ldx.shape, -np.inf)
+        tf = np.full(ldx.shape, np.inf)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for orig, dirn, half in ((lox, ldx, l / 2), (loy, ldy, w / 2), (oz, ldz, h / 2)):
+                t1 = (-half - orig) / dirn
+                t2 = (half - orig) / dirn
+                lo_, hi_ = np.minimum(t1, t2), np.maximum(t1, t2)
+                par = dirn == 0
+                inside = np.abs(orig) <= half
+                lo_ = np.where(par, np.where(inside, -np.inf, np.inf), lo_)
+                hi_ = np.where(par, np.where(inside, np.inf, -np.inf), hi_)
+                tn = np.maximum(tn, lo_)
+                tf = np.minimum(tf, hi_)
+        th = np.where((tn <= tf) & (tn > 0), tn, np.inf)
+        cur = t_hit[:, cols]
+        better = th < cur
+        if not better.any():
+            return
+        cur[better] = th[better]
+        t_hit[:, cols] = cur
+        m = mat[:, cols]
+        m[better] = material
+        mat[:, cols] = m
+        ob = obj[:, cols]
+        ob[better] = obj_index
+        obj[:, cols] = ob
+
+    def _sphere(self, o, d, az, sph, t_hit, mat, obj, max_range):
+        cx, cy, cz, r = sph
+        cols = self._columns(o, az, cx, cy, r)
+        if cols.size == 0:
+            return
+        dd = d[:, cols]
+        oc = o - np.array([cx, cy, cz])
+        b = dd @ oc
+        disc = b * b - (oc @ oc - r * r)
+        with np.errstate(invalid="ignore"):
+            th = -b - np.sqrt(disc)
+        th = np.where((disc >= 0) & (th > 0), th, np.inf)
+        cur = t_hit[:, cols]
+        better = th < cur
+        if not better.any():
+            return
+        cur[better] = th[better]
+        t_hit[:, cols] = cur
+        m = mat[:, cols]
+        m[better] = 5
+        mat[:, cols] = m
+        ob = obj[:, cols]
+        ob[better] = -1
+        obj[:, cols] = ob
