@@ -1,0 +1,6 @@
+"""Registered backbones."""
+
+from mtlfw.backbones.base import Features
+from mtlfw.backbones.unet3d import UNet3D, count_parameters
+
+__all__ = ["Features", "UNet3D", "count_parameters"]

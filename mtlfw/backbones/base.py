@@ -1,0 +1,23 @@
+"""What a backbone hands to the heads."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from torch import Tensor
+
+from mtlfw.ops import SparseTensor
+
+
+@dataclass
+class Features:
+    """voxel: full-resolution decoder features (one row per input voxel, same order), if the
+    backbone has a decoder; bev: (B, C, H, W) bird's-eye-view map, if it has a BEV branch;
+    encoder: the coarsest sparse encoder output."""
+
+    voxel: SparseTensor | None = None
+    bev: Tensor | None = None
+    encoder: SparseTensor | None = None
+
+
+FEATURE_KINDS = ("voxel", "bev")

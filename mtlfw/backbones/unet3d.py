@@ -1,0 +1,133 @@
+"""UNet3D: the sparse encoder-decoder of LidarMTL (as OpenPCDet's UNetV2)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from mtlfw import ops
+from mtlfw.backbones.base import Features
+from mtlfw.registry import BACKBONES
+
+BN_EPS = 1e-3
+
+
+def conv_block(cin: int, cout: int, kind: str, key: str, kernel=3, stride=1, padding=0,
+               bn_momentum: float = 0.1) -> ops.SparseSequential:
+    """conv (no bias) + BatchNorm1d + ReLU; ``kind`` is subm, spconv or inverse."""
+    if kind == "subm":
+        conv = ops.SubMConv3d(cin, cout, kernel, bias=False, indice_key=key)
+    elif kind == "spconv":
+        conv = ops.SparseConv3d(cin, cout, kernel, stride=stride, padding=padding, bias=False, indice_key=key)
+    elif kind == "inverse":
+        conv = ops.SparseInverseConv3d(cin, cout, kernel, bias=False, indice_key=key)
+    else:
+        raise ValueError(f"unknown conv kind {kind!r}")
+    return ops.SparseSequential(conv, nn.BatchNorm1d(cout, eps=BN_EPS, momentum=bn_momentum), nn.ReLU())
+
+
+class SparseBasicBlock(ops.SparseModule):
+    """Residual block of two submanifold 3x3x3 convs (OpenPCDet's SparseBasicBlock, no bias)."""
+
+    def __init__(self, channels: int, key: str, bn_momentum: float = 0.1) -> None:
+        super().__init__()
+        self.conv1 = ops.SubMConv3d(channels, channels, 3, bias=False, indice_key=key)
+        self.bn1 = nn.BatchNorm1d(channels, eps=BN_EPS, momentum=bn_momentum)
+        self.conv2 = ops.SubMConv3d(channels, channels, 3, bias=False, indice_key=key)
+        self.bn2 = nn.BatchNorm1d(channels, eps=BN_EPS, momentum=bn_momentum)
+
+    def forward(self, x: ops.SparseTensor) -> ops.SparseTensor:
+        out = self.conv1(x)
+        out = out.replace_feature(torch.relu(self.bn1(out.features)))
+        out = self.conv2(out)
+        return out.replace_feature(torch.relu(self.bn2(out.features) + x.features))
+
+
+class _UpBlock(nn.Module):
+    """OpenPCDet's UR block: lateral residual block, concat with the bottom-up features,
+    a submanifold conv, a channel-reduction shortcut, then the inverse conv (or a final subm)."""
+
+    def __init__(self, cin: int, cout: int, subm_key: str, up: nn.Module, bn_momentum: float = 0.1) -> None:
+        super().__init__()
+        self.lateral = SparseBasicBlock(cin, subm_key, bn_momentum)
+        self.merge = conv_block(2 * cin, cin, "subm", subm_key, bn_momentum=bn_momentum)
+        self.up = up
+
+    def forward(self, lateral: ops.SparseTensor, bottom: ops.SparseTensor) -> ops.SparseTensor:
+        x_trans = self.lateral(lateral)
+        cat = torch.cat([bottom.features, x_trans.features], dim=1)
+        x_m = self.merge(x_trans.replace_feature(cat))
+        n, c = cat.shape
+        reduced = cat.view(n, c // 2, 2).sum(dim=2)  # channel reduction: pairs of channels summed
+        return self.up(x_m.replace_feature(x_m.features + reduced))
+
+
+@BACKBONES.register("unet3d")
+class UNet3D(nn.Module):
+    """Sparse 3D UNet.
+
+    Encoder: a submanifold input layer to 16 channels, then stages 16, 32, 64, 64 (three
+    stride-2 sparse convs, each followed by two submanifold convs). Decoder: blocks 64, 32,
+    16, 16 with skip concatenation, submanifold convs and sparse inverse convs back to the
+    input voxels. Every kernel 3x3x3, BatchNorm + ReLU, no conv bias.
+
+    ``bn_momentum``: BatchNorm running-statistics momentum (OpenPCDet uses 0.01 for long
+    schedules; the default 0.1 settles within the few hundred steps of a short run).
+
+    ``bev=True`` adds the detection branch: a (3,1,1)-kernel, (2,1,1)-stride conv on the
+    encoder output to 128 channels, and height compression to a BEV map (``Features.bev``).
+
+    Input: a SparseTensor of voxel features (N, in_channels). Output :class:`Features` with
+    ``voxel`` = (N, 16) on the input sites in their order.
+    """
+
+    provides = ("voxel", "bev")
+
+    def __init__(self, in_channels: int = 4, bev: bool = True, decoder: bool = True, bev_channels: int = 128,
+                 bn_momentum: float = 0.1) -> None:
+        super().__init__()
+        self.in_channels = in_channels
+
+        def blk(cin, cout, kind, key, **kw):
+            return conv_block(cin, cout, kind, key, bn_momentum=bn_momentum, **kw)
+
+        self.conv_input = blk(in_channels, 16, "subm", "subm1")
+        self.conv1 = blk(16, 16, "subm", "subm1")
+        self.conv2 = ops.SparseSequential(blk(16, 32, "spconv", "spconv2", stride=2, padding=1),
+                                          blk(32, 32, "subm", "subm2"), blk(32, 32, "subm", "subm2"))
+        self.conv3 = ops.SparseSequential(blk(32, 64, "spconv", "spconv3", stride=2, padding=1),
+                                          blk(64, 64, "subm", "subm3"), blk(64, 64, "subm", "subm3"))
+        self.conv4 = ops.SparseSequential(blk(64, 64, "spconv", "spconv4", stride=2, padding=(0, 1, 1)),
+                                          blk(64, 64, "subm", "subm4"), blk(64, 64, "subm", "subm4"))
+        self.has_bev = bev
+        self.has_decoder = decoder
+        if bev:
+            self.conv_out = blk(64, bev_channels, "spconv", "spconv_down2", kernel=(3, 1, 1), stride=(2, 1, 1))
+            self.bev_channels = bev_channels
+        if decoder:
+            self.up4 = _UpBlock(64, 64, "subm4", blk(64, 64, "inverse", "spconv4"), bn_momentum)
+            self.up3 = _UpBlock(64, 32, "subm3", blk(64, 32, "inverse", "spconv3"), bn_momentum)
+            self.up2 = _UpBlock(32, 16, "subm2", blk(32, 16, "inverse", "spconv2"), bn_momentum)
+            self.up1 = _UpBlock(16, 16, "subm1", blk(16, 16, "subm", "subm1"), bn_momentum)
+        self.voxel_channels = 16 if decoder else None
+        self.provides = tuple(k for k, on in (("voxel", decoder), ("bev", bev)) if on)
+
+    def forward(self, x: ops.SparseTensor) -> Features:
+        x = self.conv_input(x)
+        x1 = self.conv1(x)
+        x2 = self.conv2(x1)
+        x3 = self.conv3(x2)
+        x4 = self.conv4(x3)
+        feats = Features(encoder=x4)
+        if self.has_bev:
+            feats.bev = ops.height_compression(self.conv_out(x4))
+        if self.has_decoder:
+            u4 = self.up4(x4, x4)
+            u3 = self.up3(x3, u4)
+            u2 = self.up2(x2, u3)
+            feats.voxel = self.up1(x1, u2)
+        return feats
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)

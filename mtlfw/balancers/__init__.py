@@ -1,0 +1,77 @@
+"""Loss balancers: how per-task losses become one."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from mtlfw.registry import BALANCERS
+
+
+class Balancer(nn.Module):
+    """``combine(losses) -> Tensor``; ``weights()`` gives the effective weight per task (for logging)."""
+
+    def combine(self, losses: Mapping[str, Tensor]) -> Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def weights(self) -> dict[str, float]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+def _check_tasks(weights: Mapping[str, float], tasks: Sequence[str], kind: str) -> dict[str, float]:
+    missing = [t for t in tasks if t not in weights]
+    if missing:
+        raise ValueError(f"{kind} balancer: no weight for task(s) {missing}; weights given for {sorted(weights)}")
+    return {t: float(weights[t]) for t in tasks}
+
+
+@BALANCERS.register("fixed")
+class FixedWeights(Balancer):
+    """L = sum_i w_i L_i. The paper's "equal", "balanced" and grid-searched settings are configs of this."""
+
+    def __init__(self, tasks: Sequence[str], weights: Mapping[str, float] | None = None) -> None:
+        super().__init__()
+        self.tasks = list(tasks)
+        self.w = _check_tasks(weights or {t: 1.0 for t in tasks}, self.tasks, "fixed")
+
+    def combine(self, losses: Mapping[str, Tensor]) -> Tensor:
+        return sum(self.w[t] * l for t, l in losses.items())  # type: ignore[return-value]
+
+    def weights(self) -> dict[str, float]:
+        return dict(self.w)
+
+
+@BALANCERS.register("kendall")
+class KendallUncertainty(Balancer):
+    """Uncertainty weighting (Kendall et al. 2018) on top of fixed weights:
+
+        L = sum_i 0.5 * exp(-s_i) * w_i * L_i + 0.5 * s_i,   s_i = log sigma_i^2 (learnable)
+
+    ``weights`` are the fixed (e.g. grid-searched) w_i; ``init_log_var`` the initial s_i.
+    The s_i are parameters of this module, so they reach the optimizer (with no weight decay)
+    and are synchronised by DDP.
+    """
+
+    def __init__(self, tasks: Sequence[str], weights: Mapping[str, float] | None = None, init_log_var: float = 0.0) -> None:
+        super().__init__()
+        self.tasks = list(tasks)
+        self.w = _check_tasks(weights or {t: 1.0 for t in tasks}, self.tasks, "kendall")
+        self.log_vars = nn.ParameterDict({t: nn.Parameter(torch.tensor(float(init_log_var))) for t in self.tasks})
+
+    def combine(self, losses: Mapping[str, Tensor]) -> Tensor:
+        total = 0.0
+        for t, l in losses.items():
+            s = self.log_vars[t]
+            total = total + 0.5 * torch.exp(-s) * self.w[t] * l + 0.5 * s
+        return total  # type: ignore[return-value]
+
+    def weights(self) -> dict[str, float]:
+        return {t: float(0.5 * torch.exp(-self.log_vars[t].detach()) * self.w[t]) for t in self.tasks}
+
+    def log_variances(self) -> dict[str, float]:
+        return {t: float(v.detach()) for t, v in self.log_vars.items()}
+
+
+__all__ = ["Balancer", "FixedWeights", "KendallUncertainty"]

@@ -1,0 +1,10 @@
+# Argoverse 2 sensor logs: root holds sensor/<split>/<log_id>/ (or point it at one log folder)
+name: av2
+root: ${oc.env:MTLFW_AV2_ROOT,../shared/data/av2}
+train_split: val
+val_split: val
+batch_size: 2
+num_workers: 0
+voxel_size: [0.1, 0.1, 0.1]
+point_cloud_range: [0.0, -40.0, -1.5, 70.4, 40.0, 4.0]
+augment: {flip: 0.5, rotation: 0.3927, scaling: [0.95, 1.05]}

@@ -1,0 +1,12 @@
+# the embedded synthetic LiDAR world (generated on first use, cached under ~/.cache/mtlfw)
+name: synthetic
+train_frames: 24
+val_frames: 4
+beams: 64
+seed: 0
+cache_dir: default
+batch_size: 2
+num_workers: 0
+voxel_size: [0.2, 0.2, 0.2]
+point_cloud_range: [0.0, -40.0, -1.5, 70.4, 40.0, 4.0]
+augment: {flip: 0.5, rotation: 0.3927, scaling: [0.95, 1.05]}

@@ -1,0 +1,4 @@
+backbone:
+  name: unet3d
+  in_channels: 4
+  bev: false

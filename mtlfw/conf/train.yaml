@@ -1,0 +1,30 @@
+# python -m mtlfw.train +task=all          (tasks are chosen with +task=...)
+defaults:
+  - data: synthetic
+  - model: unet3d
+  - balancer: fixed
+  - optim: adam
+  - trainer: cpu
+  - logger: csv
+  - _self_
+  - experiment: null
+  - hparams_search: null
+
+# plugin modules to import before building (each registers heads/backbones/... by name)
+plugins: []
+# task -> head config; filled by +task=... (conf/task/*.yaml)
+heads: {}
+# what train() returns, for sweepers: a logged metric and whether higher is better
+objective: val/score
+objective_mode: max
+seed: 0
+# resume from a checkpoint path (or "last" for output_dir/checkpoints/last.ckpt)
+resume: null
+output_dir: ${hydra:runtime.output_dir}
+
+hydra:
+  job:
+    chdir: false
+  callbacks:
+    sweep_summary:
+      _target_: mtlfw.hydra_callbacks.SweepSummary

@@ -1,0 +1,9 @@
+# data-parallel over processes; on CPU it uses gloo. Multi-node: set num_nodes and launch
+# through SLURM (srun), which Lightning detects.
+accelerator: auto
+devices: 2
+num_nodes: 1
+strategy: ddp
+max_epochs: 80
+log_every_n_steps: 10
+num_sanity_val_steps: 0

@@ -1,0 +1,142 @@
+"""The five point-wise heads of LidarMTL: FG, IP, DA, GC, GH."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from torchmetrics import MeanAbsoluteError, MeanSquaredError, MetricCollection
+from torchmetrics.classification import BinaryAccuracy, BinaryAveragePrecision, BinaryJaccardIndex
+
+from mtlfw.data.batch import Batch
+from mtlfw.heads.base import PointHead, sigmoid_focal_loss
+from mtlfw.registry import HEADS
+
+
+class BinaryPointHead(PointHead):
+    """Binary segmentation per point; labels in {0, 1}, -1 = ignore."""
+
+    def _targets(self, outputs: Tensor, batch: Batch):
+        logits, has = self.point_outputs(outputs[:, 0], batch)
+        y = batch.labels[self.task]
+        valid = has & (y >= 0)
+        return logits[valid], y[valid].float()
+
+    def decode(self, outputs: Tensor, batch: Batch) -> Tensor:
+        """Probability per point; NaN for points without a voxel."""
+        prob, has = self.point_outputs(torch.sigmoid(outputs[:, 0]), batch)
+        return torch.where(has, prob, torch.full_like(prob, float("nan")))
+
+    def metrics(self) -> MetricCollection:
+        # binned AP (fixed-size, DDP-safe state) at 1/200 resolution
+        return MetricCollection({"ap": BinaryAveragePrecision(thresholds=201), "iou": BinaryJaccardIndex(),
+                                 "acc": BinaryAccuracy()})
+
+    def update_metrics(self, metrics: MetricCollection, outputs: Tensor, batch: Batch) -> None:
+        logits, y = self._targets(outputs, batch)
+        if y.numel():
+            metrics.update(torch.sigmoid(logits.detach()), y.long())
+
+
+@HEADS.register("fg")
+class ForegroundHead(BinaryPointHead):
+    """Foreground (inside an object box); sigmoid focal loss (alpha 0.25, gamma 2) normalised
+    by the number of foreground points."""
+
+    task = "fg"
+
+    def __init__(self, in_channels: int = 16, alpha: float = 0.25, gamma: float = 2.0) -> None:
+        super().__init__(in_channels)
+        self.alpha, self.gamma = alpha, gamma
+        # start from a low foreground prior, as for focal-loss detectors
+        torch.nn.init.constant_(self.fc.bias, -2.19)
+
+    def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
+        logits, y = self._targets(outputs, batch)
+        return sigmoid_focal_loss(logits, y, self.alpha, self.gamma).sum() / y.sum().clamp(min=1.0)
+
+
+class _BCEPointHead(BinaryPointHead):
+    def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
+        logits, y = self._targets(outputs, batch)
+        if y.numel() == 0:
+            return outputs.sum() * 0.0
+        return F.binary_cross_entropy_with_logits(logits, y)
+
+
+@HEADS.register("da")
+class DrivableAreaHead(_BCEPointHead):
+    """Drivable area per point (on the drivable surface and not an object); BCE."""
+
+    task = "da"
+
+
+@HEADS.register("gc")
+class GroundHead(_BCEPointHead):
+    """Ground classification per point; BCE."""
+
+    task = "gc"
+
+
+@HEADS.register("ip")
+class PartLocationHead(PointHead):
+    """Intra-object part location: three sigmoid outputs in [0, 1]^3 (position in the object's
+    box), trained with BCE on foreground points only."""
+
+    task = "ip"
+    out_channels = 3
+
+    def _targets(self, outputs: Tensor, batch: Batch):
+        logits, has = self.point_outputs(outputs, batch)
+        y = batch.labels["ip"]
+        valid = has & torch.isfinite(y).all(dim=1)
+        return logits[valid], y[valid]
+
+    def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
+        logits, y = self._targets(outputs, batch)
+        if y.numel() == 0:
+            return outputs.sum() * 0.0
+        return F.binary_cross_entropy_with_logits(logits, y)
+
+    def decode(self, outputs: Tensor, batch: Batch) -> Tensor:
+        v, has = self.point_outputs(torch.sigmoid(outputs), batch)
+        return torch.where(has[:, None], v, torch.full_like(v, float("nan")))
+
+    def metrics(self) -> MetricCollection:
+        return MetricCollection({"rmse": MeanSquaredError(squared=False), "mae": MeanAbsoluteError()})
+
+    def update_metrics(self, metrics: MetricCollection, outputs: Tensor, batch: Batch) -> None:
+        logits, y = self._targets(outputs, batch)
+        if y.numel():
+            metrics.update(torch.sigmoid(logits.detach()).reshape(-1), y.reshape(-1))
+
+
+@HEADS.register("gh")
+class GroundHeightHead(PointHead):
+    """Ground height regression per point (metres, ego frame); L1 loss; NaN = ignore."""
+
+    task = "gh"
+
+    def _targets(self, outputs: Tensor, batch: Batch):
+        pred, has = self.point_outputs(outputs[:, 0], batch)
+        y = batch.labels["gh"]
+        valid = has & torch.isfinite(y)
+        return pred[valid], y[valid]
+
+    def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
+        pred, y = self._targets(outputs, batch)
+        if y.numel() == 0:
+            return outputs.sum() * 0.0
+        return F.l1_loss(pred, y)
+
+    def decode(self, outputs: Tensor, batch: Batch) -> Tensor:
+        v, has = self.point_outputs(outputs[:, 0], batch)
+        return torch.where(has, v, torch.full_like(v, float("nan")))
+
+    def metrics(self) -> MetricCollection:
+        return MetricCollection({"rmse": MeanSquaredError(squared=False), "mae": MeanAbsoluteError()})
+
+    def update_metrics(self, metrics: MetricCollection, outputs: Tensor, batch: Batch) -> None:
+        pred, y = self._targets(outputs, batch)
+        if y.numel():
+            metrics.update(pred.detach(), y)

@@ -1,0 +1,117 @@
+"""The LightningModule that trains any subset of tasks jointly."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import lightning as L
+import torch
+from torch import nn
+
+from mtlfw.data.batch import Batch
+from mtlfw.model import MultiTaskModel, _plain
+from mtlfw.registry import BALANCERS
+
+
+def primary_score(task_metrics: Mapping[str, float]) -> float:
+    """A task's headline number on a 0..1 scale, higher is better: AP for binary tasks,
+    exp(-RMSE / 0.1) for the regressions (GH in metres, IP in box fractions)."""
+    if "ap" in task_metrics:
+        return float(task_metrics["ap"])
+    return math.exp(-float(task_metrics["rmse"]) / 0.1)
+
+
+class MultiTaskLitModule(L.LightningModule):
+    """Trains ``MultiTaskModel`` with a balancer. Logs per-task losses and effective weights
+    every step, per-task validation metrics every epoch, and ``val/score`` = the mean of the
+    tasks' :func:`primary_score` (weight-independent, so loss-weight sweeps can optimise it)."""
+
+    def __init__(self, model: Mapping[str, Any], balancer: Mapping[str, Any], optim: Mapping[str, Any]) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.model = MultiTaskModel(**_plain(model))
+        tasks = list(self.model.heads)
+        self.balancer = BALANCERS.build(_plain(balancer), tasks=tasks)
+        self.optim_cfg = _plain(optim)
+        self.val_metrics = nn.ModuleDict({t: h.metrics() for t, h in self.model.heads.items()})
+        self.final_metrics: dict[str, float] = {}
+
+    def forward(self, batch: Batch):
+        return self.model(batch)
+
+    def transfer_batch_to_device(self, batch: Any, device: torch.device, dataloader_idx: int) -> Any:
+        return batch.to(device) if isinstance(batch, Batch) else super().transfer_batch_to_device(batch, device, dataloader_idx)
+
+    def training_step(self, batch: Batch, batch_idx: int):
+        outputs = self.model(batch)
+        losses = self.model.losses(outputs, batch)
+        total = self.balancer.combine(losses)
+        bs = batch.batch_size
+        for t, v in losses.items():
+            self.log(f"train/loss_{t}", v.detach(), batch_size=bs)
+        for t, w in self.balancer.weights().items():
+            self.log(f"train/weight_{t}", w, batch_size=bs)
+        if hasattr(self.balancer, "log_variances"):
+            for t, s in self.balancer.log_variances().items():
+                self.log(f"train/log_var_{t}", s, batch_size=bs)
+        self.log("train/loss", total.detach(), prog_bar=True, batch_size=bs)
+        return total
+
+    def validation_step(self, batch: Batch, batch_idx: int) -> None:
+        outputs = self.model(batch)
+        losses = self.model.losses(outputs, batch)
+        for t, v in losses.items():
+            self.log(f"val/loss_{t}", v, batch_size=batch.batch_size, sync_dist=True)
+        for t, out in outputs.items():
+            if batch.has(self.model.heads[t].task):
+                self.model.heads[t].update_metrics(self.val_metrics[t], out, batch)
+
+    def on_validation_epoch_end(self) -> None:
+        scores, flat = [], {}
+        for t, coll in self.val_metrics.items():
+            try:
+                vals = {k: float(v) for k, v in coll.compute().items()}
+            except (RuntimeError, ValueError):  # no labelled point seen for this task
+                coll.reset()
+                continue
+            coll.reset()
+            for k, v in vals.items():
+                flat[f"val/{t}/{k}"] = v
+            scores.append(primary_score(vals))
+        if scores:
+            flat["val/score"] = sum(scores) / len(scores)
+        for k, v in flat.items():
+            self.log(k, v, prog_bar=k == "val/score", sync_dist=False)
+        self.final_metrics = flat
+
+    def configure_optimizers(self):
+        cfg = self.optim_cfg
+        wd = float(cfg.get("weight_decay", 0.0))
+        groups = [{"params": [p for p in self.model.parameters() if p.requires_grad], "weight_decay": wd}]
+        bal = [p for p in self.balancer.parameters() if p.requires_grad]
+        if bal:  # uncertainty weights: no weight decay
+            groups.append({"params": bal, "weight_decay": 0.0})
+        name = cfg.get("name", "adam")
+        lr = float(cfg.get("lr", 1e-3))
+        if name == "adam":
+            opt = torch.optim.Adam(groups, lr=lr)
+        elif name == "adamw":
+            opt = torch.optim.AdamW(groups, lr=lr)
+        else:
+            raise ValueError(f"optim.name must be 'adam' or 'adamw', got {name!r}")
+        sched = cfg.get("scheduler") or {"name": "none"}
+        kind = sched.get("name", "none")
+        if kind == "none":
+            return opt
+        if kind == "step":
+            s = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(sched["milestones"]), gamma=float(sched.get("gamma", 0.1)))
+            return {"optimizer": opt, "lr_scheduler": {"scheduler": s, "interval": "epoch"}}
+        if kind == "onecycle":
+            total = int(self.trainer.estimated_stepping_batches)
+            s = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=total, pct_start=float(sched.get("pct_start", 0.4)),
+                                                    div_factor=float(sched.get("div_factor", 10.0)),
+                                                    base_momentum=0.85, max_momentum=0.95)
+            return {"optimizer": opt, "lr_scheduler": {"scheduler": s, "interval": "step"}}
+        raise ValueError(f"optim.scheduler.name must be none, step or onecycle, got {kind!r}")
