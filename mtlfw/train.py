@@ -81,14 +81,18 @@ def train(cfg: DictConfig) -> float | None:
     log.info("model: %s backbone, heads %s, %d parameters", cfg.model.backbone.name, list(cfg.heads), n_params)
     ckpt = ModelCheckpoint(dirpath=str(out / "checkpoints"), save_last=True, monitor=cfg.objective,
                            mode=cfg.objective_mode, save_top_k=1, filename="best")
-    callbacks: list[Any] = [ckpt, LearningRateMonitor(logging_interval="step")]
-    try:
-        callbacks.append(RichProgressBar())
-    except ModuleNotFoundError:  # rich missing: Lightning's default bar
-        pass
+    logger = _loggers(cfg, out)
+    callbacks: list[Any] = [ckpt]
+    if logger:
+        callbacks.append(LearningRateMonitor(logging_interval="step"))
+    if cfg.trainer.get("enable_progress_bar", True):
+        try:
+            callbacks.append(RichProgressBar())
+        except ModuleNotFoundError:  # rich missing: Lightning's default bar
+            pass
     for cb in cfg.get("callbacks") or []:
         callbacks.append(hydra.utils.instantiate(cb))
-    trainer = L.Trainer(**OmegaConf.to_container(cfg.trainer, resolve=True), logger=_loggers(cfg, out),
+    trainer = L.Trainer(**OmegaConf.to_container(cfg.trainer, resolve=True), logger=logger,
                         callbacks=callbacks, default_root_dir=str(out), enable_model_summary=False)
     resume = cfg.get("resume")
     if resume == "last":

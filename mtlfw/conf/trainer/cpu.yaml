@@ -4,3 +4,5 @@ max_epochs: 8
 log_every_n_steps: 1
 num_sanity_val_steps: 0
 deterministic: false
+enable_progress_bar: true
+inference_mode: false  # validation under no_grad: metric states stay normal tensors across validate/fit

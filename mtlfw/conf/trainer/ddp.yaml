@@ -7,3 +7,5 @@ strategy: ddp
 max_epochs: 80
 log_every_n_steps: 10
 num_sanity_val_steps: 0
+enable_progress_bar: true
+inference_mode: false  # validation under no_grad: metric states stay normal tensors across validate/fit

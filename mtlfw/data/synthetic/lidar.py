@@ -53,7 +53,7 @@ class SpinningLidar:
         else:
             raise ValueError(f"LidarConfig.beams must be 32 or 64, got {cfg.beams}")
         self.elevations = np.deg2rad(elev)
-        n_az = int(round(360.0 / cfg.azimuth_step_deg))
+        n_az = round(360.0 / cfg.azimuth_step_deg)
         self.azimuths = np.arange(n_az) * (2 * np.pi / n_az) - np.pi
 
     def scan(self, world: World, pose_xy_yaw: tuple[float, float, float], t: float = 0.0, seed: int = 0):

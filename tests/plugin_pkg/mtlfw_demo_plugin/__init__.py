@@ -1,0 +1,44 @@
+"""A third-party plugin as a user would write it: a head registered from outside mtlfw.
+
+Found through the ``mtlfw.plugins`` entry point (see tests/test_cli.py, which installs a
+temporary distribution declaring it) or a ``plugins: [mtlfw_demo_plugin]`` config list.
+"""
+
+import json
+import os
+from pathlib import Path
+
+import torch
+from lightning.pytorch.callbacks import Callback
+from torch import nn
+
+from mtlfw.heads.point import ForegroundHead
+from mtlfw.registry import HEADS
+
+
+@HEADS.register("mlp_fg")
+class MLPForegroundHead(ForegroundHead):
+    """Foreground from a two-layer MLP instead of a single linear layer."""
+
+    def __init__(self, in_channels: int = 16, hidden: int = 32) -> None:
+        super().__init__(in_channels)
+        self.mlp = nn.Sequential(nn.Linear(in_channels, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def forward(self, features):
+        return self.mlp(features.voxel.features)
+
+
+class RankDump(Callback):
+    """Writes each rank's balancer parameters and final validation metrics to ``out_dir``."""
+
+    def __init__(self, out_dir: str) -> None:
+        self.out_dir = Path(out_dir)
+
+    def on_train_end(self, trainer, pl_module) -> None:
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().cpu().tolist() for k, v in pl_module.balancer.state_dict().items()}
+        first = next(pl_module.model.parameters()).detach().flatten()[:8].tolist()
+        rec = {"rank": trainer.global_rank, "world_size": trainer.world_size, "balancer": state,
+               "metrics": pl_module.final_metrics, "weights_head": first, "pid": os.getpid()}
+        (self.out_dir / f"rank{trainer.global_rank}.json").write_text(json.dumps(rec))
+        torch.distributed.barrier() if torch.distributed.is_initialized() else None

@@ -1,0 +1,120 @@
+"""The Hydra CLI end to end: training learns, multirun sweeps, plugins, DDP on CPU."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_module
+
+REPO = Path(__file__).resolve().parents[1]
+PLUGIN_DIR = REPO / "tests" / "plugin_pkg"
+SMALL = [
+    "data.train_frames=4", "data.val_frames=2", "data.beams=32", "data.voxel_size=[0.3,0.3,0.3]",
+    "trainer.enable_progress_bar=false", "logger.name=none",
+]
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("mtlfw_cache"))
+
+
+def _run(args, env_extra=None, timeout=600):
+    env = dict(os.environ, HYDRA_FULL_ERROR="1", **(env_extra or {}))
+    env["PYTHONPATH"] = os.pathsep.join([str(PLUGIN_DIR), env.get("PYTHONPATH", "")])
+    res = subprocess.run([sys.executable, "-m", "mtlfw.train", *args], cwd=REPO, env=env, capture_output=True,
+                         text=True, timeout=timeout, check=False)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-5000:]
+    return res
+
+
+def test_training_improves_fg_ap_and_gh_rmse(tmp_path, cache_dir):
+    import lightning as L
+
+    from mtlfw.lit import MultiTaskLitModule
+    from mtlfw.train import build_datamodule, register_builtin
+
+    register_builtin()
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        cfg = compose("train", overrides=["+task=[fg,gh]", *SMALL, f"data.cache_dir={cache_dir}", "trainer.max_epochs=16", "data.train_frames=6",
+                                          "optim.lr=0.005", f"output_dir={tmp_path}"])
+    from omegaconf import OmegaConf
+
+    L.seed_everything(0)
+    dm = build_datamodule(cfg)
+    mc = OmegaConf.to_container(cfg.model)
+    mc["heads"] = OmegaConf.to_container(cfg.heads)
+    module = MultiTaskLitModule(mc, OmegaConf.to_container(cfg.balancer), OmegaConf.to_container(cfg.optim))
+    trainer = L.Trainer(**OmegaConf.to_container(cfg.trainer), logger=False, enable_checkpointing=False)
+    trainer.validate(module, datamodule=dm, verbose=False)
+    before = dict(module.final_metrics)
+    trainer.fit(module, datamodule=dm)
+    after = module.final_metrics
+    # measured: FG AP 0.03 -> 0.49, GH RMSE 0.35 -> 0.22 m (an untrained net predicts ~0 m,
+    # already close on this gently sloped terrain)
+    assert after["val/fg/ap"] > before["val/fg/ap"] + 0.2, (before, after)
+    assert after["val/gh/rmse"] < 0.8 * before["val/gh/rmse"], (before, after)
+
+
+def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
+    out = tmp_path / "run"
+    args = ["+task=[fg,da]", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"]
+    res = _run(args)
+    assert (out / "checkpoints" / "last.ckpt").exists()
+    metrics = json.loads((out / "metrics.json").read_text())["metrics"]
+    assert {"val/fg/ap", "val/da/ap", "val/score"} <= set(metrics)
+    assert "| fg |" in res.stdout
+    _run([*args, "resume=last", "trainer.max_epochs=2"])
+
+
+def test_multirun_over_two_weights_writes_summary(tmp_path, cache_dir):
+    sweep = tmp_path / "sweep"
+    _run(["-m", "+task=[fg,gh]", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}",
+          "balancer.weights.gh=1,5", f"hydra.sweep.dir={sweep}"])
+    rows = json.loads((sweep / "summary.json").read_text())
+    assert len(rows) == 2
+    swept = sorted(o for r in rows for o in r["overrides"] if o.startswith("balancer.weights.gh="))
+    assert swept == ["balancer.weights.gh=1", "balancer.weights.gh=5"]
+    assert all("val/score" in r for r in rows)
+    assert "| run | overrides |" in (sweep / "summary.md").read_text()
+
+
+def _entry_point_dist(root: Path) -> Path:
+    """A temporary installed distribution whose entry point names the demo plugin."""
+    d = root / "mtlfw_demo_plugin-0.1.dist-info"
+    d.mkdir(parents=True)
+    (d / "METADATA").write_text("Metadata-Version: 2.1\nName: mtlfw-demo-plugin\nVersion: 0.1\n")
+    (d / "entry_points.txt").write_text("[mtlfw.plugins]\ndemo = mtlfw_demo_plugin\n")
+    return root
+
+
+def test_plugin_head_from_entry_point_and_from_config_list(tmp_path, cache_dir):
+    site = _entry_point_dist(tmp_path / "site")
+    out = tmp_path / "ep"
+    # the entry point makes "mlp_fg" available without any mention of the module
+    _run(["+heads.fg.name=mlp_fg", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"],
+         env_extra={"PYTHONPATH": str(site)})
+    assert "val/fg/ap" in json.loads((out / "metrics.json").read_text())["metrics"]
+    out2 = tmp_path / "cfg"
+    _run(["plugins=[mtlfw_demo_plugin_cfg]", "+heads.gh.name=gh_from_config_plugin", "experiment=quick", *SMALL,
+          f"data.cache_dir={cache_dir}", f"hydra.run.dir={out2}"])
+    assert "val/gh/rmse" in json.loads((out2 / "metrics.json").read_text())["metrics"]
+
+
+def test_ddp_two_cpu_processes_keep_balancer_and_metrics_in_sync(tmp_path, cache_dir):
+    dump = tmp_path / "ranks"
+    _run(["+task=[fg,gh]", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}", "trainer=ddp",
+          "trainer.accelerator=cpu", "trainer.devices=2", "trainer.max_epochs=2", "trainer.limit_train_batches=2",
+          "trainer.limit_val_batches=1", "data.train_frames=4", "data.val_frames=2", "balancer=kendall",
+          f"hydra.run.dir={tmp_path / 'run'}", f"+callbacks=[{{_target_: mtlfw_demo_plugin.RankDump, out_dir: '{dump}'}}]"],
+         timeout=900)
+    r0 = json.loads((dump / "rank0.json").read_text())
+    r1 = json.loads((dump / "rank1.json").read_text())
+    assert r0["world_size"] == r1["world_size"] == 2 and r0["pid"] != r1["pid"]
+    assert r0["balancer"] == r1["balancer"]
+    assert any(abs(v) > 1e-6 for v in r0["balancer"].values())  # the log-variances did train
+    assert r0["weights_head"] == r1["weights_head"]
+    assert r0["metrics"] == r1["metrics"] and "val/fg/ap" in r0["metrics"]

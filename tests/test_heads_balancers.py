@@ -1,0 +1,125 @@
+"""Heads' losses on hand-made cases, balancers, and model composition errors."""
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mtlfw import ops
+from mtlfw.backbones import Features
+from mtlfw.balancers import FixedWeights, KendallUncertainty
+from mtlfw.data.batch import Batch
+from mtlfw.heads import DrivableAreaHead, ForegroundHead, GroundHeightHead, PartLocationHead
+from mtlfw.model import MultiTaskModel
+
+
+def _batch(point2voxel, labels, n_vox):
+    idx = torch.stack([torch.zeros(n_vox), torch.zeros(n_vox), torch.zeros(n_vox), torch.arange(n_vox)], 1).int()
+    vox = ops.SparseTensor(torch.zeros(n_vox, 4), idx, (1, 1, max(n_vox, 1)), 1)
+    p2v = torch.tensor(point2voxel)
+    n = p2v.shape[0]
+    return Batch(points=torch.zeros(n, 4), point_batch=torch.zeros(n, dtype=torch.long), point2voxel=p2v, voxels=vox,
+                 labels=labels, boxes=[torch.zeros(0, 7)], box_labels=[torch.zeros(0, dtype=torch.long)], batch_size=1)
+
+
+def test_focal_loss_matches_hand_computation_and_ignores():
+    head = ForegroundHead()
+    # voxel logits 0 and 2; points: two in voxel 0 (labels 1, 0), one in voxel 1 (label 1),
+    # one ignored (-1), one without a voxel
+    out = torch.tensor([[0.0], [2.0]])
+    b = _batch([0, 0, 1, 1, -1], {"fg": torch.tensor([1, 0, 1, -1, 1])}, 2)
+    loss = head.loss(out, b)
+
+    def fl(x, y, a=0.25, g=2.0):
+        p = 1 / (1 + math.exp(-x))
+        pt = p if y == 1 else 1 - p
+        at = a if y == 1 else 1 - a
+        return -at * (1 - pt) ** g * math.log(pt)
+
+    expected = (fl(0.0, 1) + fl(0.0, 0) + fl(2.0, 1)) / 2  # normalised by 2 positives
+    assert loss.item() == pytest.approx(expected, rel=1e-5)
+    dec = head.decode(out, b)
+    assert dec[:4].tolist() == pytest.approx([0.5, 0.5, 1 / (1 + math.exp(-2))] * 1 + [1 / (1 + math.exp(-2))])
+    assert math.isnan(dec[4])
+
+
+def test_bce_heads_and_gh_l1_and_ip_on_foreground_only():
+    da = DrivableAreaHead()
+    b = _batch([0, 1, 1], {"da": torch.tensor([1, 0, -1])}, 2)
+    out = torch.tensor([[1.0], [-1.0]])
+    expected = F.binary_cross_entropy_with_logits(torch.tensor([1.0, -1.0]), torch.tensor([1.0, 0.0]))
+    assert da.loss(out, b).item() == pytest.approx(expected.item())
+
+    gh = GroundHeightHead()
+    b = _batch([0, 1, 1, -1], {"gh": torch.tensor([0.5, -0.2, float("nan"), 3.0])}, 2)
+    out = torch.tensor([[0.0], [0.1]])
+    assert gh.loss(out, b).item() == pytest.approx((0.5 + 0.3) / 2)
+
+    ip = PartLocationHead()
+    nan3 = [float("nan")] * 3
+    b = _batch([0, 1], {"ip": torch.tensor([[0.2, 0.5, 0.9], nan3])}, 2)
+    out = torch.tensor([[0.0, 0.0, 0.0], [5.0, 5.0, 5.0]])
+    expected = F.binary_cross_entropy_with_logits(torch.zeros(3), torch.tensor([0.2, 0.5, 0.9]))
+    assert ip.loss(out, b).item() == pytest.approx(expected.item(), rel=1e-6)
+    # no foreground at all: zero loss, still differentiable
+    b = _batch([0], {"ip": torch.tensor([nan3])}, 1)
+    out = torch.zeros(1, 3, requires_grad=True)
+    loss = ip.loss(out, b)
+    loss.backward()
+    assert loss.item() == 0.0
+
+
+def test_fixed_balancer():
+    bal = FixedWeights(["fg", "gh"], {"fg": 2.0, "gh": 5.0, "da": 1.0})
+    total = bal.combine({"fg": torch.tensor(1.0), "gh": torch.tensor(0.5)})
+    assert total.item() == pytest.approx(4.5)
+    assert bal.weights() == {"fg": 2.0, "gh": 5.0}
+    with pytest.raises(ValueError, match=r"no weight for task\(s\) \['ip'\]"):
+        FixedWeights(["fg", "ip"], {"fg": 1.0})
+
+
+def test_kendall_loss_and_gradient_on_log_variance():
+    bal = KendallUncertainty(["fg", "gh"], {"fg": 1.0, "gh": 10.0}, init_log_var=0.3)
+    lf, lg = torch.tensor(0.8), torch.tensor(0.2)
+    total = bal.combine({"fg": lf, "gh": lg})
+    s = 0.3
+    expected = 0.5 * math.exp(-s) * 0.8 + 0.5 * s + 0.5 * math.exp(-s) * 10 * 0.2 + 0.5 * s
+    assert total.item() == pytest.approx(expected, rel=1e-6)
+    total.backward()
+    # dL/ds_i = -0.5 exp(-s_i) w_i L_i + 0.5
+    assert bal.log_vars["fg"].grad.item() == pytest.approx(-0.5 * math.exp(-s) * 0.8 + 0.5, rel=1e-6)
+    assert bal.log_vars["gh"].grad.item() == pytest.approx(-0.5 * math.exp(-s) * 2.0 + 0.5, rel=1e-6)
+    assert bal.weights()["gh"] == pytest.approx(0.5 * math.exp(-s) * 10)
+    # the optimum of 0.5 e^{-s} L + 0.5 s is s = log L: gradient descent finds it
+    opt = torch.optim.SGD(bal.parameters(), lr=0.5)
+    for _ in range(300):
+        opt.zero_grad()
+        bal.combine({"fg": lf, "gh": lg}).backward()
+        opt.step()
+    assert bal.log_vars["fg"].item() == pytest.approx(math.log(0.8), abs=1e-3)
+    assert bal.log_vars["gh"].item() == pytest.approx(math.log(2.0), abs=1e-3)
+
+
+def test_model_build_errors():
+    with pytest.raises(ValueError, match="needs 'voxel' features, but backbone 'unet3d' provides only \\['bev'\\]"):
+        MultiTaskModel({"name": "unet3d", "decoder": False}, {"fg": {"name": "fg"}})
+    with pytest.raises(KeyError, match="unknown head 'fgg'.*Did you mean 'fg'"):
+        MultiTaskModel({"name": "unet3d"}, {"fg": {"name": "fgg"}})
+    with pytest.raises(ValueError, match="at least one head"):
+        MultiTaskModel({"name": "unet3d"}, {})
+
+
+def test_unet3d_parameter_count_and_shapes():
+    from mtlfw.backbones import UNet3D, count_parameters
+
+    assert count_parameters(UNet3D(bev=False)) == 1_897_952
+    assert count_parameters(UNet3D(bev=True)) == 1_922_784
+    g = torch.Generator().manual_seed(0)
+    idx = torch.unique(torch.stack([torch.zeros(3000, dtype=torch.long)] + [torch.randint(0, s, (3000,), generator=g) for s in (41, 64, 64)], 1), dim=0).int()
+    x = ops.SparseTensor(torch.randn(idx.shape[0], 4, generator=g), idx, (41, 64, 64), 1)
+    f: Features = UNet3D(bev=True).eval()(x)
+    assert f.voxel.features.shape == (idx.shape[0], 16)
+    assert torch.equal(f.voxel.indices, idx)
+    # encoder at 1/8 in y, x; the (3,1,1)/(2,1,1) conv_out then folds height into 128 * D channels
+    assert f.bev.shape[2:] == (8, 8) and f.bev.shape[1] == 128 * 2  # D: 41 -> 21 -> 11 -> 5 -> 2
