@@ -45,6 +45,8 @@ class MultiTaskLitModule(L.LightningModule):
         return batch.to(device) if isinstance(batch, Batch) else super().transfer_batch_to_device(batch, device, dataloader_idx)
 
     def training_step(self, batch: Batch, batch_idx: int):
+        if batch.voxels.features.shape[0] == 0:
+            return None  # every frame of this batch is empty in range: nothing to learn from
         outputs = self.model(batch)
         losses = self.model.losses(outputs, batch)
         total = self.balancer.combine(losses)
@@ -60,6 +62,8 @@ class MultiTaskLitModule(L.LightningModule):
         return total
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
+        if batch.voxels.features.shape[0] == 0:
+            return
         outputs = self.model(batch)
         losses = self.model.losses(outputs, batch)
         for t, v in losses.items():

@@ -74,3 +74,12 @@ def synthetic_datamodule(train_frames: int = 16, val_frames: int = 4, seed: int 
         SyntheticDataset(val_frames, "val", seed, beams, cache_dir, world),
         seed=seed, **kwargs,
     )
+
+
+@DATASETS.register("av2")
+def av2_datamodule(root: str, train_split: str | None = "val", val_split: str | None = "val",
+                   class_map: dict | None = None, **kwargs) -> FrameDataModule:
+    """Argoverse 2 sensor logs under ``root`` (``sensor/<split>/<log_id>/``, or one log folder)."""
+    from mtlfw.data.av2 import AV2Dataset
+
+    return FrameDataModule(AV2Dataset(root, train_split, class_map), AV2Dataset(root, val_split, class_map), **kwargs)

@@ -104,27 +104,56 @@ class SpinningLidar:
 
     @staticmethod
     def _ground(world: World, o, d, t_hit, mat, max_range):
-        down = d[..., 2] < -1e-3
+        # near-horizontal upward rays can still meet rising terrain: include them
+        down = d[..., 2] < 0.05
         dd = d[down]
         dz = dd[:, 2]
 
+        def residual(t, level, rows):
+            x, y = o[0] + t * dd[rows, 0], o[1] + t * dd[rows, 1]
+            return o[2] + t * dz[rows] - world.base_height(x, y) - level
+
         def solve(level):
-            t = (world.base_height(o[0], o[1]) + level - o[2]) / dz
-            for _ in range(6):  # fixed point of o_z + t d_z = base(o + t d) + level
-                t = np.clip(t, 0.0, 2 * max_range)
-                x, y = o[0] + t * dd[:, 0], o[1] + t * dd[:, 1]
-                t = (world.base_height(x, y) + level - o[2]) / dz
+            """First t with o_z + t d_z = base(o + t d) + level, or inf."""
+            t = np.full(dz.size, np.inf)
+            steep = np.nonzero(dz < -0.02)[0]
+            ts = (world.base_height(o[0], o[1]) + level - o[2]) / dz[steep]
+            for _ in range(6):  # fixed point: converges where the ray is steeper than the terrain
+                ts = np.clip(ts, 0.0, 2 * max_range)
+                x, y = o[0] + ts * dd[steep, 0], o[1] + ts * dd[steep, 1]
+                ts = (world.base_height(x, y) + level - o[2]) / dz[steep]
+            ok = (ts > 0) & (np.abs(residual(ts, level, steep)) < 1e-3)
+            t[steep[ok]] = ts[ok]
+            # grazing rays and non-converged ones: march to the first sign change, then bisect
+            rest = np.setdiff1d(np.arange(dz.size), steep[ok])
+            if rest.size:
+                grid = np.geomspace(0.5, 1.2 * max_range, 40)
+                f = np.stack([residual(np.full(rest.size, g), level, rest) for g in grid], axis=1)
+                below = f <= 0
+                has = below.any(axis=1)
+                k = np.argmax(below, axis=1)
+                sel = np.nonzero(has & (k > 0))[0]
+                lo, hi = grid[k[sel] - 1], grid[k[sel]]
+                rows = rest[sel]
+                for _ in range(20):
+                    mid = (lo + hi) / 2
+                    neg = residual(mid, level, rows) <= 0
+                    hi = np.where(neg, mid, hi)
+                    lo = np.where(neg, lo, mid)
+                t[rows] = hi
             return t
 
         t_road = solve(0.0)
         t_side = solve(world.curb)
-        valid = (t_road > 0) & (t_road < max_range * 1.2)
-        x, y = o[0] + t_side * dd[:, 0], o[1] + t_side * dd[:, 1]
-        side_first = ~world.on_road(x, y) & (t_side > 0)
+        valid = np.isfinite(t_road) & (t_road < max_range * 1.2)
+        fin = np.isfinite(t_side)
+        ts_f = np.where(fin, t_side, 0.0)
+        x, y = o[0] + ts_f * dd[:, 0], o[1] + ts_f * dd[:, 1]
+        side_first = fin & ~world.on_road(x, y)
         t = np.where(side_first, t_side, t_road)
         material = np.zeros(dz.size, dtype=np.int64)
         # over the road at sidewalk level: the ray may meet a curb face before the road surface
-        chk = np.nonzero(~side_first & valid)[0]
+        chk = np.nonzero(~side_first & valid & fin)[0]
         if chk.size:
             ts, tr = t_side[chk], t_road[chk]
             prev = ts.copy()
@@ -148,7 +177,7 @@ class SpinningLidar:
                 a = np.where(off, a, mid)
             t[chk[idx]] = b
             material[chk[idx]] = 1
-        ok = (valid | side_first) & (t > 0)
+        ok = (valid | side_first) & np.isfinite(t) & (t > 0)
         sub_t = np.where(ok, t, np.inf)
         tb = t_hit[down]
         better = sub_t < tb

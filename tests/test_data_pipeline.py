@@ -1,0 +1,122 @@
+"""Geometry helpers against shapely, augmentation consistency, collate, cache, picture."""
+
+import numpy as np
+import pytest
+import torch
+from shapely.geometry import Point, Polygon
+
+from mtlfw.data.batch import collate_frames
+from mtlfw.data.frame import Frame
+from mtlfw.data.geometry import points_in_polygons
+from mtlfw.data.show import render_bev
+from mtlfw.data.synthetic import generate_frame
+from mtlfw.data.synthetic.dataset import SyntheticDataset
+from mtlfw.data.transforms import GlobalRotation, GlobalScaling, RandomFlipX, RangeCrop
+from mtlfw.ops import Voxelizer
+from mtlfw.ops.boxes import box_local_coords, points_in_boxes
+
+
+def test_points_in_polygons_matches_shapely():
+    rng = np.random.default_rng(0)
+    polys = []
+    for _ in range(5):  # random star-shaped (possibly concave) polygons
+        c = rng.uniform(-10, 10, 2)
+        ang = np.sort(rng.uniform(0, 2 * np.pi, 9))
+        r = rng.uniform(1, 5, 9)
+        polys.append(np.stack([c[0] + r * np.cos(ang), c[1] + r * np.sin(ang)], 1))
+    pts = rng.uniform(-15, 15, (3000, 2))
+    ours = points_in_polygons(pts, polys)
+    shp = [Polygon(p) for p in polys]
+    ref = np.array([any(s.contains(Point(*q)) for s in shp) for q in pts])
+    assert np.array_equal(ours, ref)
+
+
+def test_points_in_boxes_matches_shapely():
+    rng = np.random.default_rng(1)
+    boxes = np.concatenate([rng.uniform(-8, 8, (12, 2)), rng.uniform(-1, 1, (12, 1)), rng.uniform(0.5, 5, (12, 3)),
+                            rng.uniform(-np.pi, np.pi, (12, 1))], 1).astype(np.float32)
+    pts = rng.uniform(-10, 10, (4000, 3)).astype(np.float32)
+    pts[:, 2] = rng.uniform(-3, 3, 4000)
+    ours = points_in_boxes(torch.from_numpy(pts), torch.from_numpy(boxes)).numpy()
+    ref = np.full(len(pts), -1)
+    for j, b in reversed(list(enumerate(boxes))):
+        c, s = np.cos(b[6]), np.sin(b[6])
+        corners = [(b[0] + dx * c - dy * s, b[1] + dx * s + dy * c) for dx, dy in
+                   ((b[3] / 2, b[4] / 2), (-b[3] / 2, b[4] / 2), (-b[3] / 2, -b[4] / 2), (b[3] / 2, -b[4] / 2))]
+        poly = Polygon(corners)
+        for i, p in enumerate(pts):
+            if abs(p[2] - b[2]) <= b[5] / 2 and poly.contains(Point(p[0], p[1])):
+                ref[i] = j
+    assert np.array_equal(ours, ref)
+
+
+@pytest.fixture(scope="module")
+def frame():
+    return generate_frame(21, beams=32)
+
+
+@pytest.mark.parametrize("aug", [RandomFlipX(1.0), GlobalRotation(0.7), GlobalScaling(0.9, 1.1)])
+def test_augmentation_keeps_points_boxes_and_labels_consistent(frame, aug):
+    out = aug(frame, np.random.default_rng(0))
+    assert out.points.shape == frame.points.shape
+    inside = points_in_boxes(torch.from_numpy(out.points[:, :3]), torch.from_numpy(out.boxes))
+    fg = out.labels["fg"] == 1
+    # foreground points are still inside their (transformed) boxes (up to float rounding at faces)
+    assert ((inside.numpy() >= 0) == fg).mean() > 0.9999
+    ip = box_local_coords(torch.from_numpy(out.points[:, :3]), torch.from_numpy(out.boxes), inside).numpy()
+    both = fg & (inside.numpy() >= 0)
+    assert np.abs(ip[both] - out.labels["ip"][both]).max() < 1e-3
+    # ground height stays the height of the ground under each (moved) point
+    gc = out.labels["gc"] == 1
+    assert np.abs(out.points[gc, 2] - out.labels["gh"][gc]).max() < 0.3
+    assert np.array_equal(out.labels["da"], frame.labels["da"])
+
+
+def test_range_crop_and_collate_with_missing_labels_and_empty_frame(frame):
+    crop = RangeCrop((0.0, -40.0, -1.5, 70.4, 40.0, 4.0))
+    a = crop(frame)
+    assert a.points[:, 0].min() >= 0 and np.all(a.points[:, 0] < 70.4)
+    b = Frame(points=frame.points[:100].copy(), labels={"gh": frame.labels["gh"][:100].copy()})
+    empty = Frame(points=np.zeros((0, 4), np.float32))
+    batch = collate_frames([a, b, empty], Voxelizer([0.2] * 3, (0.0, -40.0, -1.5, 70.4, 40.0, 4.0)))
+    n = a.num_points + 100
+    assert batch.points.shape == (n, 4) and batch.batch_size == 3
+    assert torch.equal(batch.labels["fg"][a.num_points:], torch.full((100,), -1))  # absent for frame b
+    assert torch.isnan(batch.labels["ip"][a.num_points:]).all()
+    assert torch.equal(batch.labels["gh"][a.num_points:], torch.from_numpy(b.labels["gh"]))
+    assert set(batch.voxels.indices[:, 0].tolist()) <= {0, 1}
+    p2v = batch.point2voxel
+    assert torch.all(batch.voxels.indices[p2v[p2v >= 0], 0] == batch.point_batch[p2v >= 0])
+
+
+def test_cache_serves_the_same_frame_without_regenerating(tmp_path, monkeypatch):
+    ds = SyntheticDataset(2, "val", seed=3, beams=32, cache_dir=tmp_path)
+    f0 = ds[1]
+    import mtlfw.data.synthetic.dataset as mod
+
+    monkeypatch.setattr(mod, "generate_frame", lambda *a, **k: (_ for _ in ()).throw(AssertionError("regenerated")))
+    f1 = SyntheticDataset(2, "val", seed=3, beams=32, cache_dir=tmp_path)[1]
+    assert np.array_equal(f0.points, f1.points) and np.array_equal(f0.boxes, f1.boxes)
+    for k in f0.labels:
+        assert np.array_equal(f0.labels[k], f1.labels[k], equal_nan=True)
+    assert SyntheticDataset(2, "train", seed=3, beams=32, cache_dir=None).frame_seed(0) != ds.frame_seed(0)
+    with pytest.raises(ValueError, match="split must be one of"):
+        SyntheticDataset(2, "tst")
+
+
+def test_bev_picture(frame, tmp_path):
+    img = render_bev(frame, extent=30.0, px_per_m=4.0)
+    assert img.size == (2 * 240 + 4, 2 * 240 + 4)
+    arr = np.asarray(img)
+    assert (arr[:240, :240] == [255, 80, 60]).all(axis=2).any()  # foreground colour drawn
+    from mtlfw.data.show import main
+
+    main(["--seed", "2", "--beams", "32", "--out", str(tmp_path / "f.png"), "--extent", "20"])
+    assert (tmp_path / "f.png").stat().st_size > 1000
+
+
+def test_frame_validation_names_the_field():
+    with pytest.raises(ValueError, match="label 'gh' must have shape"):
+        Frame(points=np.zeros((3, 4), np.float32), labels={"gh": np.zeros(2, np.float32)})
+    with pytest.raises(ValueError, match="unknown label 'xx'"):
+        Frame(points=np.zeros((3, 4), np.float32), labels={"xx": np.zeros(3)})
