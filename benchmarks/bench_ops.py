@@ -198,11 +198,31 @@ def bench_layers(sp, name, feats, coords, shape, reps, rows):
         # dense conv3d baseline (forward+backward) where the grid fits comfortably
         cells = shape[0] * shape[1] * shape[2]
         if c == 16 and cells * c * 4 * 6 < 8e9:
-            dense_x = ops.SparseTensor(x_f, coords, shape, 1).dense().requires_grad_(True)
-            w = torch.randn(c, c, 3, 3, 3, requires_grad=True)
-            t_dense = median_time(lambda d=dense_x, w=w: F.conv3d(d, w, padding=1).sum().backward(), 1)
-            rows[-3]["dense_conv3d_fwd_bwd_s"] = t_dense
-            del dense_x
+            rows[-3]["dense_conv3d_fwd_bwd_s"] = _dense_subm(x_f, coords, shape, c)
+
+
+def _dense_subm(x_f, coords, shape, c):
+    dense_x = ops.SparseTensor(x_f, coords, shape, 1).dense().requires_grad_(True)
+    w = torch.randn(c, c, 3, 3, 3, requires_grad=True)
+    return median_time(lambda: F.conv3d(dense_x, w, padding=1).sum().backward(), 1)
+
+
+def bench_dense_crop(name, feats, coords, shape, reps, rows, half_cells=100):
+    """Sparse vs dense conv3d (forward+backward) on a window small enough for the dense grid:
+    the 20 m x 20 m (at 0.1 m) nearest the sensor in y, just ahead in x."""
+    cy = shape[1] // 2
+    keep = (coords[:, 2] >= cy - half_cells) & (coords[:, 2] < cy + half_cells) & (coords[:, 3] < 2 * half_cells)
+    sub = coords[keep].clone()
+    sub[:, 2] -= cy - half_cells
+    crop_shape = (shape[0], 2 * half_cells, 2 * half_cells)
+    f = torch.randn(int(keep.sum()), 16)
+    layer = ops.SubMConv3d(16, 16, 3, bias=False)
+    fg = f.clone().requires_grad_(True)
+    t_fb = median_time(lambda: layer(ops.SparseTensor(fg, sub, crop_shape, 1, validate=False)).features.sum().backward(), reps)
+    t_dense = _dense_subm(f, sub, crop_shape, 16)
+    rows.append({"data": f"{name}, 20x20 m crop", "op": "subm3 16->16 vs dense conv3d", "voxels": int(keep.sum()),
+                 "ours_fwd_s": None, "spconv_fwd_s": None, "ratio_fwd": None, "ours_fwd_bwd_s": t_fb,
+                 "ours_map_build_s": None, "dense_conv3d_fwd_bwd_s": t_dense})
 
 
 def _no_grad(m, x):
@@ -259,6 +279,7 @@ def table(rows):
             "map build ms | dense conv3d fwd+bwd ms | peak MB fwd ours / spconv / ours fwd+bwd |")
     lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
     for r in rows:
+        r.setdefault("ours_fwd_s", None)
         peak = "-"
         if r.get("ours_peak_mb_fwd") is not None:
             peak = " / ".join(
@@ -302,6 +323,8 @@ def main(argv=None):
             bench_unet(sp, name, feats, coords, shape, reps, rows)
             if not args.quick:
                 bench_layers(sp, name, feats, coords, shape, reps, rows)
+                if name.startswith("av2"):
+                    bench_dense_crop(name, feats, coords, shape, reps, rows)
             for r in rows[start:]:
                 r["threads"] = th
             print(f"done: {name} at {th} thread(s)", flush=True)

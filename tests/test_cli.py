@@ -118,3 +118,32 @@ def test_ddp_two_cpu_processes_keep_balancer_and_metrics_in_sync(tmp_path, cache
     assert any(abs(v) > 1e-6 for v in r0["balancer"].values())  # the log-variances did train
     assert r0["weights_head"] == r1["weights_head"]
     assert r0["metrics"] == r1["metrics"] and "val/fg/ap" in r0["metrics"]
+
+
+def test_paper_experiment_and_grid_compose():
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        cfg = compose("train", overrides=["+task=all", "experiment=lidarmtl_paper"])
+        assert cfg.optim.lr == 0.01 and cfg.data.batch_size == 4 and cfg.trainer.max_epochs == 80
+        assert list(cfg.data.voxel_size) == [0.1, 0.1, 0.1] and cfg.trainer.accelerator == "gpu"
+        assert set(cfg.heads) == {"fg", "ip", "da", "gc", "gh"}
+        grid = compose("train", overrides=["+task=all", "hparams_search=loss_weights_grid"], return_hydra_config=True)
+        assert grid.hydra.sweeper.params["balancer.weights.gh"] == "1,5,10"
+
+
+def test_params_command_reports_unet3d_count():
+    from mtlfw.params import report
+
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        cfg = compose("train", overrides=["+task=all"])
+    rows = report(cfg)
+    assert rows["backbone (unet3d)"] == 1_897_952
+    assert rows["total"] == 1_897_952 + 4 * 17 + 3 * 17  # four 16->1 heads and the 16->3 IP head
+
+
+@pytest.mark.av2
+def test_cli_trains_on_argoverse2(tmp_path, av2_log):
+    out = tmp_path / "av2"
+    _run(["+task=all", "data=av2", f"data.root={av2_log}", "data.voxel_size=[0.4,0.4,0.4]", "experiment=quick",
+          "trainer.enable_progress_bar=false", "logger.name=none", f"hydra.run.dir={out}"])
+    m = json.loads((out / "metrics.json").read_text())["metrics"]
+    assert {"val/fg/ap", "val/gc/ap", "val/gh/rmse", "val/da/ap", "val/ip/rmse"} <= set(m)
