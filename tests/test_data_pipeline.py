@@ -120,3 +120,21 @@ def test_frame_validation_names_the_field():
         Frame(points=np.zeros((3, 4), np.float32), labels={"gh": np.zeros(2, np.float32)})
     with pytest.raises(ValueError, match="unknown label 'xx'"):
         Frame(points=np.zeros((3, 4), np.float32), labels={"xx": np.zeros(3)})
+
+
+def test_model_handles_a_batch_with_an_empty_frame(frame):
+    from mtlfw.model import MultiTaskModel
+    from mtlfw.train import register_builtin
+
+    register_builtin()
+    vox = Voxelizer([0.4] * 3, (0.0, -40.0, -1.5, 70.4, 40.0, 4.0))
+    crop = RangeCrop((0.0, -40.0, -1.5, 70.4, 40.0, 4.0))
+    empty = Frame(points=np.zeros((0, 4), np.float32), labels={k: v[:0] for k, v in frame.labels.items()})
+    batch = collate_frames([crop(frame), empty], vox)
+    model = MultiTaskModel({"name": "unet3d", "bev": False}, {t: {"name": t} for t in ("fg", "ip", "da", "gc", "gh")})
+    out = model(batch)
+    losses = model.losses(out, batch)
+    assert set(losses) == {"fg", "ip", "da", "gc", "gh"} and all(torch.isfinite(v) for v in losses.values())
+    sum(losses.values()).backward()
+    only_empty = collate_frames([empty], vox)
+    assert only_empty.voxels.features.shape[0] == 0
