@@ -1,0 +1,115 @@
+"""Rotated IoU and NMS against shapely and brute force."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from shapely.geometry import Polygon
+
+from mtlfw.ops import box_iou_3d, box_iou_bev, nms_rotated
+
+
+def _poly(b):
+    c, s = math.cos(b[6]), math.sin(b[6])
+    pts = [(b[0] + dx * c - dy * s, b[1] + dx * s + dy * c)
+           for dx, dy in ((b[3] / 2, b[4] / 2), (-b[3] / 2, b[4] / 2), (-b[3] / 2, -b[4] / 2), (b[3] / 2, -b[4] / 2))]
+    return Polygon(pts)
+
+
+def _ref(a, b, three_d=False):
+    out = np.zeros((len(a), len(b)))
+    for i, x in enumerate(a):
+        px = _poly(x)
+        for j, y in enumerate(b):
+            inter = px.intersection(_poly(y)).area
+            if three_d:
+                dz = max(0.0, min(x[2] + x[5] / 2, y[2] + y[5] / 2) - max(x[2] - x[5] / 2, y[2] - y[5] / 2))
+                vi = inter * dz
+                out[i, j] = vi / (x[3] * x[4] * x[5] + y[3] * y[4] * y[5] - vi)
+            else:
+                out[i, j] = inter / (x[3] * x[4] + y[3] * y[4] - inter)
+    return out
+
+
+def _random_boxes(rng, n, spread=4.0):
+    return np.concatenate([rng.uniform(-spread, spread, (n, 2)), rng.uniform(-1, 1, (n, 1)), rng.uniform(0.5, 5, (n, 2)),
+                           rng.uniform(0.5, 3, (n, 1)), rng.uniform(-np.pi, np.pi, (n, 1))], 1)
+
+
+def test_bev_and_3d_iou_match_shapely_on_random_pairs():
+    rng = np.random.default_rng(0)
+    a, b = _random_boxes(rng, 60), _random_boxes(rng, 50)  # 3000 pairs
+    ta, tb = torch.tensor(a, dtype=torch.float32), torch.tensor(b, dtype=torch.float32)
+    a32, b32 = ta.double().numpy(), tb.double().numpy()  # the reference sees the same float32 boxes
+    bev = box_iou_bev(ta, tb).double().numpy()
+    ref = _ref(a32, b32)
+    assert (ref > 0).mean() > 0.2  # plenty of overlapping pairs
+    assert np.abs(bev - ref).max() <= 1e-5
+    assert np.abs(box_iou_3d(ta, tb).double().numpy() - _ref(a32, b32, True)).max() <= 1e-5
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.3, math.pi / 2, math.pi])
+def test_special_cases_are_exact(yaw):
+    base = torch.tensor([[1.0, 2.0, 0.0, 4.0, 2.0, 1.5, yaw]])
+    assert box_iou_bev(base, base).item() == pytest.approx(1.0, abs=1e-6)  # identical
+    assert box_iou_3d(base, base).item() == pytest.approx(1.0, abs=1e-6)
+    c, s = math.cos(yaw), math.sin(yaw)
+    far = base.clone()
+    far[0, :2] += torch.tensor([10 * c, 10 * s])
+    assert box_iou_bev(base, far).item() == 0.0  # disjoint
+    touch = base.clone()
+    touch[0, :2] += torch.tensor([4 * c, 4 * s])  # shares one edge
+    assert box_iou_bev(base, touch).item() == pytest.approx(0.0, abs=1e-6)
+    inner = base.clone()
+    inner[0, 3:5] = torch.tensor([2.0, 1.0])  # contained: IoU = area ratio
+    assert box_iou_bev(base, inner).item() == pytest.approx(2.0 / 8.0, abs=1e-6)
+    half = base.clone()
+    half[0, :2] += torch.tensor([2 * c, 2 * s])
+    assert box_iou_bev(base, half).item() == pytest.approx(4.0 / 12.0, abs=1e-6)
+    for eps in (1e-4, 1e-6):  # nearly parallel
+        tilt = base.clone()
+        tilt[0, 6] += eps
+        ref = _ref(base.double().numpy(), tilt.double().numpy())[0, 0]
+        assert box_iou_bev(base, tilt).item() == pytest.approx(ref, abs=1e-5)
+    # vertical offset only affects 3D
+    up = base.clone()
+    up[0, 2] += 0.75
+    assert box_iou_bev(base, up).item() == pytest.approx(1.0, abs=1e-6)
+    assert box_iou_3d(base, up).item() == pytest.approx(0.75 / 2.25, abs=1e-6)
+
+
+def _brute_nms(boxes, scores, thr, labels=None):
+    order = sorted(range(len(scores)), key=lambda i: (-scores[i], i))
+    keep = []
+    for i in order:
+        ok = True
+        for k in keep:
+            if labels is not None and labels[i] != labels[k]:
+                continue
+            if _ref(boxes[[i]], boxes[[k]])[0, 0] > thr:
+                ok = False
+                break
+        if ok:
+            keep.append(i)
+    return keep
+
+
+def test_nms_matches_brute_force_per_class_and_agnostic():
+    rng = np.random.default_rng(2)
+    boxes = _random_boxes(rng, 80, spread=6.0)
+    scores = rng.random(80).round(2)  # ties included
+    labels = rng.integers(0, 2, 80)
+    tb, ts = torch.tensor(boxes, dtype=torch.float64), torch.tensor(scores)
+    assert nms_rotated(tb, ts, 0.3).tolist() == _brute_nms(boxes, scores, 0.3)
+    assert nms_rotated(tb, ts, 0.3, torch.tensor(labels)).tolist() == _brute_nms(boxes, scores, 0.3, labels)
+    assert nms_rotated(tb[:0], ts[:0], 0.5).numel() == 0
+    with pytest.raises(ValueError, match="scores must be"):
+        nms_rotated(tb, ts[:3], 0.5)
+
+
+def test_shapes_and_errors():
+    a = torch.zeros(3, 7)
+    assert box_iou_bev(a, torch.zeros(0, 7)).shape == (3, 0)
+    with pytest.raises(ValueError, match=r"\(M, 7\)"):
+        box_iou_bev(torch.zeros(3, 6), a)
