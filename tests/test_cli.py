@@ -22,10 +22,10 @@ def cache_dir(tmp_path_factory):
     return str(tmp_path_factory.mktemp("mtlfw_cache"))
 
 
-def _run(args, env_extra=None, timeout=600):
+def _run(args, env_extra=None, timeout=600, module="mtlfw.train"):
     env = dict(os.environ, HYDRA_FULL_ERROR="1", **(env_extra or {}))
     env["PYTHONPATH"] = os.pathsep.join([str(PLUGIN_DIR), env.get("PYTHONPATH", "")])
-    res = subprocess.run([sys.executable, "-m", "mtlfw.train", *args], cwd=REPO, env=env, capture_output=True,
+    res = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env, capture_output=True,
                          text=True, timeout=timeout, check=False)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-5000:]
     return res
@@ -68,6 +68,13 @@ def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
     assert {"val/fg/ap", "val/da/ap", "val/score"} <= set(metrics)
     assert "| fg |" in res.stdout
     _run([*args, "resume=last", "trainer.max_epochs=2"])
+    # the evaluate command reads the run's own data settings and writes the paper's tables
+    ev = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", f"hydra.run.dir={tmp_path / 'eval'}"], module="mtlfw.evaluate")
+    assert "Segmentation (per point)" in ev.stdout and "no detection head" in ev.stdout
+    rec = json.loads((out / "checkpoints" / "last.eval.json").read_text())["results"]
+    assert 0 <= rec["fg"]["ap"] <= 1 and 0 <= rec["da"]["iou"] <= 1
+    md = (out / "checkpoints" / "last.eval.md").read_text()
+    assert "| FG |" in md and "| DA |" in md
 
 
 def test_multirun_over_two_weights_writes_summary(tmp_path, cache_dir):

@@ -78,8 +78,16 @@ def synthetic_datamodule(train_frames: int = 16, val_frames: int = 4, seed: int 
 
 @DATASETS.register("av2")
 def av2_datamodule(root: str, train_split: str | None = "val", val_split: str | None = "val",
-                   class_map: dict | None = None, **kwargs) -> FrameDataModule:
-    """Argoverse 2 sensor logs under ``root`` (``sensor/<split>/<log_id>/``, or one log folder)."""
+                   class_map: dict | None = None, train_frames: int | None = None, val_frames: int | None = None,
+                   **kwargs) -> FrameDataModule:
+    """Argoverse 2 sensor logs under ``root`` (``sensor/<split>/<log_id>/``, or one log folder);
+    ``train_frames`` / ``val_frames`` keep only the first that many sweeps (None: all)."""
+    from torch.utils.data import Subset
+
     from mtlfw.data.av2 import AV2Dataset
 
-    return FrameDataModule(AV2Dataset(root, train_split, class_map), AV2Dataset(root, val_split, class_map), **kwargs)
+    def limit(ds, n):
+        return ds if n is None or n >= len(ds) else Subset(ds, range(n))
+
+    return FrameDataModule(limit(AV2Dataset(root, train_split, class_map), train_frames),
+                           limit(AV2Dataset(root, val_split, class_map), val_frames), **kwargs)

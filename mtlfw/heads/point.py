@@ -5,12 +5,15 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torchmetrics import MeanAbsoluteError, MeanSquaredError, MetricCollection
-from torchmetrics.classification import BinaryAccuracy, BinaryAveragePrecision, BinaryJaccardIndex
 
 from mtlfw.data.batch import Batch
 from mtlfw.heads.base import PointHead, sigmoid_focal_loss
+from mtlfw.metrics import BinarySegmentationMetrics, GroundHeightMetrics, PartLocationMetrics
 from mtlfw.registry import HEADS
+
+
+def _ranges(batch: Batch) -> Tensor:
+    return torch.linalg.norm(batch.points[:, :2], dim=1)
 
 
 class BinaryPointHead(PointHead):
@@ -27,12 +30,11 @@ class BinaryPointHead(PointHead):
         prob, has = self.point_outputs(torch.sigmoid(outputs[:, 0]), batch)
         return torch.where(has, prob, torch.full_like(prob, float("nan")))
 
-    def metrics(self) -> MetricCollection:
-        # binned AP (fixed-size, DDP-safe state) at 1/200 resolution
-        return MetricCollection({"ap": BinaryAveragePrecision(thresholds=201), "iou": BinaryJaccardIndex(),
-                                 "acc": BinaryAccuracy()})
+    def metrics(self, exact: bool = False) -> BinarySegmentationMetrics:
+        """AP / IoU / accuracy per point; AP from 1001 score bins unless ``exact``."""
+        return BinarySegmentationMetrics(thresholds=None if exact else 1001)
 
-    def update_metrics(self, metrics: MetricCollection, outputs: Tensor, batch: Batch) -> None:
+    def update_metrics(self, metrics: BinarySegmentationMetrics, outputs: Tensor, batch: Batch) -> None:
         logits, y = self._targets(outputs, batch)
         if y.numel():
             metrics.update(torch.sigmoid(logits.detach()), y.long())
@@ -86,11 +88,11 @@ class PartLocationHead(PointHead):
     task = "ip"
     out_channels = 3
 
-    def _targets(self, outputs: Tensor, batch: Batch):
+    def _targets(self, outputs: Tensor, batch: Batch, with_mask: bool = False):
         logits, has = self.point_outputs(outputs, batch)
         y = batch.labels["ip"]
         valid = has & torch.isfinite(y).all(dim=1)
-        return logits[valid], y[valid]
+        return (logits[valid], y[valid], valid) if with_mask else (logits[valid], y[valid])
 
     def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
         logits, y = self._targets(outputs, batch)
@@ -102,13 +104,13 @@ class PartLocationHead(PointHead):
         v, has = self.point_outputs(torch.sigmoid(outputs), batch)
         return torch.where(has[:, None], v, torch.full_like(v, float("nan")))
 
-    def metrics(self) -> MetricCollection:
-        return MetricCollection({"rmse": MeanSquaredError(squared=False), "mae": MeanAbsoluteError()})
+    def metrics(self, exact: bool = False) -> PartLocationMetrics:
+        return PartLocationMetrics()
 
-    def update_metrics(self, metrics: MetricCollection, outputs: Tensor, batch: Batch) -> None:
-        logits, y = self._targets(outputs, batch)
+    def update_metrics(self, metrics: PartLocationMetrics, outputs: Tensor, batch: Batch) -> None:
+        logits, y, valid = self._targets(outputs, batch, with_mask=True)
         if y.numel():
-            metrics.update(torch.sigmoid(logits.detach()).reshape(-1), y.reshape(-1))
+            metrics.update(torch.sigmoid(logits.detach()), y, _ranges(batch)[valid])
 
 
 @HEADS.register("gh")
@@ -117,11 +119,11 @@ class GroundHeightHead(PointHead):
 
     task = "gh"
 
-    def _targets(self, outputs: Tensor, batch: Batch):
+    def _targets(self, outputs: Tensor, batch: Batch, with_mask: bool = False):
         pred, has = self.point_outputs(outputs[:, 0], batch)
         y = batch.labels["gh"]
         valid = has & torch.isfinite(y)
-        return pred[valid], y[valid]
+        return (pred[valid], y[valid], valid) if with_mask else (pred[valid], y[valid])
 
     def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
         pred, y = self._targets(outputs, batch)
@@ -133,10 +135,11 @@ class GroundHeightHead(PointHead):
         v, has = self.point_outputs(outputs[:, 0], batch)
         return torch.where(has, v, torch.full_like(v, float("nan")))
 
-    def metrics(self) -> MetricCollection:
-        return MetricCollection({"rmse": MeanSquaredError(squared=False), "mae": MeanAbsoluteError()})
+    def metrics(self, exact: bool = False) -> GroundHeightMetrics:
+        return GroundHeightMetrics()
 
-    def update_metrics(self, metrics: MetricCollection, outputs: Tensor, batch: Batch) -> None:
-        pred, y = self._targets(outputs, batch)
+    def update_metrics(self, metrics: GroundHeightMetrics, outputs: Tensor, batch: Batch) -> None:
+        pred, y, valid = self._targets(outputs, batch, with_mask=True)
         if y.numel():
-            metrics.update(pred.detach(), y)
+            fg = batch.labels["fg"][valid] if "fg" in batch.labels else None
+            metrics.update(pred.detach(), y, _ranges(batch)[valid], fg)

@@ -1,0 +1,18 @@
+# python -m mtlfw.evaluate ckpt=outputs/<date>/<time>/checkpoints/best.ckpt [data=...]
+# Without a data= override, the data settings of the checkpoint's own training run are used
+# (read from its .hydra/config.yaml) when they can be found.
+defaults:
+  - data: synthetic
+  - _self_
+ckpt: ???
+plugins: []
+# exact AP (every score kept); false bins the scores into 1001 levels
+exact: true
+# where the JSON/markdown tables go; default: next to the checkpoint
+out_dir: null
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: ${hydra:runtime.cwd}/outputs/eval/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  output_subdir: null

@@ -1,0 +1,155 @@
+"""3D object detection AP (BEV and 3D) by class and range, KITTI-style interpolation."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import torch
+from torch import Tensor
+from torchmetrics import Metric
+
+from mtlfw.metrics.point import RANGE_BINS, bin_name
+from mtlfw.ops.iou import box_iou_3d, box_iou_bev
+
+DEFAULT_IOU = {"VEHICLE": 0.7, "PEDESTRIAN": 0.5}
+
+
+def interpolated_ap(scores: Tensor, tp: Tensor, num_gt: int, recall_points: int = 40) -> float:
+    """AP from scored detections (tp: 1 true, 0 false positive) against ``num_gt`` objects.
+
+    KITTI interpolation: the mean over recall levels r of the maximum precision at recall >= r;
+    R40 uses r = 1/40, 2/40, ..., 1, R11 uses r = 0, 0.1, ..., 1. Detections with equal
+    scores are taken together (a tie cannot be ordered in favour of the true positive).
+    """
+    if num_gt == 0:
+        return float("nan")
+    if scores.numel() == 0:
+        return 0.0
+    order = torch.argsort(scores, descending=True, stable=True)
+    s, t = scores[order].double(), tp[order].double()
+    ctp, cfp = torch.cumsum(t, 0), torch.cumsum(1 - t, 0)
+    last = torch.ones_like(s, dtype=torch.bool)  # evaluate only after the last of each tie group
+    last[:-1] = s[1:] != s[:-1]
+    ctp, cfp = ctp[last], cfp[last]
+    recall = ctp / num_gt
+    precision = ctp / (ctp + cfp)
+    # max precision at recall >= r: a suffix maximum
+    pmax = torch.flip(torch.cummax(torch.flip(precision, [0]), 0).values, [0])
+    levels = (torch.arange(1, recall_points + 1, dtype=torch.float64) / recall_points if recall_points == 40
+              else torch.linspace(0, 1, recall_points, dtype=torch.float64))
+    idx = torch.searchsorted(recall, levels - 1e-12)
+    vals = torch.where(idx < recall.numel(), pmax[idx.clamp(max=recall.numel() - 1)], torch.zeros_like(levels))
+    return float(vals.mean())
+
+
+def match_frame(pred: Tensor, scores: Tensor, gt: Tensor, iou: Tensor, thr: float,
+                pred_in: Tensor, gt_in: Tensor):
+    """Greedy matching in decreasing score; returns (scores, tp) of the detections that count.
+
+    Each ground truth is matched at most once, to the highest-scored detection with IoU >=
+    ``thr``. Counting for one range bin: ground truth outside the bin (``gt_in`` False) is
+    ignored — a detection matched to it is neither a true nor a false positive; an unmatched
+    detection counts as a false positive only if it lies inside the bin (``pred_in``).
+    """
+    order = torch.argsort(scores, descending=True, stable=True)
+    taken = torch.zeros(gt.shape[0], dtype=torch.bool)
+    keep_s, keep_t = [], []
+    for i in order.tolist():
+        best, best_j = thr, -1
+        if gt.shape[0]:
+            cand = iou[i].clone()
+            cand[taken] = -1
+            j = int(torch.argmax(cand))
+            if cand[j] >= best:
+                best_j = j
+        if best_j >= 0:
+            taken[best_j] = True
+            if gt_in[best_j]:
+                keep_s.append(float(scores[i]))
+                keep_t.append(1.0)
+        elif pred_in[i]:
+            keep_s.append(float(scores[i]))
+            keep_t.append(0.0)
+    return keep_s, keep_t
+
+
+class DetectionAP(Metric):
+    """AP_BEV and AP_3D per class and range bin, and mAP over classes and ranges.
+
+    update() takes one list entry per frame: predicted boxes (P, 7), scores (P,), labels (P,)
+    and ground-truth boxes (G, 7), labels (G,). States are lists with one tensor per frame
+    (packed boxes + score + label), so frame borders survive DDP gathering.
+
+    Range of an object or detection: the BEV distance of its centre from the sensor. In a
+    range bin, ground truth outside the bin is ignored, and so are detections matched to it;
+    unmatched detections outside the bin are ignored too (see :func:`match_frame`).
+    """
+
+    full_state_update = False
+
+    def __init__(self, class_names: Sequence[str] = ("VEHICLE", "PEDESTRIAN"), iou_thresholds: Mapping[str, float] | None = None,
+                 range_bins: Sequence[tuple[float, float]] = RANGE_BINS, recall_points: int = 40, **kwargs) -> None:
+        super().__init__(**kwargs)
+        if recall_points not in (40, 11):
+            raise ValueError(f"recall_points must be 40 (R40) or 11 (R11), got {recall_points}")
+        self.class_names = tuple(class_names)
+        thr = dict(DEFAULT_IOU, **(iou_thresholds or {}))
+        missing = [c for c in self.class_names if c not in thr]
+        if missing:
+            raise ValueError(f"DetectionAP: no IoU threshold for class(es) {missing}")
+        self.thr = {c: float(thr[c]) for c in self.class_names}
+        self.range_bins = tuple(tuple(b) for b in range_bins)
+        self.recall_points = recall_points
+        self.add_state("preds", default=[], dist_reduce_fx="cat")
+        self.add_state("gts", default=[], dist_reduce_fx="cat")
+        self.add_state("frame_sizes", default=[], dist_reduce_fx="cat")
+
+    def update(self, pred_boxes: Sequence[Tensor], pred_scores: Sequence[Tensor], pred_labels: Sequence[Tensor],  # type: ignore[override]
+               gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> None:
+        for pb, ps, pl, gb, gl in zip(pred_boxes, pred_scores, pred_labels, gt_boxes, gt_labels):
+            if pb.ndim != 2 or pb.shape[1] != 7 or gb.ndim != 2 or gb.shape[1] != 7:
+                raise ValueError(f"DetectionAP: boxes must be (N, 7), got {tuple(pb.shape)} and {tuple(gb.shape)}")
+            self.preds.append(torch.cat([pb.float(), ps.float()[:, None], pl.float()[:, None]], 1).reshape(-1))
+            self.gts.append(torch.cat([gb.float(), gl.float()[:, None]], 1).reshape(-1))
+            self.frame_sizes.append(torch.tensor([pb.shape[0], gb.shape[0]], device=pb.device))
+
+    def _frames(self):
+        preds, gts, sizes = self.preds, self.gts, self.frame_sizes
+        if isinstance(sizes, Tensor):  # after a DDP gather the lists arrive concatenated
+            sizes = sizes.view(-1, 2)
+            p_all, g_all = preds, gts
+            po = go = 0
+            for np_, ng in sizes.tolist():
+                yield p_all[po : po + 9 * np_].view(-1, 9), g_all[go : go + 8 * ng].view(-1, 8)
+                po += 9 * np_
+                go += 8 * ng
+        else:
+            for p, g in zip(preds, gts):
+                yield p.view(-1, 9), g.view(-1, 8)
+
+    def compute(self) -> dict[str, Tensor]:
+        frames = [(p.cpu(), g.cpu()) for p, g in self._frames()]
+        out: dict[str, Tensor] = {}
+        for mode, iou_fn in (("bev", box_iou_bev), ("3d", box_iou_3d)):
+            aps = []
+            ious = [iou_fn(p[:, :7], g[:, :7]) for p, g in frames]
+            for ci, cname in enumerate(self.class_names):
+                for lo, hi in self.range_bins:
+                    all_s, all_t, n_gt = [], [], 0
+                    for (p, g), iou in zip(frames, ious):
+                        pm, gm = p[:, 8] == ci, g[:, 7] == ci
+                        pp, gg = p[pm], g[gm]
+                        pr, gr = torch.linalg.norm(pp[:, :2], dim=1), torch.linalg.norm(gg[:, :2], dim=1)
+                        gt_in = (gr >= lo) & (gr < hi)
+                        n_gt += int(gt_in.sum())
+                        s, t = match_frame(pp[:, :7], pp[:, 7], gg[:, :7], iou[pm][:, gm], self.thr[cname],
+                                           (pr >= lo) & (pr < hi), gt_in)
+                        all_s += s
+                        all_t += t
+                    ap = interpolated_ap(torch.tensor(all_s), torch.tensor(all_t), n_gt, self.recall_points)
+                    out[f"ap_{mode}/{cname}/{bin_name(lo, hi)}"] = torch.tensor(ap)
+                    if not math.isnan(ap):  # a bin without ground truth does not enter the mean
+                        aps.append(ap)
+            out[f"map_{mode}"] = torch.tensor(sum(aps) / len(aps) if aps else float("nan"))
+        return out
