@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import hydra
+
+import mtlfw.resolvers  # noqa: F401  (registers ${grid_shape:...})
 import torch
 from omegaconf import DictConfig, OmegaConf
 
@@ -123,7 +125,7 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
                 continue
             outputs = module.model(batch)
             for t, out in outputs.items():
-                if batch.has(heads[t].task):
+                if heads[t].has_labels(batch):
                     heads[t].update_metrics(metrics[t], out, batch)
     results = {}
     for t, m in metrics.items():

@@ -17,7 +17,10 @@ from mtlfw.registry import BALANCERS
 
 def primary_score(task_metrics: Mapping[str, float]) -> float:
     """A task's headline number on a 0..1 scale, higher is better: AP for binary tasks,
-    exp(-RMSE / 0.1) for the regressions (GH in metres, IP in box fractions)."""
+    exp(-RMSE / 0.1) for the regressions (GH in metres, IP in box fractions), mAP_BEV for detection."""
+    if "map_bev" in task_metrics:
+        v = float(task_metrics["map_bev"])
+        return 0.0 if math.isnan(v) else v
     if "ap" in task_metrics:
         return float(task_metrics["ap"])
     return math.exp(-float(task_metrics["rmse"]) / 0.1)
@@ -69,7 +72,7 @@ class MultiTaskLitModule(L.LightningModule):
         for t, v in losses.items():
             self.log(f"val/loss_{t}", v, batch_size=batch.batch_size, sync_dist=True)
         for t, out in outputs.items():
-            if batch.has(self.model.heads[t].task):
+            if self.model.heads[t].has_labels(batch):
                 self.model.heads[t].update_metrics(self.val_metrics[t], out, batch)
 
     def on_validation_epoch_end(self) -> None:

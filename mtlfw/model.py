@@ -52,7 +52,7 @@ class MultiTaskModel(nn.Module):
             if requires == "voxel" and "in_channels" not in hcfg:
                 hcfg["in_channels"] = self.backbone.voxel_channels
             elif requires == "bev" and "in_channels" not in hcfg:
-                hcfg["in_channels"] = getattr(self.backbone, "bev_out_channels", None) or self.backbone.bev_channels
+                hcfg["in_channels"] = self.backbone.bev_out_channels
             head: Head = HEADS.build(hcfg)
             self.heads[task] = head
 
@@ -62,7 +62,7 @@ class MultiTaskModel(nn.Module):
 
     def losses(self, outputs: Mapping[str, Tensor], batch: Batch) -> dict[str, Tensor]:
         """Per-task losses for the tasks whose labels exist in this batch (others are skipped)."""
-        return {t: self.heads[t].loss(o, batch) for t, o in outputs.items() if batch.has(self.heads[t].task)}
+        return {t: self.heads[t].loss(o, batch) for t, o in outputs.items() if self.heads[t].has_labels(batch)}
 
     def predict(self, batch: Batch) -> dict[str, Tensor]:
         outputs = self(batch)

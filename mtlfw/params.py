@@ -7,6 +7,8 @@
 from __future__ import annotations
 
 import hydra
+
+import mtlfw.resolvers  # noqa: F401  (registers ${grid_shape:...})
 from omegaconf import DictConfig, OmegaConf
 
 

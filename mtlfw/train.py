@@ -9,6 +9,8 @@ from pathlib import Path
 from typing import Any
 
 import hydra
+
+import mtlfw.resolvers  # noqa: F401  (registers ${grid_shape:...})
 from omegaconf import DictConfig, OmegaConf
 
 log = logging.getLogger("mtlfw.train")

@@ -113,3 +113,12 @@ def test_shapes_and_errors():
     assert box_iou_bev(a, torch.zeros(0, 7)).shape == (3, 0)
     with pytest.raises(ValueError, match=r"\(M, 7\)"):
         box_iou_bev(torch.zeros(3, 6), a)
+
+
+def test_paired_iou_equals_diagonal_of_pairwise():
+    from mtlfw.ops.iou import box_iou_bev_paired
+
+    rng = np.random.default_rng(7)
+    a = torch.tensor(_random_boxes(rng, 200), dtype=torch.float32)
+    b = torch.tensor(_random_boxes(rng, 200), dtype=torch.float32)
+    assert torch.allclose(box_iou_bev_paired(a, b), torch.diagonal(box_iou_bev(a, b)), atol=1e-7)

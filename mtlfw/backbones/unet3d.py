@@ -84,9 +84,10 @@ class UNet3D(nn.Module):
     provides = ("voxel", "bev")
 
     def __init__(self, in_channels: int = 4, bev: bool = True, decoder: bool = True, bev_channels: int = 128,
-                 bn_momentum: float = 0.1) -> None:
+                 bn_momentum: float = 0.1, grid_shape: tuple[int, int, int] | None = None) -> None:
         super().__init__()
         self.in_channels = in_channels
+        self.grid_shape = tuple(grid_shape) if grid_shape is not None else None
 
         def blk(cin, cout, kind, key, **kw):
             return conv_block(cin, cout, kind, key, bn_momentum=bn_momentum, **kw)
@@ -112,6 +113,20 @@ class UNet3D(nn.Module):
         self.voxel_channels = 16 if decoder else None
         self.provides = tuple(k for k, on in (("voxel", decoder), ("bev", bev)) if on)
 
+    @property
+    def bev_out_channels(self) -> int:
+        """Channels of the BEV map: bev_channels x the height left after the encoder and conv_out."""
+        if self.grid_shape is None:
+            raise ValueError("UNet3D: a BEV head needs grid_shape=(D, H, W) to size its input (set model.backbone.grid_shape)")
+        d = self.grid_shape[0]
+        d = (d + 2 - 3) // 2 + 1  # conv2, padding 1
+        d = (d + 2 - 3) // 2 + 1  # conv3, padding 1
+        d = (d - 3) // 2 + 1  # conv4, padding 0 in z
+        d = (d - 3) // 2 + 1  # conv_out (3,1,1) / (2,1,1)
+        if d <= 0:
+            raise ValueError(f"UNet3D: grid depth {self.grid_shape[0]} is too small for the BEV branch")
+        return self.bev_channels * d
+
     def forward(self, x: ops.SparseTensor) -> Features:
         x = self.conv_input(x)
         x1 = self.conv1(x)
@@ -131,3 +146,12 @@ class UNet3D(nn.Module):
 
 def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+@BACKBONES.register("lidarbev")
+def lidarbev(in_channels: int = 4, bn_momentum: float = 0.1, grid_shape=None, bev_channels: int = 128,
+             bev: bool = True) -> UNet3D:
+    """LidarBEV: the UNet3D encoder and its BEV branch, no decoder (detection only)."""
+    if not bev:
+        raise ValueError("lidarbev is the BEV branch itself: bev=false leaves it nothing to provide")
+    return UNet3D(in_channels, bev=True, decoder=False, bev_channels=bev_channels, bn_momentum=bn_momentum, grid_shape=grid_shape)

@@ -1,6 +1,7 @@
 """Registered task heads."""
 
 from mtlfw.heads.base import Head, PointHead, sigmoid_focal_loss
+from mtlfw.heads.detection import AnchorDetectionHead, BEVBackbone2D
 from mtlfw.heads.point import (
     DrivableAreaHead,
     ForegroundHead,
@@ -10,6 +11,8 @@ from mtlfw.heads.point import (
 )
 
 __all__ = [
+    "AnchorDetectionHead",
+    "BEVBackbone2D",
     "DrivableAreaHead",
     "ForegroundHead",
     "GroundHead",

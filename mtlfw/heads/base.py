@@ -23,6 +23,10 @@ class Head(nn.Module):
     def forward(self, features: Features) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def has_labels(self, batch: Batch) -> bool:
+        """Whether this batch carries this head's labels (a task without them is skipped)."""
+        return batch.has(self.task)
+
     def loss(self, outputs: Tensor, batch: Batch) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
 

@@ -30,8 +30,12 @@ def _inside(points: Tensor, poly: Tensor, eps: float) -> Tensor:
 def _intersection_area(ca: Tensor, cb: Tensor) -> Tensor:
     """ca (N, 4, 2), cb (M, 4, 2) CCW corners, float64 -> (N, M) intersection areas."""
     n, m = ca.shape[0], cb.shape[0]
-    A = ca[:, None].expand(n, m, 4, 2)
-    B = cb[None].expand(n, m, 4, 2)
+    return _intersection_area_ab(ca[:, None].expand(n, m, 4, 2), cb[None].expand(n, m, 4, 2))
+
+
+def _intersection_area_ab(A: Tensor, B: Tensor) -> Tensor:
+    """A, B (n, m, 4, 2) CCW corners, float64 -> (n, m) intersection area of each A/B pair."""
+    n, m = A.shape[0], A.shape[1]
     scale = torch.maximum(A.abs().amax(dim=(-1, -2)), B.abs().amax(dim=(-1, -2))).clamp(min=1.0)
     eps = 1e-9 * scale[..., None] ** 2
     a_in_b = _inside(A, B, eps[..., None])  # (n, m, 4)
@@ -108,6 +112,20 @@ def box_iou_bev(a: Tensor, b: Tensor, chunk: int = 256) -> Tensor:
 def box_iou_3d(a: Tensor, b: Tensor, chunk: int = 256) -> Tensor:
     """3D IoU (BEV intersection x height overlap) of yaw-rotated boxes: (N, 7), (M, 7) -> (N, M)."""
     return _pairwise(a, b, _3d, chunk)
+
+
+def box_iou_bev_paired(a: Tensor, b: Tensor) -> Tensor:
+    """BEV IoU of corresponding rows: a (N, 7), b (N, 7) -> (N,)."""
+    _check_boxes(a, "boxes a")
+    _check_boxes(b, "boxes b")
+    if a.shape[0] != b.shape[0]:
+        raise ValueError(f"box_iou_bev_paired: {a.shape[0]} vs {b.shape[0]} boxes")
+    if a.shape[0] == 0:
+        return a.new_zeros(0)
+    a64, b64 = a.double(), b.double()
+    inter = _intersection_area_ab(box_corners_bev(a64)[:, None], box_corners_bev(b64)[:, None])[:, 0]
+    union = a64[:, 3] * a64[:, 4] + b64[:, 3] * b64[:, 4] - inter
+    return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(inter)).to(a.dtype)
 
 
 def nms_rotated(boxes: Tensor, scores: Tensor, iou_threshold: float, labels: Tensor | None = None,

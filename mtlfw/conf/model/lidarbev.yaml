@@ -1,0 +1,5 @@
+# the UNet3D encoder + BEV detection branch, no decoder: detection only
+backbone:
+  name: lidarbev
+  in_channels: 4
+  grid_shape: ${grid_shape:${data.point_cloud_range},${data.voxel_size}}

@@ -1,0 +1,176 @@
+"""The BEV anchor detection head of LidarMTL (OpenPCDet's BaseBEVBackbone + AnchorHeadSingle)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mtlfw.backbones.base import Features
+from mtlfw.data.batch import Batch
+from mtlfw.heads.anchors import (
+    AnchorSpec,
+    apply_direction,
+    assign_targets,
+    class_of_anchor,
+    decode_boxes,
+    make_anchors,
+)
+from mtlfw.heads.base import Head, sigmoid_focal_loss
+from mtlfw.metrics import DetectionAP
+from mtlfw.ops.iou import nms_rotated
+from mtlfw.registry import HEADS
+
+
+def _conv_bn(cin: int, cout: int, stride: int = 1) -> list[nn.Module]:
+    return [nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False), nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01),
+            nn.ReLU()]
+
+
+class BEVBackbone2D(nn.Module):
+    """Two blocks of 3x3 convs (block 1: ``layer_nums[0] + 1`` convs at ``filters[0]``; block 2:
+    a stride-2 conv to ``filters[1]`` and ``layer_nums[1]`` more), each upsampled back to the
+    input stride (``upsample_strides``) to ``upsample_filters`` channels and concatenated."""
+
+    def __init__(self, in_channels: int, layer_nums: Sequence[int] = (5, 5), strides: Sequence[int] = (1, 2),
+                 filters: Sequence[int] = (128, 256), upsample_strides: Sequence[int] = (1, 2),
+                 upsample_filters: Sequence[int] = (256, 256)) -> None:
+        super().__init__()
+        self.blocks = nn.ModuleList()
+        self.deblocks = nn.ModuleList()
+        c = in_channels
+        for n, s, f, us, uf in zip(layer_nums, strides, filters, upsample_strides, upsample_filters):
+            layers = _conv_bn(c, f, s)
+            for _ in range(n):
+                layers += _conv_bn(f, f)
+            self.blocks.append(nn.Sequential(*layers))
+            self.deblocks.append(nn.Sequential(nn.ConvTranspose2d(f, uf, us, stride=us, bias=False),
+                                               nn.BatchNorm2d(uf, eps=1e-3, momentum=0.01), nn.ReLU()))
+            c = f
+        self.out_channels = sum(upsample_filters)
+        self.stride = math.prod(strides) // max(upsample_strides) if upsample_strides else 1
+
+    def forward(self, x: Tensor) -> Tensor:
+        ups = []
+        for block, deblock in zip(self.blocks, self.deblocks):
+            x = block(x)
+            ups.append(deblock(x))
+        return torch.cat(ups, dim=1)
+
+
+@HEADS.register("od")
+class AnchorDetectionHead(Head):
+    """3D boxes from the BEV map: a :class:`BEVBackbone2D`, then 1x1 convs for class scores,
+    box residuals and a direction classifier, over two anchors (yaw 0 and 90 deg) per class
+    and BEV cell.
+
+    Losses: sigmoid focal loss for classes, smooth L1 for boxes (with the sin-difference yaw
+    encoding), cross entropy for direction, each normalised by the positives, weighted
+    1 / 2 / 0.2 as OpenPCDet. Decoding: score threshold, top-k, per-class rotated NMS.
+    """
+
+    task = "od"
+    requires = "bev"
+
+    def __init__(self, in_channels: int, point_cloud_range: Sequence[float], class_names: Sequence[str] = ("VEHICLE", "PEDESTRIAN"),
+                 anchors: Mapping[str, Mapping] | None = None, thresholds: Mapping[str, Sequence[float]] | None = None,
+                 bev_backbone: Mapping | None = None, score_threshold: float = 0.1, nms_iou: float = 0.1,
+                 pre_nms: int = 1000, max_boxes: int = 100, loss_weights: Sequence[float] = (1.0, 2.0, 0.2)) -> None:
+        super().__init__()
+        self.class_names = tuple(class_names)
+        anchors = anchors or {"VEHICLE": {"size": [4.6, 1.95, 1.75], "z": 0.875},
+                              "PEDESTRIAN": {"size": [0.65, 0.62, 1.70], "z": 0.85}}
+        missing = [c for c in self.class_names if c not in anchors]
+        if missing:
+            raise ValueError(f"od head: no anchor for class(es) {missing}; anchors are given for {sorted(anchors)}")
+        self.specs = [AnchorSpec(tuple(anchors[c]["size"]), float(anchors[c]["z"])) for c in self.class_names]
+        thr = {"VEHICLE": (0.6, 0.45), "PEDESTRIAN": (0.5, 0.35), **{k: tuple(v) for k, v in (thresholds or {}).items()}}
+        self.thresholds = {i: thr.get(c, (0.6, 0.45)) for i, c in enumerate(self.class_names)}
+        self.point_cloud_range = tuple(float(v) for v in point_cloud_range)
+        self.bev = BEVBackbone2D(in_channels, **(bev_backbone or {}))
+        self.num_anchors = sum(len(s.rotations) for s in self.specs)
+        c = self.bev.out_channels
+        self.conv_cls = nn.Conv2d(c, self.num_anchors * len(self.class_names), 1)
+        self.conv_box = nn.Conv2d(c, self.num_anchors * 7, 1)
+        self.conv_dir = nn.Conv2d(c, self.num_anchors * 2, 1)
+        nn.init.constant_(self.conv_cls.bias, -math.log((1 - 0.01) / 0.01))
+        nn.init.normal_(self.conv_box.weight, std=0.001)
+        self.score_threshold, self.nms_iou, self.pre_nms, self.max_boxes = score_threshold, nms_iou, pre_nms, max_boxes
+        self.loss_weights = tuple(loss_weights)
+        self._anchor_cache: dict = {}
+
+    def has_labels(self, batch: Batch) -> bool:
+        return len(batch.boxes) == batch.batch_size  # boxes (possibly none) exist for every frame
+
+    def anchors_for(self, bev_shape: tuple[int, int], device) -> tuple[Tensor, Tensor]:
+        key = (bev_shape, str(device))
+        if key not in self._anchor_cache:
+            a = make_anchors(self.specs, bev_shape, self.point_cloud_range, device).reshape(-1, 7)
+            cls = class_of_anchor(self.specs).to(device).repeat(bev_shape[0] * bev_shape[1])
+            self._anchor_cache[key] = (a, cls)
+        return self._anchor_cache[key]
+
+    def forward(self, features: Features) -> dict[str, Tensor]:
+        x = self.bev(features.bev)
+        b, _, h, w = x.shape
+        k = len(self.class_names)
+        return {
+            "cls": self.conv_cls(x).permute(0, 2, 3, 1).reshape(b, h * w * self.num_anchors, k),
+            "box": self.conv_box(x).permute(0, 2, 3, 1).reshape(b, h * w * self.num_anchors, 7),
+            "dir": self.conv_dir(x).permute(0, 2, 3, 1).reshape(b, h * w * self.num_anchors, 2),
+            "shape": torch.tensor([h, w]),
+        }
+
+    def loss(self, outputs: dict[str, Tensor], batch: Batch) -> Tensor:
+        h, w = (int(v) for v in outputs["shape"])
+        anchors, acls = self.anchors_for((h, w), outputs["cls"].device)
+        k = len(self.class_names)
+        cls_l, box_l, dir_l = [], [], []
+        for i in range(batch.batch_size):
+            t = assign_targets(anchors, acls, batch.boxes[i], batch.box_labels[i], self.thresholds)
+            pos, care = t.labels > 0, t.labels >= 0
+            npos = pos.sum().clamp(min=1).float()
+            onehot = F.one_hot(t.labels.clamp(min=0), k + 1)[:, 1:].float()
+            cls_l.append(sigmoid_focal_loss(outputs["cls"][i][care], onehot[care]).sum() / npos)
+            if bool(pos.any()):
+                pb, tb = outputs["box"][i][pos], t.box_codes[pos]
+                # sin-difference: compare sin(p - t) through sin(p)cos(t) vs cos(p)sin(t)
+                p_r = torch.sin(pb[:, 6:7]) * torch.cos(tb[:, 6:7])
+                t_r = torch.cos(pb[:, 6:7]) * torch.sin(tb[:, 6:7])
+                box_l.append(F.smooth_l1_loss(torch.cat([pb[:, :6], p_r], 1), torch.cat([tb[:, :6], t_r], 1),
+                                              beta=1 / 9, reduction="sum") / npos)
+                dir_l.append(F.cross_entropy(outputs["dir"][i][pos], t.dir_bins[pos], reduction="sum") / npos)
+        zero = outputs["box"].sum() * 0.0
+        wc, wb, wd = self.loss_weights
+        n = batch.batch_size
+        return (wc * sum(cls_l) + wb * (sum(box_l) if box_l else zero) + wd * (sum(dir_l) if dir_l else zero)) / n
+
+    @torch.no_grad()
+    def decode(self, outputs: dict[str, Tensor], batch: Batch) -> list[dict[str, Tensor]]:
+        """Per frame: ``boxes`` (M, 7), ``scores`` (M,), ``labels`` (M,), ranked by score."""
+        h, w = (int(v) for v in outputs["shape"])
+        anchors, _ = self.anchors_for((h, w), outputs["cls"].device)
+        out = []
+        for i in range(outputs["cls"].shape[0]):
+            scores, labels = torch.sigmoid(outputs["cls"][i]).max(dim=1)
+            keep = torch.nonzero(scores >= self.score_threshold).squeeze(1)
+            if keep.numel() > self.pre_nms:
+                keep = keep[torch.topk(scores[keep], self.pre_nms).indices]
+            boxes = decode_boxes(outputs["box"][i][keep], anchors[keep])
+            boxes[:, 6] = apply_direction(boxes[:, 6], outputs["dir"][i][keep].argmax(dim=1))
+            boxes[:, 6] = torch.remainder(boxes[:, 6] + math.pi, 2 * math.pi) - math.pi
+            s, lab = scores[keep], labels[keep]
+            kept = nms_rotated(boxes, s, self.nms_iou, lab)[: self.max_boxes]
+            out.append({"boxes": boxes[kept], "scores": s[kept], "labels": lab[kept]})
+        return out
+
+    def metrics(self, exact: bool = False) -> DetectionAP:
+        return DetectionAP(self.class_names)
+
+    def update_metrics(self, metrics: DetectionAP, outputs: dict[str, Tensor], batch: Batch) -> None:
+        dets = self.decode(outputs, batch)
+        metrics.update([d["boxes"] for d in dets], [d["scores"] for d in dets], [d["labels"] for d in dets],
+                       batch.boxes, batch.box_labels)
