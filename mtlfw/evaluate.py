@@ -15,11 +15,10 @@ from pathlib import Path
 from typing import Any
 
 import hydra
-
-import mtlfw.resolvers  # noqa: F401  (registers ${grid_shape:...})
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+import mtlfw.resolvers  # noqa: F401  (registers ${grid_shape:...})
 from mtlfw.metrics import RANGE_BINS
 from mtlfw.metrics.point import bin_name
 

@@ -7,9 +7,9 @@
 from __future__ import annotations
 
 import hydra
+from omegaconf import DictConfig, OmegaConf
 
 import mtlfw.resolvers  # noqa: F401  (registers ${grid_shape:...})
-from omegaconf import DictConfig, OmegaConf
 
 
 def count(module) -> int:

@@ -9,9 +9,9 @@ from pathlib import Path
 from typing import Any
 
 import hydra
+from omegaconf import DictConfig, OmegaConf
 
 import mtlfw.resolvers  # noqa: F401  (registers ${grid_shape:...})
-from omegaconf import DictConfig, OmegaConf
 
 log = logging.getLogger("mtlfw.train")
 

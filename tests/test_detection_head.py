@@ -1,0 +1,95 @@
+"""The BEV anchor head: shapes, loss, decoding, composition errors."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from mtlfw.data.batch import collate_frames
+from mtlfw.data.synthetic import generate_frame
+from mtlfw.data.transforms import RangeCrop
+from mtlfw.heads.anchors import direction_target
+from mtlfw.model import MultiTaskModel
+from mtlfw.ops import Voxelizer
+from mtlfw.resolvers import grid_shape
+from mtlfw.train import register_builtin
+
+PCR = (0.0, -40.0, -1.5, 70.4, 40.0, 4.0)
+VOX = (0.2, 0.2, 0.2)
+
+
+@pytest.fixture(scope="module")
+def batch():
+    f = RangeCrop(PCR)(generate_frame(4, beams=32))
+    return collate_frames([f], Voxelizer(VOX, PCR))
+
+
+def _model(backbone="unet3d"):
+    register_builtin()
+    bb = {"name": backbone, "grid_shape": grid_shape(PCR, VOX)}
+    if backbone == "unet3d":
+        bb["bev"] = True
+    return MultiTaskModel(bb, {"od": {"name": "od", "point_cloud_range": PCR,
+                                      "bev_backbone": {"filters": [32, 64], "upsample_filters": [32, 32]}}})
+
+
+def test_forward_loss_and_backward(batch):
+    model = _model()
+    out = model(batch)["od"]
+    h, w = (int(v) for v in out["shape"])
+    assert (h, w) == (50, 44)  # 80 m x 70.4 m at 0.2 m voxels, BEV stride 8
+    assert out["cls"].shape == (1, h * w * 4, 2) and out["box"].shape == (1, h * w * 4, 7)
+    loss = model.losses({"od": out}, batch)["od"]
+    assert torch.isfinite(loss) and loss > 0
+    loss.backward()
+    assert model.heads["od"].conv_box.weight.grad.abs().sum() > 0
+
+
+def test_decode_returns_the_anchor_box_for_a_confident_zero_residual(batch):
+    model = _model().eval()
+    head = model.heads["od"]
+    with torch.no_grad():
+        out = model(batch)["od"]
+    h, w = (int(v) for v in out["shape"])
+    anchors, _ = head.anchors_for((h, w), "cpu")
+    out = {k: v.clone() for k, v in out.items()}
+    out["cls"][:] = -10.0
+    out["box"][:] = 0.0
+    i = (10 * w + 20) * 4 + 1  # the 90-degree vehicle anchor of cell (10, 20)
+    out["cls"][0, i, 0] = 5.0
+    out["cls"][0, i + 4 * w, 0] = 4.0  # its neighbour in y overlaps it (IoU 0.48): suppressed by NMS
+    out["dir"][:] = 0.0
+    out["dir"][0, i] = torch.tensor([0.0, 3.0])  # direction bin 1: heading flipped by pi
+    det = head.decode(out, batch)[0]
+    assert det["boxes"].shape[0] == 1 and det["labels"].tolist() == [0]
+    assert det["scores"][0] == pytest.approx(1 / (1 + math.exp(-5)))
+    box = det["boxes"][0]
+    assert torch.allclose(box[:6], anchors[i, :6], atol=1e-5)
+    assert direction_target(box[6:7]).item() == 1
+    assert math.isclose(abs(math.remainder(box[6].item() - anchors[i, 6].item(), math.pi)), 0.0, abs_tol=1e-5)
+
+
+def test_empty_frame_has_labels_and_gives_a_finite_loss():
+    from mtlfw.data.frame import Frame
+
+    register_builtin()
+    empty = Frame(points=np.random.default_rng(0).uniform([1, -5, 0, 0], [20, 5, 1, 1], (500, 4)).astype(np.float32))
+    b = collate_frames([empty], Voxelizer(VOX, PCR))
+    model = _model()
+    assert model.heads["od"].has_labels(b)
+    loss = model.losses(model(b), b)["od"]
+    assert torch.isfinite(loss)
+
+
+def test_composition_errors():
+    register_builtin()
+    with pytest.raises(ValueError, match="needs 'bev' features, but backbone 'unet3d' provides only \\['voxel'\\]"):
+        MultiTaskModel({"name": "unet3d", "bev": False, "grid_shape": [28, 400, 352]}, {"od": {"name": "od", "point_cloud_range": PCR}})
+    with pytest.raises(ValueError, match="needs 'voxel' features, but backbone 'lidarbev'"):
+        MultiTaskModel({"name": "lidarbev", "grid_shape": [28, 400, 352]}, {"fg": {"name": "fg"}})
+    with pytest.raises(ValueError, match="no anchor for class"):
+        _m = MultiTaskModel({"name": "lidarbev", "grid_shape": [28, 400, 352]},
+                            {"od": {"name": "od", "point_cloud_range": PCR, "class_names": ["CYCLIST"]}})
+    with pytest.raises(ValueError, match="too small for the BEV branch"):
+        MultiTaskModel({"name": "lidarbev", "grid_shape": [8, 400, 352]}, {"od": {"name": "od", "point_cloud_range": PCR}})
