@@ -64,6 +64,17 @@ class PointHead(Head):
     def point_outputs(self, outputs: Tensor, batch: Batch) -> tuple[Tensor, Tensor]:
         return to_points(outputs, batch)
 
+    def targets(self, outputs: Tensor, batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
+        """(predictions, labels, mask) over the points that have a voxel and a known label
+        (integer labels >= 0, float labels finite in every component)."""
+        pred, has = self.point_outputs(outputs if self.out_channels > 1 else outputs[:, 0], batch)
+        y = batch.labels[self.task]
+        known = torch.isfinite(y) if y.is_floating_point() else y >= 0
+        if known.ndim > 1:
+            known = known.all(dim=1)
+        valid = has & known
+        return pred[valid], y[valid], valid
+
 
 def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
     """Element-wise sigmoid focal loss (Lin et al.), summed by the caller."""

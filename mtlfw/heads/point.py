@@ -20,10 +20,8 @@ class BinaryPointHead(PointHead):
     """Binary segmentation per point; labels in {0, 1}, -1 = ignore."""
 
     def _targets(self, outputs: Tensor, batch: Batch):
-        logits, has = self.point_outputs(outputs[:, 0], batch)
-        y = batch.labels[self.task]
-        valid = has & (y >= 0)
-        return logits[valid], y[valid].float()
+        logits, y, _ = self.targets(outputs, batch)
+        return logits, y.float()
 
     def decode(self, outputs: Tensor, batch: Batch) -> Tensor:
         """Probability per point; NaN for points without a voxel."""
@@ -88,14 +86,8 @@ class PartLocationHead(PointHead):
     task = "ip"
     out_channels = 3
 
-    def _targets(self, outputs: Tensor, batch: Batch, with_mask: bool = False):
-        logits, has = self.point_outputs(outputs, batch)
-        y = batch.labels["ip"]
-        valid = has & torch.isfinite(y).all(dim=1)
-        return (logits[valid], y[valid], valid) if with_mask else (logits[valid], y[valid])
-
     def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
-        logits, y = self._targets(outputs, batch)
+        logits, y, _ = self.targets(outputs, batch)
         if y.numel() == 0:
             return outputs.sum() * 0.0
         return F.binary_cross_entropy_with_logits(logits, y)
@@ -108,7 +100,7 @@ class PartLocationHead(PointHead):
         return PartLocationMetrics()
 
     def update_metrics(self, metrics: PartLocationMetrics, outputs: Tensor, batch: Batch) -> None:
-        logits, y, valid = self._targets(outputs, batch, with_mask=True)
+        logits, y, valid = self.targets(outputs, batch)
         if y.numel():
             metrics.update(torch.sigmoid(logits.detach()), y, _ranges(batch)[valid])
 
@@ -119,14 +111,8 @@ class GroundHeightHead(PointHead):
 
     task = "gh"
 
-    def _targets(self, outputs: Tensor, batch: Batch, with_mask: bool = False):
-        pred, has = self.point_outputs(outputs[:, 0], batch)
-        y = batch.labels["gh"]
-        valid = has & torch.isfinite(y)
-        return (pred[valid], y[valid], valid) if with_mask else (pred[valid], y[valid])
-
     def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
-        pred, y = self._targets(outputs, batch)
+        pred, y, _ = self.targets(outputs, batch)
         if y.numel() == 0:
             return outputs.sum() * 0.0
         return F.l1_loss(pred, y)
@@ -139,7 +125,7 @@ class GroundHeightHead(PointHead):
         return GroundHeightMetrics()
 
     def update_metrics(self, metrics: GroundHeightMetrics, outputs: Tensor, batch: Batch) -> None:
-        pred, y, valid = self._targets(outputs, batch, with_mask=True)
+        pred, y, valid = self.targets(outputs, batch)
         if y.numel():
             fg = batch.labels["fg"][valid] if "fg" in batch.labels else None
             metrics.update(pred.detach(), y, _ranges(batch)[valid], fg)

@@ -226,6 +226,11 @@ class SpinningLidar:
                 tn = np.maximum(tn, lo_)
                 tf = np.minimum(tf, hi_)
         th = np.where((tn <= tf) & (tn > 0), tn, np.inf)
+        self._keep_nearest(cols, th, material, obj_index, t_hit, mat, obj)
+
+    @staticmethod
+    def _keep_nearest(cols, th, material, obj_index, t_hit, mat, obj):
+        """Where the new hits ``th`` (B, C) on columns ``cols`` are nearer, they win (occlusion)."""
         cur = t_hit[:, cols]
         better = th < cur
         if not better.any():
@@ -251,15 +256,4 @@ class SpinningLidar:
         with np.errstate(invalid="ignore"):
             th = -b - np.sqrt(disc)
         th = np.where((disc >= 0) & (th > 0), th, np.inf)
-        cur = t_hit[:, cols]
-        better = th < cur
-        if not better.any():
-            return
-        cur[better] = th[better]
-        t_hit[:, cols] = cur
-        m = mat[:, cols]
-        m[better] = 5
-        mat[:, cols] = m
-        ob = obj[:, cols]
-        ob[better] = -1
-        obj[:, cols] = ob
+        self._keep_nearest(cols, th, 5, -1, t_hit, mat, obj)
