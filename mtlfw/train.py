@@ -43,14 +43,18 @@ def _loggers(cfg: DictConfig, out: Path):
     raise ValueError(f"logger.name must be csv, tensorboard or none, got {name!r}")
 
 
+HEADLINE = ("ap", "iou", "acc", "rmse_all", "mae_all", "plane_rmse_all", "map_bev", "map_3d")
+
+
 def metrics_table(metrics: dict[str, float]) -> str:
-    """Markdown table: one row per task, its metrics as columns."""
+    """Markdown table: one row per task, its headline metrics as columns (GH in cm, IP x100;
+    the full set is in metrics.json and from ``python -m mtlfw.evaluate``)."""
     per_task: dict[str, dict[str, float]] = {}
     for k, v in metrics.items():
         parts = k.split("/")
-        if len(parts) == 3:
+        if len(parts) == 3 and parts[2] in HEADLINE:
             per_task.setdefault(parts[1], {})[parts[2]] = v
-    cols = sorted({c for m in per_task.values() for c in m})
+    cols = [c for c in HEADLINE if any(c in m for m in per_task.values())]
     lines = ["| task | " + " | ".join(cols) + " |", "|" + "---|" * (len(cols) + 1)]
     for t, m in per_task.items():
         lines.append(f"| {t} | " + " | ".join(f"{m[c]:.4f}" if c in m else "-" for c in cols) + " |")
