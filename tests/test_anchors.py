@@ -23,8 +23,8 @@ PCR = (0.0, -8.0, -1.5, 16.0, 8.0, 4.0)
 def test_anchor_grid_layout():
     a = make_anchors(SPECS, (4, 8), PCR)
     assert a.shape == (4, 8, 4, 7)
-    assert a[0, 0, 0, :2].tolist() == [1.0, -6.0]  # cell centres: 2 m cells in x and 4 m in y
-    assert a[3, 7, 0, :2].tolist() == [15.0, 6.0]
+    assert a[0, 0, 0, :2].tolist() == [0.0, -8.0]  # 2 m cells in x and 4 m in y, anchored at the cell origin
+    assert a[3, 7, 0, :2].tolist() == [14.0, 4.0]
     assert a[0, 0, :, 6].tolist() == pytest.approx([0.0, math.pi / 2, 0.0, math.pi / 2])
     assert class_of_anchor(SPECS).tolist() == [0, 0, 1, 1]
 
@@ -49,8 +49,8 @@ def test_assignment_on_hand_made_boxes():
     anchors = make_anchors(SPECS, (4, 8), PCR).reshape(-1, 7)
     acls = class_of_anchor(SPECS).repeat(4 * 8)
     # a car exactly on the yaw-0 vehicle anchor of cell (y=1, x=2) and a pedestrian between cells
-    car = torch.tensor([[5.0, -2.0, 0.8, 4.0, 2.0, 1.6, 0.0]])
-    ped = torch.tensor([[8.3, 2.2, 0.85, 0.8, 0.6, 1.7, 0.2]])
+    car = torch.tensor([[4.0, -4.0, 0.8, 4.0, 2.0, 1.6, 0.0]])
+    ped = torch.tensor([[8.3, 0.2, 0.85, 0.8, 0.6, 1.7, 0.2]])
     t = assign_targets(anchors, acls, torch.cat([car, ped]), torch.tensor([0, 1]), {0: (0.6, 0.45), 1: (0.5, 0.35)})
     car_anchor = (1 * 8 + 2) * 4 + 0
     assert t.labels[car_anchor] == 1 and t.matched[car_anchor] == 0

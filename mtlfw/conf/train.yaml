@@ -1,6 +1,8 @@
 # python -m mtlfw.train +task=all          (tasks are chosen with +task=...)
 defaults:
   - data: synthetic
+  # anchor sizes of the detection head: statistics of the data set (python -m mtlfw.data.stats)
+  - anchors: ${data}
   - model: unet3d
   - balancer: fixed
   - optim: adam

@@ -30,12 +30,16 @@ class AnchorSpec:
 
 def make_anchors(specs: Sequence[AnchorSpec], bev_shape: tuple[int, int], point_cloud_range: Sequence[float],
                  device: torch.device | str = "cpu") -> Tensor:
-    """Anchors at every BEV cell centre: (H, W, A, 7) with A = sum of rotations over classes,
-    ordered class-major then rotation. H runs along y, W along x, as the BEV map's axes."""
+    """Anchors for every BEV cell: (H, W, A, 7) with A = sum of rotations over classes,
+    ordered class-major then rotation. H runs along y, W along x, as the BEV map's axes.
+
+    Cell i's anchors sit at ``min + i * stride``: a strided sparse conv's output i is centred
+    on input 2i, so after the encoder a BEV cell is centred on voxel ``stride_cells * i`` (the
+    OpenPCDet convention, not the cell's geometric middle)."""
     h, w = bev_shape
     x0, y0, _, x1, y1, _ = (float(v) for v in point_cloud_range)
-    xs = x0 + (torch.arange(w, device=device, dtype=torch.float32) + 0.5) * (x1 - x0) / w
-    ys = y0 + (torch.arange(h, device=device, dtype=torch.float32) + 0.5) * (y1 - y0) / h
+    xs = x0 + torch.arange(w, device=device, dtype=torch.float32) * (x1 - x0) / w
+    ys = y0 + torch.arange(h, device=device, dtype=torch.float32) * (y1 - y0) / h
     yy, xx = torch.meshgrid(ys, xs, indexing="ij")
     out = []
     for spec in specs:

@@ -8,7 +8,5 @@ heads:
     name: od
     point_cloud_range: ${data.point_cloud_range}
     class_names: [VEHICLE, PEDESTRIAN]
-    anchors:
-      VEHICLE: {size: [4.6, 1.95, 1.75], z: 0.875}
-      PEDESTRIAN: {size: [0.65, 0.62, 1.70], z: 0.85}
+    anchors: ${anchors.classes}
     thresholds: {VEHICLE: [0.6, 0.45], PEDESTRIAN: [0.5, 0.35]}
