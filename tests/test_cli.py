@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hydra import compose, initialize_config_module
 
@@ -154,3 +155,18 @@ def test_cli_trains_on_argoverse2(tmp_path, av2_log):
           "trainer.enable_progress_bar=false", "logger.name=none", f"hydra.run.dir={out}"])
     m = json.loads((out / "metrics.json").read_text())["metrics"]
     assert {"val/fg/ap", "val/gc/ap", "val/gh/rmse", "val/da/ap", "val/ip/rmse"} <= set(m)
+
+
+def test_predict_writes_per_frame_outputs_and_pictures(tmp_path, cache_dir):
+    out = tmp_path / "run"
+    _run(["+task=[fg,gh,od]", "experiment=quick", *SMALL, "data.voxel_size=[0.2,0.2,0.2]", f"data.cache_dir={cache_dir}",
+          f"hydra.run.dir={out}"])
+    pred_dir = tmp_path / "pred"
+    _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", f"out_dir={pred_dir}", "max_frames=1",
+          f"hydra.run.dir={tmp_path / 'p'}"], module="mtlfw.predict")
+    z = np.load(pred_dir / "frame_00000.npz")
+    assert z["pred_fg"].shape == (z["points"].shape[0],) and z["pred_gh"].shape == (z["points"].shape[0],)
+    assert z["od_boxes"].ndim == 2 and z["od_boxes"].shape[1] == 7
+    rec = json.loads((pred_dir / "frame_00000.json").read_text())
+    assert isinstance(rec["od"], list)
+    assert (pred_dir / "frame_00000.png").stat().st_size > 1000

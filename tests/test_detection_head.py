@@ -93,3 +93,29 @@ def test_composition_errors():
                             {"od": {"name": "od", "point_cloud_range": PCR, "class_names": ["CYCLIST"]}})
     with pytest.raises(ValueError, match="too small for the BEV branch"):
         MultiTaskModel({"name": "lidarbev", "grid_shape": [8, 400, 352]}, {"od": {"name": "od", "point_cloud_range": PCR}})
+
+
+def test_head_overfits_one_frame(batch):
+    """The whole detection path learns: 40 Adam steps on one frame bring the loss down and
+    put decoded boxes on the ground truth (measured: loss 3.9 -> 0.6, best BEV IoU up to 0.8)."""
+    from mtlfw.ops import box_iou_bev
+
+    torch.manual_seed(0)
+    register_builtin()
+    model = MultiTaskModel({"name": "lidarbev", "grid_shape": grid_shape(PCR, VOX)}, {"od": {"name": "od", "point_cloud_range": PCR}})
+    head = model.heads["od"]
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss = head.loss(model(batch)["od"], batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.3 * losses[0], losses
+    model.eval()
+    with torch.no_grad():
+        det = head.decode(model(batch)["od"], batch)[0]
+    assert det["boxes"].shape[0] > 0
+    best = box_iou_bev(det["boxes"], batch.boxes[0]).max(dim=0).values
+    assert (best >= 0.5).sum() >= 2, best

@@ -31,7 +31,7 @@ def box_statistics(dataset, max_frames: int | None = None) -> dict[str, dict]:
     for c, rows in sums.items():
         a = np.asarray(rows, dtype=np.float64)
         m = a.mean(axis=0)
-        out[c] = {"size": [round(float(v), 3) for v in m[:3]], "z": round(float(m[3]), 3), "count": int(len(a))}
+        out[c] = {"size": [round(float(v), 3) for v in m[:3]], "z": round(float(m[3]), 3), "count": len(a)}
     return out
 
 
