@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Mapping
 from typing import Any
 
@@ -35,6 +36,14 @@ class MultiTaskModel(nn.Module):
         super().__init__()
         if not heads:
             raise ValueError("MultiTaskModel needs at least one head; pick tasks with +task=all, +task=fg, +task=[fg,gh], ...")
+        backbone = _plain(backbone)
+        heads = {t: _plain(h) for t, h in heads.items()}
+        # a backbone with an optional BEV branch (UNet3D) builds it only when a head needs it
+        needs = {getattr(HEADS.get(h["name"]), "requires", "voxel") for h in heads.values() if "name" in h}
+        if "bev" not in backbone and "name" in backbone:
+            factory = BACKBONES.get(backbone["name"])
+            if "bev" in inspect.signature(factory).parameters:
+                backbone["bev"] = "bev" in needs
         self.backbone = BACKBONES.build(backbone)
         provides = tuple(getattr(self.backbone, "provides", ()))
         self.heads = nn.ModuleDict()
@@ -51,13 +60,15 @@ class MultiTaskModel(nn.Module):
                 )
             if requires == "voxel" and "in_channels" not in hcfg:
                 hcfg["in_channels"] = self.backbone.voxel_channels
-            elif requires == "bev" and "in_channels" not in hcfg:
-                hcfg["in_channels"] = self.backbone.bev_out_channels
+            elif requires == "bev":
+                hcfg.setdefault("in_channels", self.backbone.bev_out_channels)
+                if getattr(self.backbone, "bev_is_final", False):
+                    hcfg.setdefault("bev_backbone", False)  # the backbone already ends in a 2D backbone
             head: Head = HEADS.build(hcfg)
             self.heads[task] = head
 
     def forward(self, batch: Batch) -> dict[str, Tensor]:
-        feats: Features = self.backbone(batch.voxels)
+        feats: Features = self.backbone(batch if getattr(self.backbone, "takes_batch", False) else batch.voxels)
         return {t: h(feats) for t, h in self.heads.items()}
 
     def losses(self, outputs: Mapping[str, Tensor], batch: Batch) -> dict[str, Tensor]:

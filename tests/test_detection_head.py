@@ -119,3 +119,33 @@ def test_head_overfits_one_frame(batch):
     assert det["boxes"].shape[0] > 0
     best = box_iou_bev(det["boxes"], batch.boxes[0]).max(dim=0).values
     assert (best >= 0.5).sum() >= 2, best
+
+
+def test_pointpillars_and_voxel_head_train_and_decode(batch):
+    """PointPillars (pillar PointNet + scatter + 2D backbone) with the anchor head, and the
+    anchor-free per-voxel UNet3D-OD head: both run, learn on one frame and decode boxes."""
+    register_builtin()
+    torch.manual_seed(0)
+    pp = MultiTaskModel({"name": "pointpillars", "point_cloud_range": PCR, "pillar_size": [0.4, 0.4],
+                         "filters": [16, 32, 64], "upsample_filters": [16, 16, 16]},
+                        {"od": {"name": "od", "point_cloud_range": PCR}})
+    assert isinstance(pp.heads["od"].bev, torch.nn.Identity)  # the backbone's BEV map is final
+    vox = MultiTaskModel({"name": "unet3d", "grid_shape": grid_shape(PCR, VOX)}, {"od": {"name": "od_voxel"}})
+    assert vox.backbone.has_bev is False  # no head needs the BEV branch
+    for model in (pp, vox):
+        opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+        losses = []
+        for _ in range(25):
+            loss = model.losses(model(batch), batch)["od"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        assert losses[-1] < 0.6 * losses[0], losses
+        model.eval()
+        with torch.no_grad():
+            det = model.heads["od"].decode(model(batch)["od"], batch)[0]
+        assert det["boxes"].ndim == 2 and det["boxes"].shape[1] == 7 and torch.all(det["scores"][:-1] >= det["scores"][1:])
+    with pytest.raises(ValueError, match="must be divisible by the 2D backbone's stride 8"):
+        MultiTaskModel({"name": "pointpillars", "point_cloud_range": PCR, "pillar_size": [0.16, 0.16]},
+                       {"od": {"name": "od", "point_cloud_range": PCR}})

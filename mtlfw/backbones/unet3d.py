@@ -149,9 +149,6 @@ def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:
 
 
 @BACKBONES.register("lidarbev")
-def lidarbev(in_channels: int = 4, bn_momentum: float = 0.1, grid_shape=None, bev_channels: int = 128,
-             bev: bool = True) -> UNet3D:
+def lidarbev(in_channels: int = 4, bn_momentum: float = 0.1, grid_shape=None, bev_channels: int = 128) -> UNet3D:
     """LidarBEV: the UNet3D encoder and its BEV branch, no decoder (detection only)."""
-    if not bev:
-        raise ValueError("lidarbev is the BEV branch itself: bev=false leaves it nothing to provide")
     return UNet3D(in_channels, bev=True, decoder=False, bev_channels=bev_channels, bn_momentum=bn_momentum, grid_shape=grid_shape)

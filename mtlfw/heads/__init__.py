@@ -1,7 +1,8 @@
 """Registered task heads."""
 
+from mtlfw.backbones.bev2d import BEVBackbone2D
 from mtlfw.heads.base import Head, PointHead, sigmoid_focal_loss
-from mtlfw.heads.detection import AnchorDetectionHead, BEVBackbone2D
+from mtlfw.heads.detection import AnchorDetectionHead, VoxelDetectionHead
 from mtlfw.heads.point import (
     DrivableAreaHead,
     ForegroundHead,
@@ -20,5 +21,6 @@ __all__ = [
     "Head",
     "PartLocationHead",
     "PointHead",
+    "VoxelDetectionHead",
     "sigmoid_focal_loss",
 ]

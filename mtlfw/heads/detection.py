@@ -10,6 +10,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mtlfw.backbones.base import Features
+from mtlfw.backbones.bev2d import BEVBackbone2D
 from mtlfw.data.batch import Batch
 from mtlfw.heads.anchors import (
     AnchorSpec,
@@ -23,43 +24,6 @@ from mtlfw.heads.base import Head, sigmoid_focal_loss
 from mtlfw.metrics import DetectionAP
 from mtlfw.ops.iou import nms_rotated
 from mtlfw.registry import HEADS
-
-
-def _conv_bn(cin: int, cout: int, stride: int = 1, momentum: float = 0.1) -> list[nn.Module]:
-    return [nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False), nn.BatchNorm2d(cout, eps=1e-3, momentum=momentum),
-            nn.ReLU()]
-
-
-class BEVBackbone2D(nn.Module):
-    """Two blocks of 3x3 convs (block 1: ``layer_nums[0] + 1`` convs at ``filters[0]``; block 2:
-    a stride-2 conv to ``filters[1]`` and ``layer_nums[1]`` more), each upsampled back to the
-    input stride (``upsample_strides``) to ``upsample_filters`` channels and concatenated.
-    ``bn_momentum`` 0.1 by default (OpenPCDet's 0.01 suits long schedules only)."""
-
-    def __init__(self, in_channels: int, layer_nums: Sequence[int] = (5, 5), strides: Sequence[int] = (1, 2),
-                 filters: Sequence[int] = (128, 256), upsample_strides: Sequence[int] = (1, 2),
-                 upsample_filters: Sequence[int] = (256, 256), bn_momentum: float = 0.1) -> None:
-        super().__init__()
-        self.blocks = nn.ModuleList()
-        self.deblocks = nn.ModuleList()
-        c = in_channels
-        for n, s, f, us, uf in zip(layer_nums, strides, filters, upsample_strides, upsample_filters):
-            layers = _conv_bn(c, f, s, bn_momentum)
-            for _ in range(n):
-                layers += _conv_bn(f, f, 1, bn_momentum)
-            self.blocks.append(nn.Sequential(*layers))
-            self.deblocks.append(nn.Sequential(nn.ConvTranspose2d(f, uf, us, stride=us, bias=False),
-                                               nn.BatchNorm2d(uf, eps=1e-3, momentum=bn_momentum), nn.ReLU()))
-            c = f
-        self.out_channels = sum(upsample_filters)
-        self.stride = math.prod(strides) // max(upsample_strides) if upsample_strides else 1
-
-    def forward(self, x: Tensor) -> Tensor:
-        ups = []
-        for block, deblock in zip(self.blocks, self.deblocks):
-            x = block(x)
-            ups.append(deblock(x))
-        return torch.cat(ups, dim=1)
 
 
 @HEADS.register("od")
@@ -78,7 +42,7 @@ class AnchorDetectionHead(Head):
 
     def __init__(self, in_channels: int, point_cloud_range: Sequence[float], class_names: Sequence[str] = ("VEHICLE", "PEDESTRIAN"),
                  anchors: Mapping[str, Mapping] | None = None, thresholds: Mapping[str, Sequence[float]] | None = None,
-                 bev_backbone: Mapping | None = None, score_threshold: float = 0.1, nms_iou: float = 0.1,
+                 bev_backbone: Mapping | bool | None = None, score_threshold: float = 0.1, nms_iou: float = 0.1,
                  pre_nms: int = 1000, max_boxes: int = 100, loss_weights: Sequence[float] = (1.0, 2.0, 0.2)) -> None:
         super().__init__()
         self.class_names = tuple(class_names)
@@ -91,9 +55,10 @@ class AnchorDetectionHead(Head):
         thr = {"VEHICLE": (0.6, 0.45), "PEDESTRIAN": (0.5, 0.35), **{k: tuple(v) for k, v in (thresholds or {}).items()}}
         self.thresholds = {i: thr.get(c, (0.6, 0.45)) for i, c in enumerate(self.class_names)}
         self.point_cloud_range = tuple(float(v) for v in point_cloud_range)
-        self.bev = BEVBackbone2D(in_channels, **(bev_backbone or {}))
+        # bev_backbone=False: the backbone's BEV map is final (PointPillars), use it as is
+        self.bev = nn.Identity() if bev_backbone is False else BEVBackbone2D(in_channels, **(bev_backbone or {}))
         self.num_anchors = sum(len(s.rotations) for s in self.specs)
-        c = self.bev.out_channels
+        c = in_channels if bev_backbone is False else self.bev.out_channels
         self.conv_cls = nn.Conv2d(c, self.num_anchors * len(self.class_names), 1)
         self.conv_box = nn.Conv2d(c, self.num_anchors * 7, 1)
         self.conv_dir = nn.Conv2d(c, self.num_anchors * 2, 1)
@@ -175,3 +140,87 @@ class AnchorDetectionHead(Head):
         dets = self.decode(outputs, batch)
         metrics.update([d["boxes"] for d in dets], [d["scores"] for d in dets], [d["labels"] for d in dets],
                        batch.boxes, batch.box_labels)
+
+
+@HEADS.register("od_voxel")
+class VoxelDetectionHead(Head):
+    """LidarMTL's anchor-free UNet3D-OD: per decoder voxel, class scores and a box regressed
+    from the voxel's mean point position p: (centre - p, log l, log w, log h, sin yaw, cos yaw).
+
+    A voxel is positive for the class of the box that contains p. Sigmoid focal loss over all
+    voxels (normalised by positives) and smooth L1 on the positives' boxes; decoding keeps
+    voxels above ``score_threshold`` and runs per-class rotated NMS.
+    """
+
+    task = "od"
+    requires = "voxel"
+
+    def __init__(self, in_channels: int = 16, class_names: Sequence[str] = ("VEHICLE", "PEDESTRIAN"),
+                 score_threshold: float = 0.2, nms_iou: float = 0.1, max_boxes: int = 100, pre_nms: int = 2000) -> None:
+        super().__init__()
+        self.class_names = tuple(class_names)
+        k = len(self.class_names)
+        self.cls = nn.Linear(in_channels, k)
+        self.reg = nn.Linear(in_channels, 8)
+        nn.init.constant_(self.cls.bias, -math.log((1 - 0.01) / 0.01))
+        self.score_threshold, self.nms_iou, self.max_boxes, self.pre_nms = score_threshold, nms_iou, max_boxes, pre_nms
+
+    def has_labels(self, batch: Batch) -> bool:
+        return len(batch.boxes) == batch.batch_size
+
+    def forward(self, features: Features) -> dict[str, Tensor]:
+        f = features.voxel.features
+        return {"cls": self.cls(f), "reg": self.reg(f)}
+
+    @staticmethod
+    def _reference(batch: Batch) -> tuple[Tensor, Tensor]:
+        return batch.voxels.features[:, :3], batch.voxels.indices[:, 0].long()
+
+    def _targets(self, batch: Batch):
+        from mtlfw.ops.boxes import points_in_boxes
+
+        p, frame = self._reference(batch)
+        cls = torch.full((p.shape[0],), -1, dtype=torch.long, device=p.device)
+        boxes = torch.zeros(p.shape[0], 7, device=p.device)
+        for i in range(batch.batch_size):
+            sel = torch.nonzero(frame == i).squeeze(1)
+            if sel.numel() == 0 or batch.boxes[i].shape[0] == 0:
+                continue
+            idx = points_in_boxes(p[sel], batch.boxes[i])
+            hit = idx >= 0
+            cls[sel[hit]] = batch.box_labels[i][idx[hit]]
+            boxes[sel[hit]] = batch.boxes[i][idx[hit]]
+        return cls, boxes
+
+    def loss(self, outputs: dict[str, Tensor], batch: Batch) -> Tensor:
+        cls, boxes = self._targets(batch)
+        pos = cls >= 0
+        npos = pos.sum().clamp(min=1).float()
+        onehot = F.one_hot(cls.clamp(min=0), len(self.class_names)).float() * pos[:, None]
+        loss = sigmoid_focal_loss(outputs["cls"], onehot).sum() / npos
+        if bool(pos.any()):
+            p, _ = self._reference(batch)
+            b = boxes[pos]
+            target = torch.cat([b[:, :3] - p[pos], torch.log(b[:, 3:6]), torch.sin(b[:, 6:7]), torch.cos(b[:, 6:7])], 1)
+            loss = loss + 2.0 * F.smooth_l1_loss(outputs["reg"][pos], target, beta=1 / 9, reduction="sum") / npos
+        return loss
+
+    @torch.no_grad()
+    def decode(self, outputs: dict[str, Tensor], batch: Batch) -> list[dict[str, Tensor]]:
+        p, frame = self._reference(batch)
+        scores, labels = torch.sigmoid(outputs["cls"]).max(dim=1)
+        r = outputs["reg"]
+        boxes = torch.cat([p + r[:, :3], torch.exp(r[:, 3:6].clamp(max=4)), torch.atan2(r[:, 6:7], r[:, 7:8])], 1)
+        out = []
+        for i in range(batch.batch_size):
+            keep = torch.nonzero((frame == i) & (scores >= self.score_threshold)).squeeze(1)
+            if keep.numel() > self.pre_nms:
+                keep = keep[torch.topk(scores[keep], self.pre_nms).indices]
+            kept = nms_rotated(boxes[keep], scores[keep], self.nms_iou, labels[keep])[: self.max_boxes]
+            out.append({"boxes": boxes[keep][kept], "scores": scores[keep][kept], "labels": labels[keep][kept]})
+        return out
+
+    def metrics(self, exact: bool = False) -> DetectionAP:
+        return DetectionAP(self.class_names)
+
+    update_metrics = AnchorDetectionHead.update_metrics

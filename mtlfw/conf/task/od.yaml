@@ -1,8 +1,5 @@
 # @package _global_
 # 3D object detection with the BEV anchor head (anchor sizes: mean box sizes per class)
-model:
-  backbone:
-    bev: true
 heads:
   od:
     name: od

@@ -1,0 +1,53 @@
+"""The 2D convolutional BEV backbone shared by the detection head and PointPillars
+(OpenPCDet's BaseBEVBackbone)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+
+def _conv_bn(cin: int, cout: int, stride: int = 1, momentum: float = 0.1) -> list[nn.Module]:
+    return [nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False), nn.BatchNorm2d(cout, eps=1e-3, momentum=momentum),
+            nn.ReLU()]
+
+
+class BEVBackbone2D(nn.Module):
+    """Two blocks of 3x3 convs (block 1: ``layer_nums[0] + 1`` convs at ``filters[0]``; block 2:
+    a stride-2 conv to ``filters[1]`` and ``layer_nums[1]`` more), each upsampled back to the
+    input stride (``upsample_strides``) to ``upsample_filters`` channels and concatenated.
+    ``bn_momentum`` 0.1 by default (OpenPCDet's 0.01 suits long schedules only)."""
+
+    def __init__(self, in_channels: int, layer_nums: Sequence[int] = (5, 5), strides: Sequence[int] = (1, 2),
+                 filters: Sequence[int] = (128, 256), upsample_strides: Sequence[int] = (1, 2),
+                 upsample_filters: Sequence[int] = (256, 256), bn_momentum: float = 0.1) -> None:
+        super().__init__()
+        self.blocks = nn.ModuleList()
+        self.deblocks = nn.ModuleList()
+        c = in_channels
+        for n, s, f, us, uf in zip(layer_nums, strides, filters, upsample_strides, upsample_filters):
+            layers = _conv_bn(c, f, s, bn_momentum)
+            for _ in range(n):
+                layers += _conv_bn(f, f, 1, bn_momentum)
+            self.blocks.append(nn.Sequential(*layers))
+            self.deblocks.append(nn.Sequential(nn.ConvTranspose2d(f, uf, us, stride=us, bias=False),
+                                               nn.BatchNorm2d(uf, eps=1e-3, momentum=bn_momentum), nn.ReLU()))
+            c = f
+        self.out_channels = sum(upsample_filters)
+        self.total_stride = math.prod(strides)
+
+    def forward(self, x: Tensor) -> Tensor:
+        h, w = x.shape[-2:]
+        if h % self.total_stride or w % self.total_stride:
+            raise ValueError(
+                f"BEV map of size {h}x{w} is not divisible by the 2D backbone's stride {self.total_stride}; choose a "
+                "point-cloud range and voxel size whose BEV grid (after the 3D encoder's stride) is a multiple of it"
+            )
+        ups = []
+        for block, deblock in zip(self.blocks, self.deblocks):
+            x = block(x)
+            ups.append(deblock(x))
+        return torch.cat(ups, dim=1)
