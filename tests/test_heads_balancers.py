@@ -103,7 +103,7 @@ def test_kendall_loss_and_gradient_on_log_variance():
 
 def test_model_build_errors():
     with pytest.raises(ValueError, match="needs 'voxel' features, but backbone 'unet3d' provides only \\['bev'\\]"):
-        MultiTaskModel({"name": "unet3d", "decoder": False}, {"fg": {"name": "fg"}})
+        MultiTaskModel({"name": "unet3d", "decoder": False, "bev": True}, {"fg": {"name": "fg"}})
     with pytest.raises(KeyError, match="unknown head 'fgg'.*Did you mean 'fg'"):
         MultiTaskModel({"name": "unet3d"}, {"fg": {"name": "fgg"}})
     with pytest.raises(ValueError, match="at least one head"):
