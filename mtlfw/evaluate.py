@@ -103,7 +103,8 @@ def _data_config(cfg: DictConfig, ckpt: Path) -> dict[str, Any]:
     return OmegaConf.to_container(cfg.data, resolve=True)  # type: ignore[return-value]
 
 
-def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
+def load_checkpoint(cfg: DictConfig, command: str):
+    """(module in eval mode, its data module, checkpoint path) for ``cfg.ckpt``, with plugins loaded."""
     from mtlfw.lit import MultiTaskLitModule
     from mtlfw.registry import DATASETS, load_plugins
     from mtlfw.train import register_builtin
@@ -112,10 +113,13 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
     load_plugins(cfg.get("plugins") or [])
     ckpt = Path(cfg.ckpt)
     if not ckpt.is_file():
-        raise SystemExit(f"evaluate: checkpoint {ckpt} not found")
-    module = MultiTaskLitModule.load_from_checkpoint(str(ckpt), map_location="cpu")
-    module.eval()
-    dm = DATASETS.build(_data_config(cfg, ckpt))
+        raise SystemExit(f"{command}: checkpoint {ckpt} not found")
+    module = MultiTaskLitModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
+    return module, DATASETS.build(_data_config(cfg, ckpt)), ckpt
+
+
+def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
+    module, dm, ckpt = load_checkpoint(cfg, "evaluate")
     heads = module.model.heads
     metrics = {t: h.metrics(exact=bool(cfg.exact)) for t, h in heads.items()}
     with torch.no_grad():

@@ -25,18 +25,9 @@ import mtlfw.resolvers  # noqa: F401
 def predict(cfg: DictConfig) -> Path:
     from mtlfw.data.batch import collate_frames
     from mtlfw.data.show import render_bev
-    from mtlfw.evaluate import _data_config
-    from mtlfw.lit import MultiTaskLitModule
-    from mtlfw.registry import DATASETS, load_plugins
-    from mtlfw.train import register_builtin
+    from mtlfw.evaluate import load_checkpoint
 
-    register_builtin()
-    load_plugins(cfg.get("plugins") or [])
-    ckpt = Path(cfg.ckpt)
-    if not ckpt.is_file():
-        raise SystemExit(f"predict: checkpoint {ckpt} not found")
-    module = MultiTaskLitModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
-    dm = DATASETS.build(_data_config(cfg, ckpt))
+    module, dm, ckpt = load_checkpoint(cfg, "predict")
     out_dir = Path(cfg.out_dir) if cfg.get("out_dir") else ckpt.parent / "predictions"
     out_dir.mkdir(parents=True, exist_ok=True)
     n = len(dm._val) if cfg.max_frames is None else min(len(dm._val), int(cfg.max_frames))
