@@ -29,8 +29,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from mtlfw import ops
+from mtlfw.backbones.unet3d import UNet3D
 from mtlfw.ops import native
-from mtlfw.ops.stacks import UNetStack
 
 FRONT_RANGE = (0.0, -40.0, -1.5, 70.4, 40.0, 4.0)
 FULL_RANGE = (-70.4, -70.4, -1.5, 70.4, 70.4, 4.0)
@@ -100,19 +100,19 @@ def _peak_child(q, lib, train, feats, coords, shape, threads):
     if lib == "spconv":
         import spconv.pytorch as m
 
-        net = UNetStack(m).eval()
+        net = UNet3D(bev=False, sparse_ops=m).eval()
 
         def make():
             return m.SparseConvTensor(feats, coords, list(shape), 1)
     else:
-        net = UNetStack(ops).train(train)
+        net = UNet3D(bev=False, sparse_ops=ops).train(train)
         feats = feats.clone().requires_grad_(train)
 
         def make():
             return ops.SparseTensor(feats, coords, shape, 1, validate=False)
     base = _status_kb("VmRSS")
     if train:
-        net(make()).features.sum().backward()
+        net(make()).voxel.features.sum().backward()
     else:
         with torch.no_grad():
             net(make())
@@ -239,8 +239,8 @@ def _row(data, layer, n, t, t_fb, t_map):
 
 
 def bench_unet(sp, name, feats, coords, shape, reps, rows):
-    ref = UNetStack(sp).eval() if sp else None
-    ours = UNetStack(ops).eval()
+    ref = UNet3D(bev=False, sparse_ops=sp).eval() if sp else None
+    ours = UNet3D(bev=False, sparse_ops=ops).eval()
     if ref is not None:
         ours.load_state_dict(ref.state_dict())
     fns = {"ours": lambda: _no_grad(ours, ops.SparseTensor(feats, coords, shape, 1, validate=False))}
@@ -251,16 +251,16 @@ def bench_unet(sp, name, feats, coords, shape, reps, rows):
     def maps_only():
         x = ops.SparseTensor(feats, coords, shape, 1, validate=False)
         ops.build_subm_map(x.indices, shape, (3, 3, 3))
-        for _ in range(3):
-            km = ops.build_conv_map(x.indices, x.spatial_shape, (3, 3, 3), (2, 2, 2), (1, 1, 1))
+        for pad in ((1, 1, 1), (1, 1, 1), (0, 1, 1)):  # UNet3D's three strided convs
+            km = ops.build_conv_map(x.indices, x.spatial_shape, (3, 3, 3), (2, 2, 2), pad)
             ops.build_subm_map(km.out_indices, km.out_spatial_shape, (3, 3, 3))
             x = ops.SparseTensor(feats[:0].new_zeros(km.out_indices.shape[0], 1), km.out_indices, km.out_spatial_shape, 1, validate=False)
     t_map = median_time(maps_only, reps)
-    train = UNetStack(ops).train()
+    train = UNet3D(bev=False, sparse_ops=ops).train()
     fg = feats.clone().requires_grad_(True)
-    t_fb = median_time(lambda: train(ops.SparseTensor(fg, coords, shape, 1, validate=False)).features.sum().backward(),
+    t_fb = median_time(lambda: train(ops.SparseTensor(fg, coords, shape, 1, validate=False)).voxel.features.sum().backward(),
                        max(2, reps // 2))
-    row = _row(name, "UNet3D stack", coords.shape[0], t, t_fb, t_map)
+    row = _row(name, "UNet3D (backbone)", coords.shape[0], t, t_fb, t_map)
     row["ours_peak_mb_fwd"] = peak_mb("ours", False, feats, coords, shape)
     if ref is not None:
         row["spconv_peak_mb_fwd"] = peak_mb("spconv", False, feats, coords, shape)

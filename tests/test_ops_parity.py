@@ -8,7 +8,7 @@ from ops_helpers import assert_same_sparse, random_sites, single_thread
 from torch import nn
 
 from mtlfw import ops
-from mtlfw.ops.stacks import UNetStack
+from mtlfw.backbones.unet3d import UNet3D
 
 sp = pytest.importorskip("spconv.pytorch")
 
@@ -65,26 +65,26 @@ def test_inverse_conv_matches_spconv():
 
 
 def _unet_pair(in_ch=4):
-    ref = UNetStack(sp, in_ch).eval()
+    ref = UNet3D(in_ch, bev=False, sparse_ops=sp).eval()
     for mod in ref.modules():  # non-trivial BN statistics so the check covers them
         if isinstance(mod, nn.BatchNorm1d):
             mod.running_mean.uniform_(-0.1, 0.1)
             mod.running_var.uniform_(0.5, 1.5)
             mod.weight.data.uniform_(0.5, 1.5)
-    ours = UNetStack(ops, in_ch).eval()
+    ours = UNet3D(in_ch, bev=False, sparse_ops=ops).eval()
     ours.load_state_dict(ref.state_dict())
     return ours, ref
 
 
-def test_unet_stack_matches_spconv_on_random_sites():
+def test_unet3d_backbone_matches_spconv_on_random_sites():
     shape = (21, 40, 36)
     idx = random_sites(6000, shape, 2)
     f = torch.randn(idx.shape[0], 4)
     ours, ref = _unet_pair()
     with torch.no_grad(), single_thread():
-        y_ref = ref(sp.SparseConvTensor(f, idx, list(shape), 2))
+        y_ref = ref(sp.SparseConvTensor(f, idx, list(shape), 2)).voxel
     with torch.no_grad():
-        y = ours(ops.SparseTensor(f, idx, shape, 2))
+        y = ours(ops.SparseTensor(f, idx, shape, 2)).voxel
     assert_same_sparse(y, y_ref)
 
 
@@ -105,9 +105,9 @@ def test_layers_and_unet_match_spconv_on_av2_sweeps(av2_sweeps):
         assert_same_sparse(y, y_ref)
     ours, ref = _unet_pair()
     with torch.no_grad(), single_thread():
-        y_ref = ref(sp.SparseConvTensor(f, v.coords, list(v.spatial_shape), 2))
+        y_ref = ref(sp.SparseConvTensor(f, v.coords, list(v.spatial_shape), 2)).voxel
     with torch.no_grad():
-        y = ours(v.to_sparse())
+        y = ours(v.to_sparse()).voxel
     assert_same_sparse(y, y_ref)
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import ModuleType
+
 import torch
 from torch import nn
 
@@ -13,30 +15,31 @@ BN_EPS = 1e-3
 
 
 def conv_block(cin: int, cout: int, kind: str, key: str, kernel=3, stride=1, padding=0,
-               bn_momentum: float = 0.1) -> ops.SparseSequential:
-    """conv (no bias) + BatchNorm1d + ReLU; ``kind`` is subm, spconv or inverse."""
+               bn_momentum: float = 0.1, m: ModuleType = ops) -> nn.Module:
+    """conv (no bias) + BatchNorm1d + ReLU; ``kind`` is subm, spconv or inverse; ``m`` the sparse
+    conv namespace (``mtlfw.ops``, or ``spconv.pytorch`` to build the same net on spconv)."""
     if kind == "subm":
-        conv = ops.SubMConv3d(cin, cout, kernel, bias=False, indice_key=key)
+        conv = m.SubMConv3d(cin, cout, kernel, bias=False, indice_key=key)
     elif kind == "spconv":
-        conv = ops.SparseConv3d(cin, cout, kernel, stride=stride, padding=padding, bias=False, indice_key=key)
+        conv = m.SparseConv3d(cin, cout, kernel, stride=stride, padding=padding, bias=False, indice_key=key)
     elif kind == "inverse":
-        conv = ops.SparseInverseConv3d(cin, cout, kernel, bias=False, indice_key=key)
+        conv = m.SparseInverseConv3d(cin, cout, kernel, bias=False, indice_key=key)
     else:
         raise ValueError(f"unknown conv kind {kind!r}")
-    return ops.SparseSequential(conv, nn.BatchNorm1d(cout, eps=BN_EPS, momentum=bn_momentum), nn.ReLU())
+    return m.SparseSequential(conv, nn.BatchNorm1d(cout, eps=BN_EPS, momentum=bn_momentum), nn.ReLU())
 
 
-class SparseBasicBlock(ops.SparseModule):
+class SparseBasicBlock(nn.Module):
     """Residual block of two submanifold 3x3x3 convs (OpenPCDet's SparseBasicBlock, no bias)."""
 
-    def __init__(self, channels: int, key: str, bn_momentum: float = 0.1) -> None:
+    def __init__(self, channels: int, key: str, bn_momentum: float = 0.1, m: ModuleType = ops) -> None:
         super().__init__()
-        self.conv1 = ops.SubMConv3d(channels, channels, 3, bias=False, indice_key=key)
+        self.conv1 = m.SubMConv3d(channels, channels, 3, bias=False, indice_key=key)
         self.bn1 = nn.BatchNorm1d(channels, eps=BN_EPS, momentum=bn_momentum)
-        self.conv2 = ops.SubMConv3d(channels, channels, 3, bias=False, indice_key=key)
+        self.conv2 = m.SubMConv3d(channels, channels, 3, bias=False, indice_key=key)
         self.bn2 = nn.BatchNorm1d(channels, eps=BN_EPS, momentum=bn_momentum)
 
-    def forward(self, x: ops.SparseTensor) -> ops.SparseTensor:
+    def forward(self, x):
         out = self.conv1(x)
         out = out.replace_feature(torch.relu(self.bn1(out.features)))
         out = self.conv2(out)
@@ -47,13 +50,14 @@ class _UpBlock(nn.Module):
     """OpenPCDet's UR block: lateral residual block, concat with the bottom-up features,
     a submanifold conv, a channel-reduction shortcut, then the inverse conv (or a final subm)."""
 
-    def __init__(self, cin: int, cout: int, subm_key: str, up: nn.Module, bn_momentum: float = 0.1) -> None:
+    def __init__(self, cin: int, cout: int, subm_key: str, up: nn.Module, bn_momentum: float = 0.1,
+                 m: ModuleType = ops) -> None:
         super().__init__()
-        self.lateral = SparseBasicBlock(cin, subm_key, bn_momentum)
-        self.merge = conv_block(2 * cin, cin, "subm", subm_key, bn_momentum=bn_momentum)
+        self.lateral = SparseBasicBlock(cin, subm_key, bn_momentum, m)
+        self.merge = conv_block(2 * cin, cin, "subm", subm_key, bn_momentum=bn_momentum, m=m)
         self.up = up
 
-    def forward(self, lateral: ops.SparseTensor, bottom: ops.SparseTensor) -> ops.SparseTensor:
+    def forward(self, lateral, bottom):
         x_trans = self.lateral(lateral)
         cat = torch.cat([bottom.features, x_trans.features], dim=1)
         x_m = self.merge(x_trans.replace_feature(cat))
@@ -71,6 +75,9 @@ class UNet3D(nn.Module):
     16, 16 with skip concatenation, submanifold convs and sparse inverse convs back to the
     input voxels. Every kernel 3x3x3, BatchNorm + ReLU, no conv bias.
 
+    ``sparse_ops``: the sparse conv namespace to build with, ``mtlfw.ops`` (default) or
+    ``spconv.pytorch``: the same network on spconv, for parity checks and benchmarks.
+
     ``bn_momentum``: BatchNorm running-statistics momentum (OpenPCDet uses 0.01 for long
     schedules; the default 0.1 settles within the few hundred steps of a short run).
 
@@ -84,32 +91,34 @@ class UNet3D(nn.Module):
     provides = ("voxel", "bev")
 
     def __init__(self, in_channels: int = 4, bev: bool = True, decoder: bool = True, bev_channels: int = 128,
-                 bn_momentum: float = 0.1, grid_shape: tuple[int, int, int] | None = None) -> None:
+                 bn_momentum: float = 0.1, grid_shape: tuple[int, int, int] | None = None,
+                 sparse_ops: ModuleType = ops) -> None:
         super().__init__()
         self.in_channels = in_channels
         self.grid_shape = tuple(grid_shape) if grid_shape is not None else None
+        m = sparse_ops
 
         def blk(cin, cout, kind, key, **kw):
-            return conv_block(cin, cout, kind, key, bn_momentum=bn_momentum, **kw)
+            return conv_block(cin, cout, kind, key, bn_momentum=bn_momentum, m=m, **kw)
 
         self.conv_input = blk(in_channels, 16, "subm", "subm1")
         self.conv1 = blk(16, 16, "subm", "subm1")
-        self.conv2 = ops.SparseSequential(blk(16, 32, "spconv", "spconv2", stride=2, padding=1),
-                                          blk(32, 32, "subm", "subm2"), blk(32, 32, "subm", "subm2"))
-        self.conv3 = ops.SparseSequential(blk(32, 64, "spconv", "spconv3", stride=2, padding=1),
-                                          blk(64, 64, "subm", "subm3"), blk(64, 64, "subm", "subm3"))
-        self.conv4 = ops.SparseSequential(blk(64, 64, "spconv", "spconv4", stride=2, padding=(0, 1, 1)),
-                                          blk(64, 64, "subm", "subm4"), blk(64, 64, "subm", "subm4"))
+        self.conv2 = m.SparseSequential(blk(16, 32, "spconv", "spconv2", stride=2, padding=1),
+                                        blk(32, 32, "subm", "subm2"), blk(32, 32, "subm", "subm2"))
+        self.conv3 = m.SparseSequential(blk(32, 64, "spconv", "spconv3", stride=2, padding=1),
+                                        blk(64, 64, "subm", "subm3"), blk(64, 64, "subm", "subm3"))
+        self.conv4 = m.SparseSequential(blk(64, 64, "spconv", "spconv4", stride=2, padding=(0, 1, 1)),
+                                        blk(64, 64, "subm", "subm4"), blk(64, 64, "subm", "subm4"))
         self.has_bev = bev
         self.has_decoder = decoder
         if bev:
             self.conv_out = blk(64, bev_channels, "spconv", "spconv_down2", kernel=(3, 1, 1), stride=(2, 1, 1))
             self.bev_channels = bev_channels
         if decoder:
-            self.up4 = _UpBlock(64, 64, "subm4", blk(64, 64, "inverse", "spconv4"), bn_momentum)
-            self.up3 = _UpBlock(64, 32, "subm3", blk(64, 32, "inverse", "spconv3"), bn_momentum)
-            self.up2 = _UpBlock(32, 16, "subm2", blk(32, 16, "inverse", "spconv2"), bn_momentum)
-            self.up1 = _UpBlock(16, 16, "subm1", blk(16, 16, "subm", "subm1"), bn_momentum)
+            self.up4 = _UpBlock(64, 64, "subm4", blk(64, 64, "inverse", "spconv4"), bn_momentum, m)
+            self.up3 = _UpBlock(64, 32, "subm3", blk(64, 32, "inverse", "spconv3"), bn_momentum, m)
+            self.up2 = _UpBlock(32, 16, "subm2", blk(32, 16, "inverse", "spconv2"), bn_momentum, m)
+            self.up1 = _UpBlock(16, 16, "subm1", blk(16, 16, "subm", "subm1"), bn_momentum, m)
         self.voxel_channels = 16 if decoder else None
         self.provides = tuple(k for k, on in (("voxel", decoder), ("bev", bev)) if on)
 
@@ -127,7 +136,7 @@ class UNet3D(nn.Module):
             raise ValueError(f"UNet3D: grid depth {self.grid_shape[0]} is too small for the BEV branch")
         return self.bev_channels * d
 
-    def forward(self, x: ops.SparseTensor) -> Features:
+    def forward(self, x) -> Features:
         x = self.conv_input(x)
         x1 = self.conv1(x)
         x2 = self.conv2(x1)
