@@ -70,7 +70,8 @@ def _unet_pair(in_ch=4):
         if isinstance(mod, nn.BatchNorm1d):
             mod.running_mean.uniform_(-0.1, 0.1)
             mod.running_var.uniform_(0.5, 1.5)
-            mod.weight.data.uniform_(0.5, 1.5)
+            if mod.affine:
+                mod.weight.data.uniform_(0.5, 1.5)
     ours = UNet3D(in_ch, bev=False, sparse_ops=ops).eval()
     ours.load_state_dict(ref.state_dict())
     return ours, ref

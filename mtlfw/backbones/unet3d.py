@@ -78,6 +78,8 @@ class UNet3D(nn.Module):
     ``sparse_ops``: the sparse conv namespace to build with, ``mtlfw.ops`` (default) or
     ``spconv.pytorch``: the same network on spconv, for parity checks and benchmarks.
 
+    ``input_norm``: standardise the input voxel features with a (non-affine) BatchNorm first.
+
     ``bn_momentum``: BatchNorm running-statistics momentum (OpenPCDet uses 0.01 for long
     schedules; the default 0.1 settles within the few hundred steps of a short run).
 
@@ -92,7 +94,7 @@ class UNet3D(nn.Module):
 
     def __init__(self, in_channels: int = 4, bev: bool = True, decoder: bool = True, bev_channels: int = 128,
                  bn_momentum: float = 0.1, grid_shape: tuple[int, int, int] | None = None,
-                 sparse_ops: ModuleType = ops) -> None:
+                 sparse_ops: ModuleType = ops, input_norm: bool = True) -> None:
         super().__init__()
         self.in_channels = in_channels
         self.grid_shape = tuple(grid_shape) if grid_shape is not None else None
@@ -101,6 +103,9 @@ class UNet3D(nn.Module):
         def blk(cin, cout, kind, key, **kw):
             return conv_block(cin, cout, kind, key, bn_momentum=bn_momentum, m=m, **kw)
 
+        # standardise the raw voxel features (x, y, z, intensity, ...) so that z, whose range is
+        # a few metres against tens for x and y, is not drowned out in the first layer
+        self.input_norm = nn.BatchNorm1d(in_channels, eps=BN_EPS, momentum=bn_momentum, affine=False) if input_norm else None
         self.conv_input = blk(in_channels, 16, "subm", "subm1")
         self.conv1 = blk(16, 16, "subm", "subm1")
         self.conv2 = m.SparseSequential(blk(16, 32, "spconv", "spconv2", stride=2, padding=1),
@@ -137,6 +142,8 @@ class UNet3D(nn.Module):
         return self.bev_channels * d
 
     def forward(self, x) -> Features:
+        if self.input_norm is not None:
+            x = x.replace_feature(self.input_norm(x.features))
         x = self.conv_input(x)
         x1 = self.conv1(x)
         x2 = self.conv2(x1)
@@ -158,6 +165,8 @@ def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:
 
 
 @BACKBONES.register("lidarbev")
-def lidarbev(in_channels: int = 4, bn_momentum: float = 0.1, grid_shape=None, bev_channels: int = 128) -> UNet3D:
+def lidarbev(in_channels: int = 4, bn_momentum: float = 0.1, grid_shape=None, bev_channels: int = 128,
+             input_norm: bool = True) -> UNet3D:
     """LidarBEV: the UNet3D encoder and its BEV branch, no decoder (detection only)."""
-    return UNet3D(in_channels, bev=True, decoder=False, bev_channels=bev_channels, bn_momentum=bn_momentum, grid_shape=grid_shape)
+    return UNet3D(in_channels, bev=True, decoder=False, bev_channels=bev_channels, bn_momentum=bn_momentum,
+                  grid_shape=grid_shape, input_norm=input_norm)

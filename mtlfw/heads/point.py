@@ -107,9 +107,17 @@ class PartLocationHead(PointHead):
 
 @HEADS.register("gh")
 class GroundHeightHead(PointHead):
-    """Ground height regression per point (metres, ego frame); L1 loss; NaN = ignore."""
+    """Ground height regression per point (metres, ego frame); L1 loss; NaN = ignore.
+
+    The layer starts at zero, i.e. at the ego's ground plane (z = 0), and learns the terrain
+    from there instead of from a random offset."""
 
     task = "gh"
+
+    def __init__(self, in_channels: int = 16) -> None:
+        super().__init__(in_channels)
+        torch.nn.init.zeros_(self.fc.weight)
+        torch.nn.init.zeros_(self.fc.bias)
 
     def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
         pred, y, _ = self.targets(outputs, batch)
