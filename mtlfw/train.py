@@ -108,12 +108,12 @@ def train(cfg: DictConfig) -> float | None:
     elapsed = time.perf_counter() - t0
     metrics = {k: float(v) for k, v in module.final_metrics.items()}
     if trainer.is_global_zero:
-        overrides = list(OmegaConf.select(cfg, "hydra.overrides.task", default=[]) or [])
+        overrides: list[str] = []
         try:
             from hydra.core.hydra_config import HydraConfig
 
             overrides = list(HydraConfig.get().overrides.task)
-        except ValueError:
+        except ValueError:  # called without Hydra (tests, notebooks)
             pass
         (out / "metrics.json").write_text(json.dumps({"metrics": metrics, "overrides": overrides, "fit_seconds": elapsed,
                                                       "parameters": n_params}, indent=2))
