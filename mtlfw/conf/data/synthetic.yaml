@@ -1,6 +1,6 @@
 # the embedded synthetic LiDAR world (generated on first use, cached under ~/.cache/mtlfw)
 name: synthetic
-train_frames: 24
+train_frames: 48
 val_frames: 4
 beams: 64
 seed: 0
