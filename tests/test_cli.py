@@ -170,7 +170,7 @@ def test_params_command_reports_unet3d_count():
         cfg = compose("train", overrides=["+task=all"])
     rows = report(cfg)
     assert rows["backbone (unet3d)"] == 1_897_952
-    assert rows["total"] == 1_897_952 + 4 * 17 + 3 * 17  # four 16->1 heads and the 16->3 IP head
+    assert rows["total"] == 1_897_952 + 3 * 17 + 18 + 3 * 17  # FG, DA, GC 16->1; GH (16+z)->1; IP 16->3
 
 
 @pytest.mark.av2

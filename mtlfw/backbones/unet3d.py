@@ -142,6 +142,7 @@ class UNet3D(nn.Module):
         return self.bev_channels * d
 
     def forward(self, x) -> Features:
+        inputs = x
         if self.input_norm is not None:
             x = x.replace_feature(self.input_norm(x.features))
         x = self.conv_input(x)
@@ -149,7 +150,7 @@ class UNet3D(nn.Module):
         x2 = self.conv2(x1)
         x3 = self.conv3(x2)
         x4 = self.conv4(x3)
-        feats = Features(encoder=x4)
+        feats = Features(encoder=x4, inputs=inputs)
         if self.has_bev:
             feats.bev = ops.height_compression(self.conv_out(x4))
         if self.has_decoder:

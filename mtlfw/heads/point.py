@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
+from mtlfw.backbones.base import Features
 from mtlfw.data.batch import Batch
 from mtlfw.heads.base import PointHead, sigmoid_focal_loss
 from mtlfw.metrics import BinarySegmentationMetrics, GroundHeightMetrics, PartLocationMetrics
@@ -109,15 +110,28 @@ class PartLocationHead(PointHead):
 class GroundHeightHead(PointHead):
     """Ground height regression per point (metres, ego frame); L1 loss; NaN = ignore.
 
-    The layer starts at zero, i.e. at the ego's ground plane (z = 0), and learns the terrain
-    from there instead of from a random offset."""
+    The 1x1x1 layer sees the decoder features and, with ``use_height`` (default), the voxel's
+    mean point height z: for ground returns the answer is z itself, which the deep features
+    alone carry only after long training. The layer starts at zero, i.e. at the ego's ground
+    plane (z = 0), and learns the terrain from there instead of from a random offset."""
 
     task = "gh"
 
-    def __init__(self, in_channels: int = 16) -> None:
+    def __init__(self, in_channels: int = 16, use_height: bool = True) -> None:
+        self.use_height = use_height
         super().__init__(in_channels)
+        if use_height:
+            self.fc = nn.Linear(in_channels + 1, 1)
         torch.nn.init.zeros_(self.fc.weight)
         torch.nn.init.zeros_(self.fc.bias)
+
+    def forward(self, features: Features) -> Tensor:
+        f = features.voxel.features
+        if self.use_height:
+            if features.inputs is None:
+                raise ValueError("gh head with use_height=True needs Features.inputs (the voxel tensor) from the backbone")
+            f = torch.cat([f, features.inputs.features[:, 2:3]], dim=1)
+        return self.fc(f)
 
     def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
         pred, y, _ = self.targets(outputs, batch)
