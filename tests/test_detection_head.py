@@ -95,6 +95,22 @@ def test_composition_errors():
         MultiTaskModel({"name": "lidarbev", "grid_shape": [8, 400, 352]}, {"od": {"name": "od", "point_cloud_range": PCR}})
 
 
+def _fit_and_decode(model, batch, steps):
+    """Adam steps on one batch; returns the losses and the eval-mode detections of frame 0."""
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(steps):
+        loss = model.losses(model(batch), batch)["od"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    model.eval()
+    with torch.no_grad():
+        det = model.heads["od"].decode(model(batch)["od"], batch)[0]
+    return losses, det
+
+
 def test_head_overfits_one_frame(batch):
     """The whole detection path learns: 40 Adam steps on one frame bring the loss down and
     put decoded boxes on the ground truth (measured: loss 3.9 -> 0.6, best BEV IoU up to 0.8)."""
@@ -103,19 +119,8 @@ def test_head_overfits_one_frame(batch):
     torch.manual_seed(0)
     register_builtin()
     model = MultiTaskModel({"name": "lidarbev", "grid_shape": grid_shape(PCR, VOX)}, {"od": {"name": "od", "point_cloud_range": PCR}})
-    head = model.heads["od"]
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    losses = []
-    for _ in range(40):
-        loss = head.loss(model(batch)["od"], batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+    losses, det = _fit_and_decode(model, batch, 40)
     assert losses[-1] < 0.3 * losses[0], losses
-    model.eval()
-    with torch.no_grad():
-        det = head.decode(model(batch)["od"], batch)[0]
     assert det["boxes"].shape[0] > 0
     best = box_iou_bev(det["boxes"], batch.boxes[0]).max(dim=0).values
     assert (best >= 0.5).sum() >= 2, best
@@ -133,18 +138,8 @@ def test_pointpillars_and_voxel_head_train_and_decode(batch):
     vox = MultiTaskModel({"name": "unet3d", "grid_shape": grid_shape(PCR, VOX)}, {"od": {"name": "od_voxel"}})
     assert vox.backbone.has_bev is False  # no head needs the BEV branch
     for model in (pp, vox):
-        opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-        losses = []
-        for _ in range(25):
-            loss = model.losses(model(batch), batch)["od"]
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(loss.item())
+        losses, det = _fit_and_decode(model, batch, 25)
         assert losses[-1] < 0.6 * losses[0], losses
-        model.eval()
-        with torch.no_grad():
-            det = model.heads["od"].decode(model(batch)["od"], batch)[0]
         assert det["boxes"].ndim == 2 and det["boxes"].shape[1] == 7 and torch.all(det["scores"][:-1] >= det["scores"][1:])
     with pytest.raises(ValueError, match="must be divisible by the 2D backbone's stride 8"):
         MultiTaskModel({"name": "pointpillars", "point_cloud_range": PCR, "pillar_size": [0.16, 0.16]},
