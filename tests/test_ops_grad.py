@@ -170,3 +170,26 @@ def test_small_sparse_network_trains_on_cpu():
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.3 * losses[0], losses
+
+
+def test_sparse_training_is_bitwise_reproducible():
+    """Gradients are sums in a fixed order (static row ranges for the weight gradient), so the
+    same steps give the same weights whatever the thread timing."""
+    g = torch.Generator().manual_seed(3)
+    shape = (8, 40, 40)
+    idx = random_sites(6000, shape, 2, g)
+    feats = torch.randn(idx.shape[0], 8, generator=g)
+
+    def run():
+        torch.manual_seed(0)
+        net = ops.SparseSequential(ops.SubMConv3d(8, 32, 3, bias=False), nn.ReLU(), ops.SparseConv3d(32, 64, 3, 2, 1, bias=False))
+        opt = torch.optim.SGD(net.parameters(), lr=0.1)
+        for _ in range(3):
+            loss = net(ops.SparseTensor(feats, idx, shape, 2)).features.square().mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        return [p.detach().clone() for p in net.parameters()]
+
+    a, b = run(), run()
+    assert all(torch.equal(x, y) for x, y in zip(a, b))

@@ -134,7 +134,9 @@ DEFINE_WBLOCK(1, 1)
 static void wgrad_rows(const job_t *J) {
     const int64_t cin = J->cin, cout = J->cout, K = J->k;
     const float *xs[TILE], *gs[TILE];
-    for (int64_t t0 = take_tile(J); t0 < J->row1; t0 = take_tile(J)) {
+    /* a static row range per thread: each thread's partial sum always covers the same rows,
+     * so the weight gradient is bitwise reproducible whatever the thread timing */
+    for (int64_t t0 = J->row0; t0 < J->row1; t0 += TILE) {
         const int64_t t1 = t0 + TILE < J->row1 ? t0 + TILE : J->row1;
         for (int64_t k = 0; k < K; ++k) {
             int cnt = 0;
@@ -175,10 +177,16 @@ static void run(job_t *base, int nthreads, int64_t n_rows, void *(*fn)(void *), 
     job_t jobs[MAX_THREADS];
     pthread_t th[MAX_THREADS];
     int64_t next_tile = 0;
+    const int64_t per = ((n_rows + nthreads - 1) / nthreads + TILE - 1) / TILE * TILE;
     for (int t = 0; t < nthreads; ++t) {
         jobs[t] = *base;
-        jobs[t].row0 = 0;
-        jobs[t].row1 = n_rows;
+        if (gw_bufs) {  /* weight gradient: static ranges (reproducible sums) */
+            jobs[t].row0 = t * per < n_rows ? t * per : n_rows;
+            jobs[t].row1 = (t + 1) * per < n_rows ? (t + 1) * per : n_rows;
+        } else {  /* forward: dynamic tiles; every output row is computed whole by one thread */
+            jobs[t].row0 = 0;
+            jobs[t].row1 = n_rows;
+        }
         jobs[t].next_tile = &next_tile;
         if (gw_bufs) jobs[t].gw = gw_bufs + (int64_t)t * base->k * base->cin * base->cout;
     }
