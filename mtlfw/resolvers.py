@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import math
-
 from omegaconf import OmegaConf
 
 
 def grid_shape(point_cloud_range, voxel_size) -> list[int]:
     """(D, H, W) voxel grid of a range and voxel size, as mtlfw.ops.Voxelizer computes it."""
-    pcr, vs = list(point_cloud_range), list(voxel_size)
-    x, y, z = (math.ceil(round((pcr[i + 3] - pcr[i]) / vs[i], 6)) for i in range(3))
+    from mtlfw.ops.voxelize import grid_cells
+
+    x, y, z = grid_cells(list(point_cloud_range), list(voxel_size))
     return [z, y, x]
 
 

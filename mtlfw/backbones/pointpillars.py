@@ -13,6 +13,7 @@ from mtlfw import ops
 from mtlfw.backbones.base import Features
 from mtlfw.backbones.bev2d import BEVBackbone2D
 from mtlfw.data.batch import Batch
+from mtlfw.ops.voxelize import grid_cells
 from mtlfw.registry import BACKBONES
 
 
@@ -40,8 +41,8 @@ class PointPillars(nn.Module):
         super().__init__()
         self.pcr = tuple(float(v) for v in point_cloud_range)
         self.pillar_size = (float(pillar_size[0]), float(pillar_size[1]))
-        self.grid = (math.ceil(round((self.pcr[4] - self.pcr[1]) / self.pillar_size[1], 6)),
-                     math.ceil(round((self.pcr[3] - self.pcr[0]) / self.pillar_size[0], 6)))  # (H: y, W: x)
+        nx, ny = grid_cells(self.pcr, self.pillar_size)
+        self.grid = (ny, nx)  # (H: y, W: x)
         self.in_channels = in_channels
         self.pfn = nn.Linear(in_channels + 5, pfn_channels, bias=False)
         self.pfn_bn = nn.BatchNorm1d(pfn_channels, eps=1e-3, momentum=bn_momentum)

@@ -13,17 +13,11 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+import torch
 from PIL import Image, ImageDraw
 
 from mtlfw.data.frame import Frame
-
-
-def _corners(boxes: np.ndarray) -> np.ndarray:
-    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-    hl, hw = boxes[:, 3] / 2, boxes[:, 4] / 2
-    xs = np.stack([hl, -hl, -hl, hl], 1)
-    ys = np.stack([hw, hw, -hw, -hw], 1)
-    return np.stack([boxes[:, None, 0] + xs * c[:, None] - ys * s[:, None], boxes[:, None, 1] + xs * s[:, None] + ys * c[:, None]], -1)
+from mtlfw.ops.boxes import box_corners_bev
 
 
 def _viridis(v: np.ndarray) -> np.ndarray:
@@ -63,7 +57,7 @@ def render_bev(frame: Frame, extent: float = 60.0, px_per_m: float = 6.0, pred_b
         for boxes, colour in ((frame.boxes, (255, 255, 255)), (pred_boxes, (255, 220, 0))):
             if boxes is None or len(boxes) == 0:
                 continue
-            for poly in _corners(np.asarray(boxes, np.float64)):
+            for poly in box_corners_bev(torch.as_tensor(np.asarray(boxes, np.float64))).numpy():
                 xy = [((extent - py) * px_per_m, (extent - px) * px_per_m) for px, py in poly]
                 draw.polygon(xy, outline=colour)
                 draw.line([xy[0], xy[3]], fill=(255, 0, 0))  # front edge

@@ -36,6 +36,14 @@ class Voxels:
         return SparseTensor(self.features, self.coords, self.spatial_shape, self.batch_size, validate=False)
 
 
+def grid_cells(point_cloud_range: Sequence[float], cell_size: Sequence[float]) -> tuple[int, ...]:
+    """Cells per axis of a range: ``ceil((max - min) / size)``, rounded first so that
+    70.4 / 0.1 is 704 cells, not 705. ``cell_size`` may cover the first 2 or all 3 axes (x, y, z)."""
+    return tuple(
+        math.ceil(round((point_cloud_range[i + 3] - point_cloud_range[i]) / cell_size[i], 6)) for i in range(len(cell_size))
+    )
+
+
 class Voxelizer:
     """Mean voxelization over a point-cloud range.
 
@@ -74,10 +82,7 @@ class Voxelizer:
         self.point_cloud_range = tuple(float(v) for v in point_cloud_range)
         self.max_voxels = max_voxels
         self.max_points_per_voxel = max_points_per_voxel
-        # rounding first so that 70.4 / 0.1 is 704 cells, not 705
-        self.grid_size = tuple(
-            math.ceil(round((point_cloud_range[i + 3] - point_cloud_range[i]) / voxel_size[i], 6)) for i in range(3)
-        )  # (x, y, z)
+        self.grid_size = grid_cells(point_cloud_range, voxel_size)  # (x, y, z)
         self.spatial_shape = (self.grid_size[2], self.grid_size[1], self.grid_size[0])  # (D, H, W)
 
     def __call__(self, points: Tensor | Sequence[Tensor], batch_idx: Tensor | None = None) -> Voxels:
