@@ -32,30 +32,9 @@ def _run(args, env_extra=None, timeout=600, module="mtlfw.train"):
     return res
 
 
-def _gh_mae_on_training_frames(module, dm):
-    import torch
-
-    from mtlfw.data.batch import collate_frames
-
-    module.eval()
-    se, n = 0.0, 0
-    with torch.no_grad():
-        for i in range(len(dm.train_set)):
-            b = collate_frames([dm.val_tf(dm.train_set[i], None)], dm.voxelizer)
-            p, y = module.model.predict(b)["gh"], b.labels["gh"]
-            ok = torch.isfinite(p) & torch.isfinite(y)
-            se += float((p[ok] - y[ok]).abs().sum())
-            n += int(ok.sum())
-    module.train()
-    return se / n
-
-
 def test_training_improves_fg_ap_and_gh_rmse(tmp_path, cache_dir):
-    """FG AP rises on held-out frames; GH (whose head starts at the ego's ground plane) is
-    learnt on the training frames. Measured: FG AP 0.04 -> 0.3+ held out; GH MAE on the
-    training frames (the L1 the head minimises) 0.215 -> 0.195 m with augmentation (without
-    it, 0.217 -> 0.152). On held-out worlds GH does not yet beat the plane after so short a
-    run (see the README): the weak spot of the short preset."""
+    """FG AP and GH RMSE improve on held-out worlds, and GH beats the ego ground-plane baseline
+    there. Measured: FG AP 0.04 -> 0.81; GH RMSE 30.5 -> 14.0 cm vs 19.9 cm for the plane."""
     import lightning as L
 
     from mtlfw.lit import MultiTaskLitModule
@@ -75,14 +54,11 @@ def test_training_improves_fg_ap_and_gh_rmse(tmp_path, cache_dir):
     trainer = L.Trainer(**OmegaConf.to_container(cfg.trainer), logger=False, enable_checkpointing=False)
     trainer.validate(module, datamodule=dm, verbose=False)
     before = dict(module.final_metrics)
-    gh_before = _gh_mae_on_training_frames(module, dm)
     trainer.fit(module, datamodule=dm)
     after = module.final_metrics
-    gh_after = _gh_mae_on_training_frames(module, dm)
     assert after["val/fg/ap"] > before["val/fg/ap"] + 0.2, (before, after)
-    assert gh_after < 0.95 * gh_before, (gh_before, gh_after)
-    # the untrained GH head is exactly the ground-plane baseline
-    assert before["val/gh/rmse_all"] == pytest.approx(before["val/gh/plane_rmse_all"])
+    assert after["val/gh/rmse_all"] < 0.7 * before["val/gh/rmse_all"], (before, after)
+    assert after["val/gh/rmse_all"] < 0.8 * after["val/gh/plane_rmse_all"], after
 
 
 def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):

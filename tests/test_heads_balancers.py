@@ -44,18 +44,46 @@ def test_focal_loss_matches_hand_computation_and_ignores():
     assert math.isnan(dec[4])
 
 
-def test_bce_heads_and_gh_l1_and_ip_on_foreground_only():
+def test_bce_heads_and_gh_l1():
     da = DrivableAreaHead()
     b = _batch([0, 1, 1], {"da": torch.tensor([1, 0, -1])}, 2)
     out = torch.tensor([[1.0], [-1.0]])
     expected = F.binary_cross_entropy_with_logits(torch.tensor([1.0, -1.0]), torch.tensor([1.0, 0.0]))
     assert da.loss(out, b).item() == pytest.approx(expected.item())
 
-    gh = GroundHeightHead()
     b = _batch([0, 1, 1, -1], {"gh": torch.tensor([0.5, -0.2, float("nan"), 3.0])}, 2)
+    b.points[:, 2] = torch.tensor([1.0, 0.4, 2.0, 3.0])
     out = torch.tensor([[0.0], [0.1]])
-    assert gh.loss(out, b).item() == pytest.approx((0.5 + 0.3) / 2)
+    # absolute: the output is the ground height
+    assert GroundHeightHead(param="absolute").loss(out, b).item() == pytest.approx((0.5 + 0.3) / 2)
+    # local, one window: per voxel logits over (own z, lowest return, plane), correction, lowest return
+    gh = GroundHeightHead(ground_windows=(1,))
+    out = torch.tensor([[20.0, 0.0, 0.0, 0.1, 0.3],  # voxel 0: own z + 0.1
+                        [0.0, 0.0, 0.0, 0.0, -0.5]])  # voxel 1: mean of (z, -0.5, 0)
+    dec = gh.decode(out, b)
+    assert dec[:3].tolist() == pytest.approx([1.1, (0.4 - 0.5) / 3, (2.0 - 0.5) / 3], abs=1e-6) and math.isnan(dec[3])
+    assert gh.loss(out, b).item() == pytest.approx((abs(1.1 - 0.5) + abs(-0.1 / 3 + 0.2)) / 2, rel=1e-5)
+    with pytest.raises(ValueError, match="gh head: param='relative'; expected one of"):
+        GroundHeightHead(param="relative")
 
+
+def test_lowest_in_neighbourhood_matches_brute_force():
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.cat([torch.rand(400, 2, generator=g) * 20 - 5, torch.randn(400, 1, generator=g)], 1)
+    frame = torch.randint(0, 2, (400,), generator=g)
+    got = ops.lowest_in_neighbourhood(xyz, frame, 1.6, (1, 3, 5))
+    cell = torch.floor(xyz[:, :2] / 1.6).long()
+    for i in range(400):
+        cheb = (cell - cell[i]).abs().max(dim=1).values
+        for j, k in enumerate((1, 3, 5)):
+            near = (frame == frame[i]) & (cheb <= k // 2)
+            assert got[i, j].item() == xyz[near, 2].min().item()
+    assert (got[:, 0] >= got[:, 1]).all() and (got[:, 1] >= got[:, 2]).all() and (got[:, 0] <= xyz[:, 2]).all()
+    with pytest.raises(ValueError, match="windows must be odd"):
+        ops.lowest_in_neighbourhood(xyz, frame, 1.6, (2,))
+
+
+def test_ip_bce_on_foreground_only():
     ip = PartLocationHead()
     nan3 = [float("nan")] * 3
     b = _batch([0, 1], {"ip": torch.tensor([[0.2, 0.5, 0.9], nan3])}, 2)

@@ -6,9 +6,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mtlfw import ops
 from mtlfw.backbones.base import Features
 from mtlfw.data.batch import Batch
-from mtlfw.heads.base import PointHead, sigmoid_focal_loss
+from mtlfw.heads.base import PointHead, sigmoid_focal_loss, to_points
 from mtlfw.metrics import BinarySegmentationMetrics, GroundHeightMetrics, PartLocationMetrics
 from mtlfw.registry import HEADS
 
@@ -110,28 +111,69 @@ class PartLocationHead(PointHead):
 class GroundHeightHead(PointHead):
     """Ground height regression per point (metres, ego frame); L1 loss; NaN = ignore.
 
-    The 1x1x1 layer sees the decoder features and, with ``use_height`` (default), the voxel's
-    mean point height z: for ground returns the answer is z itself, which the deep features
-    alone carry only after long training. The layer starts at zero, i.e. at the ego's ground
-    plane (z = 0), and learns the terrain from there instead of from a random offset."""
+    ``param="local"`` (default): a point's ground height is a learnt blend of references plus a
+    correction, ``sum_k softmax(a)_k c_k + d``. The references are the point's own z (right
+    for ground returns), the lowest return within ``ground_windows`` x ``ground_windows``
+    BEV cells of ``ground_cell`` metres around it (the local ground under a car or a wall),
+    and 0, the ego's ground plane (the fallback where little is seen). The 1x1x1 layer reads
+    the decoder features and the voxel's height above each local lowest return and gives the
+    blend's logits a and the correction d. Every reference is translation-invariant, so what
+    is learnt on one world carries to the next; the layer starts at zero (a uniform blend).
+
+    ``param="absolute"``: the layer regresses the ground height itself from the decoder
+    features and (``use_height``) the voxel's mean z, starting at zero (the ego's plane).
+
+    The head's output tensor carries, after the layer's channels, the local lowest returns
+    it used (constants), so that loss and decoding need nothing but outputs and batch.
+    """
 
     task = "gh"
+    PARAMS = ("local", "absolute")
 
-    def __init__(self, in_channels: int = 16, use_height: bool = True) -> None:
-        self.use_height = use_height
+    def __init__(self, in_channels: int = 16, param: str = "local", use_height: bool = True, ground_cell: float = 1.6,
+                 ground_windows: tuple[int, ...] = (1, 3, 5)) -> None:
+        if param not in self.PARAMS:
+            raise ValueError(f"gh head: param={param!r}; expected one of {list(self.PARAMS)}")
+        self.param = param
+        self.use_height = use_height and param == "absolute"
+        self.ground_cell, self.ground_windows = float(ground_cell), tuple(int(k) for k in ground_windows)
+        k = len(self.ground_windows)
+        # local: logits over (own z, k lowest returns, plane) and the correction
+        self.out_channels = k + 3 if param == "local" else 1
         super().__init__(in_channels)
-        if use_height:
-            self.fc = nn.Linear(in_channels + 1, 1)
+        extra = k if param == "local" else int(self.use_height)
+        self.fc = nn.Linear(in_channels + extra, self.out_channels)
         torch.nn.init.zeros_(self.fc.weight)
         torch.nn.init.zeros_(self.fc.bias)
 
     def forward(self, features: Features) -> Tensor:
         f = features.voxel.features
-        if self.use_height:
-            if features.inputs is None:
-                raise ValueError("gh head with use_height=True needs Features.inputs (the voxel tensor) from the backbone")
-            f = torch.cat([f, features.inputs.features[:, 2:3]], dim=1)
-        return self.fc(f)
+        if self.param == "absolute" and not self.use_height:
+            return self.fc(f)
+        if features.inputs is None:
+            raise ValueError(f"gh head (param={self.param!r}) needs Features.inputs (the voxel tensor) from the backbone")
+        v = features.inputs
+        if self.param == "absolute":
+            return self.fc(torch.cat([f, v.features[:, 2:3]], dim=1))
+        lowest = ops.lowest_in_neighbourhood(v.features[:, :3], v.indices[:, 0], self.ground_cell, self.ground_windows)
+        out = self.fc(torch.cat([f, v.features[:, 2:3] - lowest], dim=1))
+        return torch.cat([out, lowest], dim=1)
+
+    def point_outputs(self, outputs: Tensor, batch: Batch) -> tuple[Tensor, Tensor]:
+        """Ground height per point from the head's voxel outputs (see ``param``)."""
+        if self.param == "absolute":
+            return to_points(outputs.reshape(outputs.shape[0], -1)[:, 0], batch)
+        k = len(self.ground_windows)
+        o, has = to_points(outputs, batch)
+        z = batch.points[:, 2:3]
+        refs = torch.cat([z, o[:, k + 3:], torch.zeros_like(z)], dim=1)
+        return (torch.softmax(o[:, : k + 2], dim=1) * refs).sum(dim=1) + o[:, k + 2], has
+
+    def targets(self, outputs: Tensor, batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
+        pred, has = self.point_outputs(outputs, batch)
+        y = batch.labels[self.task]
+        valid = has & torch.isfinite(y)
+        return pred[valid], y[valid], valid
 
     def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
         pred, y, _ = self.targets(outputs, batch)
@@ -140,7 +182,7 @@ class GroundHeightHead(PointHead):
         return F.l1_loss(pred, y)
 
     def decode(self, outputs: Tensor, batch: Batch) -> Tensor:
-        v, has = self.point_outputs(outputs[:, 0], batch)
+        v, has = self.point_outputs(outputs, batch)
         return torch.where(has, v, torch.full_like(v, float("nan")))
 
     def metrics(self, exact: bool = False) -> GroundHeightMetrics:

@@ -22,7 +22,7 @@ from mtlfw.ops.conv import (
     SubMConv3d,
     gather_gemm,
 )
-from mtlfw.ops.dense import height_compression, pillar_scatter, to_dense
+from mtlfw.ops.dense import height_compression, lowest_in_neighbourhood, pillar_scatter, to_dense
 from mtlfw.ops.iou import box_iou_3d, box_iou_bev, nms_rotated
 from mtlfw.ops.kernel_map import KernelMap, build_conv_map, build_subm_map
 from mtlfw.ops.sparse_tensor import SparseConvTensor, SparseTensor
@@ -49,6 +49,7 @@ __all__ = [
     "gather_gemm",
     "height_compression",
     "load_spconv_state_dict",
+    "lowest_in_neighbourhood",
     "nms_rotated",
     "pillar_scatter",
     "points_in_boxes",

@@ -1,10 +1,12 @@
-"""Sparse -> dense conversions: the full grid, BEV height compression and pillar scatter."""
+"""Sparse -> dense conversions: the full grid, BEV height compression, pillar scatter and
+BEV neighbourhood minima."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from mtlfw.ops.sparse_tensor import SparseTensor
@@ -66,3 +68,34 @@ def pillar_scatter(features: Tensor, coords: Tensor, batch_size: int, bev_shape:
 
 
 __all__ = ["height_compression", "pillar_scatter", "to_dense"]
+
+
+@torch.no_grad()
+def lowest_in_neighbourhood(xyz: Tensor, batch_idx: Tensor, cell: float, windows: Sequence[int]) -> Tensor:
+    """(N, len(windows)): for each row, the lowest z of the rows of its frame whose BEV cell
+    (``cell`` metres square, on x, y) lies in the k x k cells centred on its own, k in ``windows``
+    (odd). A row's own cell always holds it, so every value is finite and <= its own z.
+
+    The lowest return around a point is the classic local ground estimate of LiDAR ground
+    filtering; here it gives a ground-height head translation-invariant references."""
+    if xyz.ndim != 2 or xyz.shape[1] < 3 or batch_idx.shape != (xyz.shape[0],):
+        raise ValueError(f"lowest_in_neighbourhood: expected xyz (N, >=3) and batch_idx (N,), got {tuple(xyz.shape)} "
+                         f"and {tuple(batch_idx.shape)}")
+    if any(k < 1 or k % 2 == 0 for k in windows):
+        raise ValueError(f"lowest_in_neighbourhood: windows must be odd and >= 1, got {list(windows)}")
+    n = xyz.shape[0]
+    if n == 0:
+        return xyz.new_zeros(0, len(windows))
+    ij = torch.floor(xyz[:, :2] / cell).long()
+    ij = ij - ij.min(dim=0).values
+    w, h = (int(v) + 1 for v in ij.max(dim=0).values)
+    b = int(batch_idx.max()) + 1
+    key = (batch_idx.long() * h + ij[:, 1]) * w + ij[:, 0]
+    z = xyz[:, 2].float()
+    grid = torch.full((b * h * w,), float("inf"), dtype=z.dtype, device=z.device)
+    grid = grid.scatter_reduce(0, key, z, reduce="amin", include_self=True).view(b, 1, h, w)
+    out = []
+    for k in windows:
+        m = grid if k == 1 else -F.max_pool2d(-grid, k, stride=1, padding=k // 2)
+        out.append(m.view(-1)[key])
+    return torch.stack(out, dim=1).to(xyz.dtype)
