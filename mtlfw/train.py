@@ -85,10 +85,14 @@ def train(cfg: DictConfig) -> float | None:
                                 OmegaConf.to_container(cfg.optim, resolve=True))
     n_params = sum(p.numel() for p in module.model.parameters())
     log.info("model: %s backbone, heads %s, %d parameters", cfg.model.backbone.name, list(cfg.heads), n_params)
-    ckpt = ModelCheckpoint(dirpath=str(out / "checkpoints"), save_last=True, monitor=cfg.objective,
-                           mode=cfg.objective_mode, save_top_k=1, filename="best")
+    ckpt = ModelCheckpoint(dirpath=str(out / "checkpoints"), monitor=cfg.objective, mode=cfg.objective_mode, save_top_k=1,
+                           filename="best")
+    # Lightning's save_last copies last.ckpt only when the monitored checkpoint is saved, i.e. when
+    # the objective improves; a second callback without a monitor writes it after every epoch
+    last = ModelCheckpoint(dirpath=str(out / "checkpoints"), monitor=None, save_top_k=1, filename="last",
+                           enable_version_counter=False)
     logger = _loggers(cfg, out)
-    callbacks: list[Any] = [ckpt]
+    callbacks: list[Any] = [ckpt, last]
     if logger:
         callbacks.append(LearningRateMonitor(logging_interval="step"))
     if cfg.trainer.get("enable_progress_bar", True):

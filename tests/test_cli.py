@@ -70,6 +70,10 @@ def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
     assert {"val/fg/ap", "val/da/ap", "val/score"} <= set(metrics)
     assert "| fg |" in res.stdout
     _run([*args, "resume=last", "trainer.max_epochs=2"])
+    import torch
+
+    # last.ckpt follows every epoch (not only the ones that improved the objective)
+    assert torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)["epoch"] == 1
     # the evaluate command reads the run's own data settings and writes the paper's tables
     ev = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", f"hydra.run.dir={tmp_path / 'eval'}"], module="mtlfw.evaluate")
     assert "Segmentation (per point)" in ev.stdout and "no detection head" in ev.stdout
