@@ -56,6 +56,8 @@ class MultiTaskLitModule(L.LightningModule):
         bs = batch.batch_size
         for t, v in losses.items():
             self.log(f"train/loss_{t}", v.detach(), batch_size=bs)
+            for part, pv in getattr(self.model.heads[t], "loss_parts", {}).items():  # e.g. od: cls, box, dir
+                self.log(f"train/loss_{t}_{part}", pv, batch_size=bs)
         for t, w in self.balancer.weights().items():
             self.log(f"train/weight_{t}", w, batch_size=bs)
         if hasattr(self.balancer, "log_variances"):

@@ -63,7 +63,7 @@ class MultiTaskModel(nn.Module):
             elif requires == "bev":
                 hcfg.setdefault("in_channels", self.backbone.bev_out_channels)
                 if getattr(self.backbone, "bev_is_final", False):
-                    hcfg.setdefault("bev_backbone", False)  # the backbone already ends in a 2D backbone
+                    hcfg["bev_backbone"] = False  # the backbone already ends in its own 2D backbone
             head: Head = HEADS.build(hcfg)
             self.heads[task] = head
 

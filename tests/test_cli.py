@@ -138,28 +138,33 @@ def test_paper_experiment_and_grid_compose():
         cfg = compose("train", overrides=["+task=all", "experiment=lidarmtl_paper"])
         assert cfg.optim.lr == 0.01 and cfg.data.batch_size == 4 and cfg.trainer.max_epochs == 80
         assert list(cfg.data.voxel_size) == [0.1, 0.1, 0.1] and cfg.trainer.accelerator == "gpu"
-        assert set(cfg.heads) == {"fg", "ip", "da", "gc", "gh"}
+        assert set(cfg.heads) == {"fg", "ip", "da", "gc", "gh", "od"}
+        assert list(cfg.heads.od.bev_backbone.layer_nums) == [5, 5] and list(cfg.heads.od.bev_backbone.filters) == [128, 256]
         grid = compose("train", overrides=["+task=all", "hparams_search=loss_weights_grid"], return_hydra_config=True)
         assert grid.hydra.sweeper.params["balancer.weights.gh"] == "1,5,10"
 
 
-def test_params_command_reports_unet3d_count():
+def test_params_command_reports_unet3d_and_lidarmtl_counts():
     from mtlfw.params import report
 
     with initialize_config_module("mtlfw.conf", version_base="1.3"):
-        cfg = compose("train", overrides=["+task=all"])
+        cfg = compose("train", overrides=["+task=[fg,ip,da,gc,gh]"])
+        paper = compose("train", overrides=["+task=all", "od_head=paper", "data.voxel_size=[0.1,0.1,0.1]"])
     rows = report(cfg)
     assert rows["backbone (unet3d)"] == 1_897_952
-    assert rows["total"] == 1_897_952 + 3 * 17 + 18 + 3 * 17  # FG, DA, GC 16->1; GH (16+z)->1; IP 16->3
+    # FG, DA, GC 16->1; IP 16->3; GH (16 + 3 heights above the local lowest returns) -> 6
+    assert rows["total"] == 1_897_952 + 3 * 17 + 3 * 17 + 19 * 6 + 6
+    # the LidarMTL model of the paper (UNet3D + conv_out, BEV head, five point heads) at 0.1 m voxels
+    assert report(paper)["total"] == 6_522_346
 
 
 @pytest.mark.av2
 def test_cli_trains_on_argoverse2(tmp_path, av2_log):
     out = tmp_path / "av2"
-    _run(["+task=all", "data=av2", f"data.root={av2_log}", "data.voxel_size=[0.4,0.4,0.4]", "experiment=quick",
+    _run(["+task=all", "data=av2", f"data.root={av2_log}", "data.voxel_size=[0.2,0.2,0.2]", "experiment=quick",
           "trainer.enable_progress_bar=false", "logger.name=none", f"hydra.run.dir={out}"])
     m = json.loads((out / "metrics.json").read_text())["metrics"]
-    assert {"val/fg/ap", "val/gc/ap", "val/gh/rmse", "val/da/ap", "val/ip/rmse"} <= set(m)
+    assert {"val/fg/ap", "val/gc/ap", "val/gh/rmse", "val/da/ap", "val/ip/rmse", "val/od/map_bev"} <= set(m)
 
 
 def test_predict_writes_per_frame_outputs_and_pictures(tmp_path, cache_dir):

@@ -4,6 +4,8 @@ defaults:
   # anchor sizes of the detection head: statistics of the data set (python -m mtlfw.data.stats)
   - anchors: ${data}
   - model: unet3d
+  # the detection head's 2D BEV convs: small (CPU preset) or paper
+  - od_head: small
   - balancer: fixed
   - optim: adam
   - trainer: cpu

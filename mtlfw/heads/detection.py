@@ -66,6 +66,7 @@ class AnchorDetectionHead(Head):
         nn.init.normal_(self.conv_box.weight, std=0.001)
         self.score_threshold, self.nms_iou, self.pre_nms, self.max_boxes = score_threshold, nms_iou, pre_nms, max_boxes
         self.loss_weights = tuple(loss_weights)
+        self.loss_parts: dict[str, Tensor] = {}
         self._anchor_cache: dict = {}
 
     def has_labels(self, batch: Batch) -> bool:
@@ -112,7 +113,9 @@ class AnchorDetectionHead(Head):
         zero = outputs["box"].sum() * 0.0
         wc, wb, wd = self.loss_weights
         n = batch.batch_size
-        return (wc * sum(cls_l) + wb * (sum(box_l) if box_l else zero) + wd * (sum(dir_l) if dir_l else zero)) / n
+        cls, box, dirs = sum(cls_l) / n, (sum(box_l) if box_l else zero) / n, (sum(dir_l) if dir_l else zero) / n
+        self.loss_parts = {"cls": cls.detach(), "box": box.detach(), "dir": dirs.detach()}
+        return wc * cls + wb * box + wd * dirs
 
     @torch.no_grad()
     def decode(self, outputs: dict[str, Tensor], batch: Batch) -> list[dict[str, Tensor]]:

@@ -3,6 +3,7 @@
 # 0.1 m voxels on the front view. optim.scheduler.name=onecycle gives OpenPCDet's one-cycle.
 defaults:
   - override /trainer: gpu
+  - override /od_head: paper
 data:
   batch_size: 4
   voxel_size: [0.1, 0.1, 0.1]

@@ -1,8 +1,10 @@
 # @package _global_
-# every point-wise task of LidarMTL (FG, IP, DA, GC, GH)
+# every task of LidarMTL: the five point-wise ones (FG, IP, DA, GC, GH) and 3D detection (OD,
+# the BEV anchor head on the UNet3D encoder)
 defaults:
   - fg
   - ip
   - da
   - gc
   - gh
+  - od

@@ -7,3 +7,4 @@ heads:
     class_names: [VEHICLE, PEDESTRIAN]
     anchors: ${anchors.classes}
     thresholds: {VEHICLE: [0.6, 0.45], PEDESTRIAN: [0.5, 0.35]}
+    bev_backbone: ${od_head}  # the 2D BEV convs: conf/od_head/{small,paper}.yaml
