@@ -111,14 +111,20 @@ def _fit_and_decode(model, batch, steps):
     return losses, det
 
 
-def test_head_overfits_one_frame(batch):
+SMALL_HEAD = {"layer_nums": [3, 3], "filters": [64, 128], "upsample_strides": [2, 4], "upsample_filters": [128, 128]}
+
+
+@pytest.mark.parametrize("bev_backbone", [None, SMALL_HEAD], ids=["paper", "small"])
+def test_head_overfits_one_frame(batch, bev_backbone):
     """The whole detection path learns: 40 Adam steps on one frame bring the loss down and
-    put decoded boxes on the ground truth (measured: loss 3.9 -> 0.6, best BEV IoU up to 0.8)."""
+    put decoded boxes on the ground truth (measured, paper head: loss 3.9 -> 0.6, best BEV IoU
+    up to 0.8), with the paper's stride-8 head and the CPU preset's stride-4 one."""
     from mtlfw.ops import box_iou_bev
 
     torch.manual_seed(0)
     register_builtin()
-    model = MultiTaskModel({"name": "lidarbev", "grid_shape": grid_shape(PCR, VOX)}, {"od": {"name": "od", "point_cloud_range": PCR}})
+    model = MultiTaskModel({"name": "lidarbev", "grid_shape": grid_shape(PCR, VOX)},
+                           {"od": {"name": "od", "point_cloud_range": PCR, "bev_backbone": bev_backbone}})
     losses, det = _fit_and_decode(model, batch, 40)
     assert losses[-1] < 0.3 * losses[0], losses
     assert det["boxes"].shape[0] > 0
