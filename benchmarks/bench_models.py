@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -23,6 +23,9 @@ from pathlib import Path
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_ops import median_time  # the sibling script's timer
 
 PAPER = ["od_head=paper", "data.voxel_size=[0.1,0.1,0.1]"]
 MODELS = {
@@ -35,14 +38,9 @@ MODELS = {
 }
 
 
-def median_time(fn, reps: int) -> float:
+def warm_median_time(fn, reps: int) -> float:
     fn()  # warm-up: kernel maps, native compilation, allocator
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+    return median_time(fn, reps)
 
 
 def bench(name: str, overrides: list[str], reps: int, cache_dir: str) -> dict:
@@ -78,7 +76,7 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str) -> dict:
     return {
         "model": name, "overrides": overrides, "parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
         "voxels": int(batch.voxels.features.shape[0]), "points": int(batch.points.shape[0]),
-        "inference_ms": 1e3 * median_time(infer, reps), "train_step_ms": 1e3 * median_time(train_step, reps),
+        "inference_ms": 1e3 * warm_median_time(infer, reps), "train_step_ms": 1e3 * warm_median_time(train_step, reps),
     }
 
 

@@ -169,12 +169,6 @@ class GroundHeightHead(PointHead):
         refs = torch.cat([z, o[:, k + 3:], torch.zeros_like(z)], dim=1)
         return (torch.softmax(o[:, : k + 2], dim=1) * refs).sum(dim=1) + o[:, k + 2], has
 
-    def targets(self, outputs: Tensor, batch: Batch) -> tuple[Tensor, Tensor, Tensor]:
-        pred, has = self.point_outputs(outputs, batch)
-        y = batch.labels[self.task]
-        valid = has & torch.isfinite(y)
-        return pred[valid], y[valid], valid
-
     def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
         pred, y, _ = self.targets(outputs, batch)
         if y.numel() == 0:
