@@ -111,11 +111,17 @@ def _fit_and_decode(model, batch, steps):
     return losses, det
 
 
-SMALL_HEAD = {"layer_nums": [3, 3], "filters": [64, 128], "upsample_strides": [2, 4], "upsample_filters": [128, 128]}
+def _od_head_preset(name: str) -> dict:
+    """The shipped conf/od_head/<name>.yaml, as the CLI hands it to the head."""
+    from importlib.resources import files
+
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(OmegaConf.load(files("mtlfw") / "conf" / "od_head" / f"{name}.yaml"))
 
 
-@pytest.mark.parametrize("bev_backbone", [None, SMALL_HEAD], ids=["paper", "small"])
-def test_head_overfits_one_frame(batch, bev_backbone):
+@pytest.mark.parametrize("preset", ["paper", "small"])
+def test_head_overfits_one_frame(batch, preset):
     """The whole detection path learns: 40 Adam steps on one frame bring the loss down and
     put decoded boxes on the ground truth (measured, paper head: loss 3.9 -> 0.6, best BEV IoU
     up to 0.8), with the paper's stride-8 head and the CPU preset's stride-4 one."""
@@ -124,7 +130,7 @@ def test_head_overfits_one_frame(batch, bev_backbone):
     torch.manual_seed(0)
     register_builtin()
     model = MultiTaskModel({"name": "lidarbev", "grid_shape": grid_shape(PCR, VOX)},
-                           {"od": {"name": "od", "point_cloud_range": PCR, "bev_backbone": bev_backbone}})
+                           {"od": {"name": "od", "point_cloud_range": PCR, "bev_backbone": _od_head_preset(preset)}})
     losses, det = _fit_and_decode(model, batch, 40)
     assert losses[-1] < 0.3 * losses[0], losses
     assert det["boxes"].shape[0] > 0
