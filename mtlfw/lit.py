@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -14,22 +13,15 @@ from mtlfw.data.batch import Batch
 from mtlfw.model import MultiTaskModel, _plain
 from mtlfw.registry import BALANCERS
 
-
-def primary_score(task_metrics: Mapping[str, float]) -> float:
-    """A task's headline number on a 0..1 scale, higher is better: AP for binary tasks,
-    exp(-RMSE / 0.1) for the regressions (GH in metres, IP in box fractions), mAP_BEV for detection."""
-    if "map_bev" in task_metrics:
-        v = float(task_metrics["map_bev"])
-        return 0.0 if math.isnan(v) else v
-    if "ap" in task_metrics:
-        return float(task_metrics["ap"])
-    return math.exp(-float(task_metrics["rmse"]) / 0.1)
+#: the checkpoint format this version writes; older formats (no ``mtlfw_format`` key: 1) load
+CHECKPOINT_FORMAT = 2
 
 
 class MultiTaskLitModule(L.LightningModule):
-    """Trains ``MultiTaskModel`` with a balancer. Logs per-task losses and effective weights
-    every step, per-task validation metrics every epoch, and ``val/score`` = the mean of the
-    tasks' :func:`primary_score` (weight-independent, so loss-weight sweeps can optimise it)."""
+    """Trains ``MultiTaskModel`` with a balancer. Logs per-task losses (and their parts) and
+    effective weights every step, per-task validation metrics every epoch, and ``val/score``
+    = the mean of the heads' primary scores (weight-independent, so loss-weight sweeps can
+    optimise it)."""
 
     def __init__(self, model: Mapping[str, Any], balancer: Mapping[str, Any], optim: Mapping[str, Any]) -> None:
         super().__init__()
@@ -40,6 +32,21 @@ class MultiTaskLitModule(L.LightningModule):
         self.optim_cfg = _plain(optim)
         self.val_metrics = nn.ModuleDict({t: h.metrics() for t, h in self.model.heads.items()})
         self.final_metrics: dict[str, float] = {}
+        #: per task, its metrics of the last validation epoch (unprefixed keys)
+        self.task_metrics: dict[str, dict[str, float]] = {}
+
+    def use_exact_metrics(self, exact: bool = True) -> None:
+        """Rebuild the validation metrics (``exact``: AP from every score, for evaluation)."""
+        self.val_metrics = nn.ModuleDict({t: h.metrics(exact=exact) for t, h in self.model.heads.items()})
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint["mtlfw_format"] = CHECKPOINT_FORMAT
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        fmt = checkpoint.get("mtlfw_format", 1)
+        if fmt > CHECKPOINT_FORMAT:
+            raise ValueError(f"checkpoint format {fmt} was written by a newer mtlfw; this version reads formats "
+                             f"1..{CHECKPOINT_FORMAT}: upgrade mtlfw")
 
     def forward(self, batch: Batch):
         return self.model(batch)
@@ -51,13 +58,15 @@ class MultiTaskLitModule(L.LightningModule):
         if batch.voxels.features.shape[0] == 0:
             return None  # every frame of this batch is empty in range: nothing to learn from
         outputs = self.model(batch)
-        losses = self.model.losses(outputs, batch)
+        parts = self.model.loss_parts(outputs, batch)
+        losses = {t: self.model.heads[t].total_loss(p) for t, p in parts.items()}
         total = self.balancer.combine(losses)
         bs = batch.batch_size
         for t, v in losses.items():
             self.log(f"train/loss_{t}", v.detach(), batch_size=bs)
-            for part, pv in getattr(self.model.heads[t], "loss_parts", {}).items():  # e.g. od: cls, box, dir
-                self.log(f"train/loss_{t}_{part}", pv, batch_size=bs)
+            if len(parts[t]) > 1:  # e.g. od: cls, box, dir
+                for part, pv in parts[t].items():
+                    self.log(f"train/loss_{t}_{part}", pv.detach(), batch_size=bs)
         for t, w in self.balancer.weights().items():
             self.log(f"train/weight_{t}", w, batch_size=bs)
         if hasattr(self.balancer, "log_variances"):
@@ -78,7 +87,7 @@ class MultiTaskLitModule(L.LightningModule):
                 self.model.heads[t].update_metrics(self.val_metrics[t], out, batch)
 
     def on_validation_epoch_end(self) -> None:
-        scores, flat = [], {}
+        scores, flat, per_task = [], {}, {}
         for t, coll in self.val_metrics.items():
             try:
                 vals = {k: float(v) for k, v in coll.compute().items()}
@@ -86,14 +95,16 @@ class MultiTaskLitModule(L.LightningModule):
                 coll.reset()
                 continue
             coll.reset()
+            per_task[t] = vals
             for k, v in vals.items():
                 flat[f"val/{t}/{k}"] = v
-            scores.append(primary_score(vals))
+            scores.append(self.model.heads[t].primary_score(vals))
         if scores:
             flat["val/score"] = sum(scores) / len(scores)
         for k, v in flat.items():
             self.log(k, v, prog_bar=k == "val/score", sync_dist=False)
         self.final_metrics = flat
+        self.task_metrics = per_task
 
     def configure_optimizers(self):
         cfg = self.optim_cfg

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Mapping
 from typing import Any
 
 from torch import Tensor, nn
 
-from mtlfw.backbones.base import Features
+from mtlfw.backbones.base import Backbone, BackboneSpec, Features
 from mtlfw.data.batch import Batch
 from mtlfw.heads.base import Head
 from mtlfw.registry import BACKBONES, HEADS, RegistryError
@@ -25,56 +24,75 @@ def _plain(cfg: Any) -> dict:
     return dict(cfg)
 
 
+def build_backbone(cfg: Mapping[str, Any], needs: set[str]) -> Backbone:
+    """The backbone of ``cfg`` (``{name: ..., **kwargs}``), built for heads that need ``needs``."""
+    cfg = _plain(cfg)
+    if "name" not in cfg:
+        raise RegistryError(f"backbone config needs a 'name'; registered backbones: {', '.join(BACKBONES.names())}")
+    name = cfg.pop("name")
+    factory = BACKBONES.get(name)
+    if not (isinstance(factory, type) and issubclass(factory, Backbone)):
+        raise TypeError(f"backbone {name!r} ({factory!r}) must be a subclass of mtlfw.backbones.Backbone "
+                        "(forward(batch) -> Features, output_shape() -> BackboneSpec)")
+    try:
+        return factory.from_config(needs, **cfg)
+    except TypeError as e:
+        raise TypeError(f"building backbone {name!r} ({factory.__module__}.{factory.__qualname__}): {e}") from e
+
+
 class MultiTaskModel(nn.Module):
     """``backbone``: a registry config ``{name: ..., **kwargs}``; ``heads``: task -> head config.
 
-    A head whose required features (``Head.requires``) the backbone does not provide fails
-    here, at build time, naming both.
+    The backbone is built for the feature kinds the heads require, declares what it outputs
+    (:meth:`Backbone.output_shape`), and each head is built from that declaration
+    (:meth:`Head.from_spec`); a head whose required features the backbone does not declare
+    fails here, naming both.
     """
 
     def __init__(self, backbone: Mapping[str, Any], heads: Mapping[str, Mapping[str, Any]]) -> None:
         super().__init__()
         if not heads:
             raise ValueError("MultiTaskModel needs at least one head; pick tasks with +task=all, +task=fg, +task=[fg,gh], ...")
-        backbone = _plain(backbone)
         heads = {t: _plain(h) for t, h in heads.items()}
-        # a backbone with an optional BEV branch (UNet3D) builds it only when a head needs it
-        needs = {getattr(HEADS.get(h["name"]), "requires", "voxel") for h in heads.values() if "name" in h}
-        if "bev" not in backbone and "name" in backbone:
-            factory = BACKBONES.get(backbone["name"])
-            if "bev" in inspect.signature(factory).parameters:
-                backbone["bev"] = "bev" in needs
-        self.backbone = BACKBONES.build(backbone)
-        provides = tuple(getattr(self.backbone, "provides", ()))
-        self.heads = nn.ModuleDict()
+        classes: dict[str, type[Head]] = {}
         for task, hcfg in heads.items():
-            hcfg = _plain(hcfg)
             if "name" not in hcfg:
                 raise RegistryError(f"head config for task {task!r} needs a 'name'; registered heads: {', '.join(HEADS.names())}")
             cls = HEADS.get(hcfg["name"])
-            requires = getattr(cls, "requires", "voxel")
-            if requires not in provides:
-                raise ValueError(
-                    f"head {hcfg['name']!r} (task {task!r}) needs {requires!r} features, but backbone "
-                    f"{backbone.get('name')!r} provides only {list(provides)}"
-                )
-            if requires == "voxel" and "in_channels" not in hcfg:
-                hcfg["in_channels"] = self.backbone.voxel_channels
-            elif requires == "bev":
-                hcfg.setdefault("in_channels", self.backbone.bev_out_channels)
-                if getattr(self.backbone, "bev_is_final", False):
-                    hcfg["bev_backbone"] = False  # the backbone already ends in its own 2D backbone
-            head: Head = HEADS.build(hcfg)
-            self.heads[task] = head
+            if not (isinstance(cls, type) and issubclass(cls, Head)):
+                raise TypeError(f"head {hcfg['name']!r} (task {task!r}) must be a subclass of mtlfw.heads.Head, got {cls!r}")
+            classes[task] = cls
+        self.backbone = build_backbone(backbone, {c.requires for c in classes.values()})
+        self.spec: BackboneSpec = self.backbone.output_shape()
+        bname = _plain(backbone).get("name")
+        self.heads = nn.ModuleDict()
+        for task, hcfg in heads.items():
+            cls = classes[task]
+            name = hcfg.pop("name")
+            if self.spec.get(cls.requires) is None:
+                raise ValueError(f"head {name!r} (task {task!r}) needs {cls.requires!r} features, but backbone {bname!r} "
+                                 f"provides only {list(self.spec.provides)}")
+            try:
+                self.heads[task] = cls.from_spec(self.spec, **hcfg)
+            except TypeError as e:
+                raise TypeError(f"building head {name!r} for task {task!r} ({cls.__module__}.{cls.__qualname__}): {e}") from e
 
-    def forward(self, batch: Batch) -> dict[str, Tensor]:
-        feats: Features = self.backbone(batch if getattr(self.backbone, "takes_batch", False) else batch.voxels)
+    def label_names(self) -> list[str]:
+        """Every label the heads read (the data pipeline derives those a data set lacks)."""
+        return list(dict.fromkeys(n for h in self.heads.values() for n in h.label_names()))
+
+    def forward(self, batch: Batch) -> dict[str, Any]:
+        feats: Features = self.backbone(batch)
         return {t: h(feats) for t, h in self.heads.items()}
 
-    def losses(self, outputs: Mapping[str, Tensor], batch: Batch) -> dict[str, Tensor]:
-        """Per-task losses for the tasks whose labels exist in this batch (others are skipped)."""
+    def loss_parts(self, outputs: Mapping[str, Any], batch: Batch) -> dict[str, dict[str, Tensor]]:
+        """Per task, its loss parts, for the tasks whose labels exist in this batch (others are skipped)."""
         return {t: self.heads[t].loss(o, batch) for t, o in outputs.items() if self.heads[t].has_labels(batch)}
 
-    def predict(self, batch: Batch) -> dict[str, Tensor]:
+    def losses(self, outputs: Mapping[str, Any], batch: Batch) -> dict[str, Tensor]:
+        """Per-task losses (each head's total of its parts) for the tasks labelled in this batch."""
+        return {t: self.heads[t].total_loss(p) for t, p in self.loss_parts(outputs, batch).items()}
+
+    def predict(self, batch: Batch) -> dict[str, Any]:
         outputs = self(batch)
         return {t: self.heads[t].decode(o, batch) for t, o in outputs.items()}

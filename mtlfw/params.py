@@ -1,43 +1,8 @@
-"""Print parameter counts of the configured model, per part:
+"""``python -m mtlfw.params``: parameter counts (the app lives in :mod:`mtlfw.apps.params`)."""
 
-    python -m mtlfw.params +task=all
-    python -m mtlfw.params +task=all model.backbone.bev=true
-"""
+from mtlfw.apps.params import count, main, report
 
-from __future__ import annotations
-
-import hydra
-from omegaconf import DictConfig, OmegaConf
-
-import mtlfw.resolvers  # noqa: F401  (registers ${grid_shape:...})
-
-
-def count(module) -> int:
-    return sum(p.numel() for p in module.parameters() if p.requires_grad)
-
-
-def report(cfg: DictConfig) -> dict[str, int]:
-    from mtlfw.model import MultiTaskModel
-    from mtlfw.registry import load_plugins
-    from mtlfw.train import register_builtin
-
-    register_builtin()
-    load_plugins(cfg.get("plugins") or [])
-    mc = OmegaConf.to_container(cfg.model, resolve=True)
-    model = MultiTaskModel(mc["backbone"], OmegaConf.to_container(cfg.heads, resolve=True))
-    rows = {f"backbone ({cfg.model.backbone.name})": count(model.backbone)}
-    rows.update({f"head {t}": count(h) for t, h in model.heads.items()})
-    rows["total"] = count(model)
-    return rows
-
-
-@hydra.main(version_base="1.3", config_path="conf", config_name="train")
-def main(cfg: DictConfig) -> None:
-    rows = report(cfg)
-    width = max(len(k) for k in rows)
-    for k, v in rows.items():
-        print(f"{k:<{width}}  {v:>12,d}")
-
+__all__ = ["count", "main", "report"]
 
 if __name__ == "__main__":
     main()

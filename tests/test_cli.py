@@ -76,7 +76,7 @@ def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
     assert torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)["epoch"] == 1
     # the evaluate command reads the run's own data settings and writes the paper's tables
     ev = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", f"hydra.run.dir={tmp_path / 'eval'}"], module="mtlfw.evaluate")
-    assert "Segmentation (per point)" in ev.stdout and "no detection head" in ev.stdout
+    assert "Segmentation (per point)" in ev.stdout and "Object detection" not in ev.stdout
     rec = json.loads((out / "checkpoints" / "last.eval.json").read_text())["results"]
     assert 0 <= rec["fg"]["ap"] <= 1 and 0 <= rec["da"]["iou"] <= 1
     md = (out / "checkpoints" / "last.eval.md").read_text()
@@ -93,28 +93,6 @@ def test_multirun_over_two_weights_writes_summary(tmp_path, cache_dir):
     assert swept == ["balancer.weights.gh=1", "balancer.weights.gh=5"]
     assert all("val/score" in r for r in rows)
     assert "| run | overrides |" in (sweep / "summary.md").read_text()
-
-
-def _entry_point_dist(root: Path) -> Path:
-    """A temporary installed distribution whose entry point names the demo plugin."""
-    d = root / "mtlfw_demo_plugin-0.1.dist-info"
-    d.mkdir(parents=True)
-    (d / "METADATA").write_text("Metadata-Version: 2.1\nName: mtlfw-demo-plugin\nVersion: 0.1\n")
-    (d / "entry_points.txt").write_text("[mtlfw.plugins]\ndemo = mtlfw_demo_plugin\n")
-    return root
-
-
-def test_plugin_head_from_entry_point_and_from_config_list(tmp_path, cache_dir):
-    site = _entry_point_dist(tmp_path / "site")
-    out = tmp_path / "ep"
-    # the entry point makes "mlp_fg" available without any mention of the module
-    _run(["+heads.fg.name=mlp_fg", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"],
-         env_extra={"PYTHONPATH": str(site)})
-    assert "val/fg/ap" in json.loads((out / "metrics.json").read_text())["metrics"]
-    out2 = tmp_path / "cfg"
-    _run(["plugins=[mtlfw_demo_plugin_cfg]", "+heads.gh.name=gh_from_config_plugin", "experiment=quick", *SMALL,
-          f"data.cache_dir={cache_dir}", f"hydra.run.dir={out2}"])
-    assert "val/gh/rmse" in json.loads((out2 / "metrics.json").read_text())["metrics"]
 
 
 def test_ddp_two_cpu_processes_keep_balancer_and_metrics_in_sync(tmp_path, cache_dir):

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mtlfw.data.av2 import AV2Dataset, read_flow_ground
-from mtlfw.ops.boxes import points_in_boxes
+from mtlfw.geometry.boxes import points_in_boxes
 
 pytestmark = pytest.mark.av2
 

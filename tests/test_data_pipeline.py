@@ -8,12 +8,11 @@ from shapely.geometry import Point, Polygon
 from mtlfw.data.batch import collate_frames
 from mtlfw.data.frame import Frame
 from mtlfw.data.geometry import points_in_polygons
-from mtlfw.data.show import render_bev
 from mtlfw.data.synthetic import generate_frame
 from mtlfw.data.synthetic.dataset import SyntheticDataset
 from mtlfw.data.transforms import GlobalRotation, GlobalScaling, RandomFlipX, RangeCrop
+from mtlfw.geometry.boxes import box_local_coords, points_in_boxes
 from mtlfw.ops import Voxelizer
-from mtlfw.ops.boxes import box_local_coords, points_in_boxes
 
 
 def test_points_in_polygons_matches_shapely():
@@ -105,11 +104,15 @@ def test_cache_serves_the_same_frame_without_regenerating(tmp_path, monkeypatch)
 
 
 def test_bev_picture(frame, tmp_path):
-    img = render_bev(frame, extent=30.0, px_per_m=4.0)
-    assert img.size == (2 * 240 + 4, 2 * 240 + 4)
+    from mtlfw.viz import BoxLayer, label_layers, render_bev
+
+    layers = label_layers(frame)
+    assert [layer.title for layer in layers] == ["DA label", "FG label", "GC label", "GH label", "IP label"]
+    img = render_bev(frame.points, layers, [BoxLayer(frame.boxes)], bounds=(-30, -30, 30, 30), px_per_m=4.0)
+    assert img.size == (2 * 244, 3 * 244)  # five panels of 240 px, two per row
     arr = np.asarray(img)
-    assert (arr[:240, :240] == [255, 80, 60]).all(axis=2).any()  # foreground colour drawn
-    from mtlfw.data.show import main
+    assert (arr[:240, 244:484] == [255, 80, 60]).all(axis=2).any()  # foreground colour drawn in the FG panel
+    from mtlfw.apps.show import main
 
     main(["--seed", "2", "--beams", "32", "--out", str(tmp_path / "f.png"), "--extent", "20"])
     assert (tmp_path / "f.png").stat().st_size > 1000

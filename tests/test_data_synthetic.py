@@ -12,7 +12,7 @@ from mtlfw.data.synthetic import (
     make_frame,
     sequence,
 )
-from mtlfw.ops.boxes import points_in_boxes
+from mtlfw.geometry.boxes import points_in_boxes
 
 
 @pytest.fixture(scope="module")

@@ -125,7 +125,7 @@ def test_head_overfits_one_frame(batch, preset):
     """The whole detection path learns: 40 Adam steps on one frame bring the loss down and
     put decoded boxes on the ground truth (measured, paper head: loss 3.9 -> 0.6, best BEV IoU
     up to 0.8), with the paper's stride-8 head and the CPU preset's stride-4 one."""
-    from mtlfw.ops import box_iou_bev
+    from mtlfw.geometry import box_iou_bev
 
     torch.manual_seed(0)
     register_builtin()

@@ -29,7 +29,9 @@ def test_focal_loss_matches_hand_computation_and_ignores():
     # one ignored (-1), one without a voxel
     out = torch.tensor([[0.0], [2.0]])
     b = _batch([0, 0, 1, 1, -1], {"fg": torch.tensor([1, 0, 1, -1, 1])}, 2)
-    loss = head.loss(out, b)
+    parts = head.loss(out, b)
+    assert set(parts) == {"focal"}
+    loss = head.total_loss(parts)
 
     def fl(x, y, a=0.25, g=2.0):
         p = 1 / (1 + math.exp(-x))
@@ -49,20 +51,20 @@ def test_bce_heads_and_gh_l1():
     b = _batch([0, 1, 1], {"da": torch.tensor([1, 0, -1])}, 2)
     out = torch.tensor([[1.0], [-1.0]])
     expected = F.binary_cross_entropy_with_logits(torch.tensor([1.0, -1.0]), torch.tensor([1.0, 0.0]))
-    assert da.loss(out, b).item() == pytest.approx(expected.item())
+    assert da.loss(out, b)["bce"].item() == pytest.approx(expected.item())
 
     b = _batch([0, 1, 1, -1], {"gh": torch.tensor([0.5, -0.2, float("nan"), 3.0])}, 2)
     b.points[:, 2] = torch.tensor([1.0, 0.4, 2.0, 3.0])
     out = torch.tensor([[0.0], [0.1]])
     # absolute: the output is the ground height
-    assert GroundHeightHead(param="absolute").loss(out, b).item() == pytest.approx((0.5 + 0.3) / 2)
+    assert GroundHeightHead(param="absolute").loss(out, b)["l1"].item() == pytest.approx((0.5 + 0.3) / 2)
     # local, one window: per voxel logits over (own z, lowest return, plane), correction, lowest return
     gh = GroundHeightHead(ground_windows=(1,))
     out = torch.tensor([[20.0, 0.0, 0.0, 0.1, 0.3],  # voxel 0: own z + 0.1
                         [0.0, 0.0, 0.0, 0.0, -0.5]])  # voxel 1: mean of (z, -0.5, 0)
     dec = gh.decode(out, b)
     assert dec[:3].tolist() == pytest.approx([1.1, (0.4 - 0.5) / 3, (2.0 - 0.5) / 3], abs=1e-6) and math.isnan(dec[3])
-    assert gh.loss(out, b).item() == pytest.approx((abs(1.1 - 0.5) + abs(-0.1 / 3 + 0.2)) / 2, rel=1e-5)
+    assert gh.loss(out, b)["l1"].item() == pytest.approx((abs(1.1 - 0.5) + abs(-0.1 / 3 + 0.2)) / 2, rel=1e-5)
     with pytest.raises(ValueError, match="gh head: param='relative'; expected one of"):
         GroundHeightHead(param="relative")
 
@@ -89,11 +91,11 @@ def test_ip_bce_on_foreground_only():
     b = _batch([0, 1], {"ip": torch.tensor([[0.2, 0.5, 0.9], nan3])}, 2)
     out = torch.tensor([[0.0, 0.0, 0.0], [5.0, 5.0, 5.0]])
     expected = F.binary_cross_entropy_with_logits(torch.zeros(3), torch.tensor([0.2, 0.5, 0.9]))
-    assert ip.loss(out, b).item() == pytest.approx(expected.item(), rel=1e-6)
+    assert ip.loss(out, b)["bce"].item() == pytest.approx(expected.item(), rel=1e-6)
     # no foreground at all: zero loss, still differentiable
     b = _batch([0], {"ip": torch.tensor([nan3])}, 1)
     out = torch.zeros(1, 3, requires_grad=True)
-    loss = ip.loss(out, b)
+    loss = ip.total_loss(ip.loss(out, b))
     loss.backward()
     assert loss.item() == 0.0
 

@@ -1,12 +1,16 @@
-"""What a backbone hands to the heads."""
+"""The backbone contract: what a backbone declares it outputs, and what it hands to the heads."""
 
 from __future__ import annotations
 
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
+from typing import Any
 
-from torch import Tensor
+from torch import Tensor, nn
 
 from mtlfw.ops import SparseTensor
+
+FEATURE_KINDS = ("voxel", "bev")
 
 
 @dataclass
@@ -22,4 +26,49 @@ class Features:
     inputs: SparseTensor | None = None
 
 
-FEATURE_KINDS = ("voxel", "bev")
+@dataclass(frozen=True)
+class FeatureSpec:
+    """One output of a backbone: its channels and its stride in input voxels (or pillars).
+    ``channels`` None: not known from the backbone's config (``why`` says what is missing);
+    a head that needs it fails with that reason."""
+
+    channels: int | None
+    stride: float = 1
+    why: str = ""
+
+
+@dataclass(frozen=True)
+class BackboneSpec:
+    """What a backbone outputs (detectron2's ``output_shape()``): heads are built from it.
+
+    ``voxel``: per-voxel features on the input voxels; ``bev``: the BEV map; ``bev_is_final``:
+    the BEV map already went through a 2D backbone (a detection head adds none of its own).
+    """
+
+    voxel: FeatureSpec | None = None
+    bev: FeatureSpec | None = None
+    bev_is_final: bool = False
+
+    def get(self, kind: str) -> FeatureSpec | None:
+        if kind not in FEATURE_KINDS:
+            raise ValueError(f"unknown feature kind {kind!r}; expected one of {FEATURE_KINDS}")
+        return getattr(self, kind)
+
+    @property
+    def provides(self) -> tuple[str, ...]:
+        return tuple(k for k in FEATURE_KINDS if getattr(self, k) is not None)
+
+
+class Backbone(nn.Module):
+    """``forward(batch) -> Features``; ``output_shape() -> BackboneSpec``.
+
+    ``from_config(needs, **cfg)`` builds it for heads that need the feature kinds ``needs``
+    (a backbone with optional branches builds only those); the default ignores ``needs``.
+    """
+
+    @classmethod
+    def from_config(cls, needs: AbstractSet[str], **cfg: Any) -> Backbone:
+        return cls(**cfg)
+
+    def output_shape(self) -> BackboneSpec:  # pragma: no cover - abstract
+        raise NotImplementedError

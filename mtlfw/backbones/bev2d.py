@@ -38,6 +38,8 @@ class BEVBackbone2D(nn.Module):
             c = f
         self.out_channels = sum(upsample_filters)
         self.total_stride = math.prod(strides)
+        #: stride of the output map relative to the input (the first block's, after its upsampling)
+        self.out_stride = strides[0] / upsample_strides[0]
 
     def forward(self, x: Tensor) -> Tensor:
         h, w = x.shape[-2:]

@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from mtlfw import ops
-from mtlfw.backbones.base import Features
+from mtlfw.backbones.base import Backbone, BackboneSpec, Features, FeatureSpec
 from mtlfw.backbones.bev2d import BEVBackbone2D
 from mtlfw.data.batch import Batch
 from mtlfw.ops.voxelize import grid_cells
@@ -18,20 +18,16 @@ from mtlfw.registry import BACKBONES
 
 
 @BACKBONES.register("pointpillars")
-class PointPillars(nn.Module):
+class PointPillars(Backbone):
     """Points -> pillars of ``pillar_size`` (x, y) over ``point_cloud_range`` -> per point the
     augmented features (x, y, z, r, offsets to the pillar's point mean, offsets to the pillar
     centre) -> Linear + BN + ReLU -> max over each pillar's points -> scatter to a (64, H, W)
     canvas -> 2D backbone (layers 3/5/5 at strides 2/2/2 to 64/128/256 channels, upsampled
     by 1/2/4 to 128 each: 384 channels at half the pillar resolution).
 
-    Takes the whole :class:`Batch` (it needs the raw points, not the voxel tensor), provides
-    ``bev``; its BEV map is final, so a detection head on it adds no 2D backbone of its own.
+    Reads the batch's raw points (not its voxel tensor) and outputs ``bev``; its BEV map is
+    final, so a detection head on it adds no 2D backbone of its own.
     """
-
-    takes_batch = True
-    provides = ("bev",)
-    bev_is_final = True
 
     def __init__(self, point_cloud_range: Sequence[float], pillar_size: Sequence[float] = (0.2, 0.2),
                  in_channels: int = 4, pfn_channels: int = 64, layer_nums: Sequence[int] = (3, 5, 5),
@@ -56,6 +52,10 @@ class PointPillars(nn.Module):
                 f"or range whose cell counts are multiples of {step}"
             )
         self.bev_out_channels = self.bev2d.out_channels
+        self.bev_stride = self.bev2d.out_stride
+
+    def output_shape(self) -> BackboneSpec:
+        return BackboneSpec(bev=FeatureSpec(self.bev_out_channels, self.bev_stride), bev_is_final=True)
 
     def forward(self, batch: Batch) -> Features:
         pts = batch.points

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from mtlfw import ops
-from mtlfw.backbones.base import Features
+from mtlfw.backbones.base import Backbone, BackboneSpec, Features, FeatureSpec
 from mtlfw.registry import BACKBONES
 
 BN_EPS = 1e-3
@@ -67,7 +67,7 @@ class _UpBlock(nn.Module):
 
 
 @BACKBONES.register("unet3d")
-class UNet3D(nn.Module):
+class UNet3D(Backbone):
     """Sparse 3D UNet.
 
     Encoder: a submanifold input layer to 16 channels, then stages 16, 32, 64, 64 (three
@@ -86,11 +86,13 @@ class UNet3D(nn.Module):
     ``bev=True`` adds the detection branch: a (3,1,1)-kernel, (2,1,1)-stride conv on the
     encoder output to 128 channels, and height compression to a BEV map (``Features.bev``).
 
-    Input: a SparseTensor of voxel features (N, in_channels). Output :class:`Features` with
-    ``voxel`` = (N, 16) on the input sites in their order.
+    Input: a :class:`~mtlfw.data.batch.Batch` (or its voxel SparseTensor of features
+    (N, in_channels)). Output :class:`Features` with ``voxel`` = (N, 16) on the input sites in
+    their order. Built from config, the BEV branch exists when a head needs it (unless ``bev``
+    is given).
     """
 
-    provides = ("voxel", "bev")
+    ENCODER_STRIDE = 8  # three stride-2 convs in x and y
 
     def __init__(self, in_channels: int = 4, bev: bool = True, decoder: bool = True, bev_channels: int = 128,
                  bn_momentum: float = 0.1, grid_shape: tuple[int, int, int] | None = None,
@@ -124,8 +126,19 @@ class UNet3D(nn.Module):
             self.up3 = _UpBlock(64, 32, "subm3", blk(64, 32, "inverse", "spconv3"), bn_momentum, m)
             self.up2 = _UpBlock(32, 16, "subm2", blk(32, 16, "inverse", "spconv2"), bn_momentum, m)
             self.up1 = _UpBlock(16, 16, "subm1", blk(16, 16, "subm", "subm1"), bn_momentum, m)
-        self.voxel_channels = 16 if decoder else None
-        self.provides = tuple(k for k, on in (("voxel", decoder), ("bev", bev)) if on)
+
+    @classmethod
+    def from_config(cls, needs, **cfg) -> UNet3D:
+        cfg.setdefault("bev", "bev" in needs)
+        return cls(**cfg)
+
+    def output_shape(self) -> BackboneSpec:
+        bev = None
+        if self.has_bev:
+            bev = (FeatureSpec(self.bev_out_channels, self.ENCODER_STRIDE) if self.grid_shape is not None else
+                   FeatureSpec(None, self.ENCODER_STRIDE, "UNet3D: a BEV head needs grid_shape=(D, H, W) to size its input "
+                               "(set model.backbone.grid_shape)"))
+        return BackboneSpec(voxel=FeatureSpec(16, 1) if self.has_decoder else None, bev=bev)
 
     @property
     def bev_out_channels(self) -> int:
@@ -142,6 +155,7 @@ class UNet3D(nn.Module):
         return self.bev_channels * d
 
     def forward(self, x) -> Features:
+        x = getattr(x, "voxels", x)  # a Batch, or the voxel SparseTensor itself
         inputs = x
         if self.input_norm is not None:
             x = x.replace_feature(self.input_norm(x.features))
@@ -166,8 +180,14 @@ def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:
 
 
 @BACKBONES.register("lidarbev")
-def lidarbev(in_channels: int = 4, bn_momentum: float = 0.1, grid_shape=None, bev_channels: int = 128,
-             input_norm: bool = True) -> UNet3D:
+class LidarBEV(UNet3D):
     """LidarBEV: the UNet3D encoder and its BEV branch, no decoder (detection only)."""
-    return UNet3D(in_channels, bev=True, decoder=False, bev_channels=bev_channels, bn_momentum=bn_momentum,
-                  grid_shape=grid_shape, input_norm=input_norm)
+
+    def __init__(self, in_channels: int = 4, bn_momentum: float = 0.1, grid_shape=None, bev_channels: int = 128,
+                 input_norm: bool = True) -> None:
+        super().__init__(in_channels, bev=True, decoder=False, bev_channels=bev_channels, bn_momentum=bn_momentum,
+                         grid_shape=grid_shape, input_norm=input_norm)
+
+    @classmethod
+    def from_config(cls, needs, **cfg) -> LidarBEV:
+        return cls(**cfg)

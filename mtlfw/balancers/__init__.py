@@ -23,7 +23,8 @@ class Balancer(nn.Module):
 def _check_tasks(weights: Mapping[str, float], tasks: Sequence[str], kind: str) -> dict[str, float]:
     missing = [t for t in tasks if t not in weights]
     if missing:
-        raise ValueError(f"{kind} balancer: no weight for task(s) {missing}; weights given for {sorted(weights)}")
+        raise ValueError(f"{kind} balancer: no weight for task(s) {missing}; weights given for {sorted(weights)} "
+                         f"(add one with +balancer.weights.{missing[0]}=1, or in the task's config)")
     return {t: float(weights[t]) for t in tasks}
 
 

@@ -1,7 +1,7 @@
 # python -m mtlfw.train +task=all          (tasks are chosen with +task=...)
 defaults:
   - data: synthetic
-  # anchor sizes of the detection head: statistics of the data set (python -m mtlfw.data.stats)
+  # anchor sizes of the detection head: statistics of the data set (python -m mtlfw.stats)
   - anchors: ${data}
   - model: unet3d
   # the detection head's 2D BEV convs: small (CPU preset) or paper
@@ -31,4 +31,4 @@ hydra:
     chdir: false
   callbacks:
     sweep_summary:
-      _target_: mtlfw.hydra_callbacks.SweepSummary
+      _target_: mtlfw.apps.sweep.SweepSummary

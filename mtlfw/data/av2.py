@@ -11,11 +11,12 @@ import torch
 
 from mtlfw.data.frame import DEFAULT_CLASSES, Frame
 from mtlfw.data.geometry import points_in_polygons, quat_to_matrix, quat_to_yaw
-from mtlfw.ops.boxes import box_local_coords, points_in_boxes
+from mtlfw.geometry.boxes import box_local_coords, points_in_boxes
 
 
-def read_feather(path: str | Path, columns: list[str] | None = None) -> dict[str, np.ndarray]:
-    """Read a feather file into a dict of numpy columns; names the file and missing columns."""
+def read_feather(path: str | Path, columns: list[str] | None = None, optional: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """Read a feather file into a dict of numpy columns; names the file and missing columns
+    (those in ``optional`` may be missing: they are left out)."""
     from pyarrow import feather
 
     path = Path(path)
@@ -27,16 +28,21 @@ def read_feather(path: str | Path, columns: list[str] | None = None) -> dict[str
         raise ValueError(f"Argoverse 2: {path} is not a readable feather file: {e}") from e
     names = table.schema.names
     if columns is not None:
-        missing = [c for c in columns if c not in names]
+        missing = [c for c in columns if c not in names and c not in optional]
         if missing:
             raise ValueError(f"Argoverse 2: {path} lacks column(s) {missing}; it has {names}")
-    return {c: table.column(c).to_numpy() for c in (columns or names)}
+    return {c: table.column(c).to_numpy() for c in (columns or names) if c in names}
 
 
-def read_lidar_sweep(path: str | Path) -> np.ndarray:
-    """(N, 4) float32 x, y, z, intensity of one sweep, in the ego-vehicle frame."""
-    cols = read_feather(path, ["x", "y", "z", "intensity"])
-    return np.stack([cols["x"], cols["y"], cols["z"], cols["intensity"]], axis=1).astype(np.float32)
+def read_lidar_sweep(path: str | Path, attributes: bool = False):
+    """(N, 4) float32 x, y, z, intensity of one sweep, in the ego-vehicle frame; with
+    ``attributes``, also ``{"ring": laser_number}`` per point (when the sweep has it)."""
+    cols = read_feather(path, ["x", "y", "z", "intensity"] + (["laser_number"] if attributes else []), optional=("laser_number",))
+    points = np.stack([cols["x"], cols["y"], cols["z"], cols["intensity"]], axis=1).astype(np.float32)
+    if not attributes:
+        return points
+    extra = {"ring": cols["laser_number"].astype(np.int16)} if "laser_number" in cols else {}
+    return points, extra
 
 
 
@@ -180,7 +186,7 @@ class AV2Dataset:
         log, ts = self.items[index]
         lmap, ann, _ = self._log(log)
         sweep = log / "sensors" / "lidar" / f"{ts}.feather"
-        points = read_lidar_sweep(sweep)
+        points, attributes = read_lidar_sweep(sweep, attributes=True)
         pose = self.pose(log, ts)
         sel = ann["timestamp_ns"] == ts
         cats = ann["category"][sel]
@@ -211,6 +217,7 @@ class AV2Dataset:
         da[other & ~fg] = -1
         return Frame(points=points, boxes=boxes, box_labels=box_labels,
                      labels={"fg": fg_lab, "ip": ip, "gh": gh, "gc": gc, "da": da}, class_names=self.class_names, pose=pose,
+                     attributes=attributes,
                      meta={"source": "av2", "log": log.name, "timestamp_ns": ts, "sweep": str(sweep),
                            "num_interior_pts": ann["num_interior_pts"][sel][mapped].astype(np.int64).tolist(),
                            "categories": [str(c) for c in cats[mapped]]})

@@ -10,7 +10,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from mtlfw.data.frame import POINT_LABELS, Frame
+from mtlfw.data.frame import Frame
+from mtlfw.data.labels import label_spec
 from mtlfw.ops import SparseTensor, Voxelizer
 
 
@@ -21,8 +22,9 @@ class Batch:
     points: (N, C) all frames' points, concatenated; ``point_batch`` (N,) their frame index.
     point2voxel: (N,) row of ``voxels`` holding each point, -1 for points not voxelized.
     voxels: the voxel :class:`SparseTensor` (mean point features per voxel).
-    labels: per-point labels (N,) / (N, 3) for every task whose label exists in at least one
-        frame; points of frames without that label carry the ignore value (-1 or NaN).
+    labels: per-point labels, (N, *spec.shape), for every registered label that exists in at
+        least one frame; points of frames without it carry the spec's ignore value (-1 or NaN).
+    attributes: raw per-point attributes present in every frame (e.g. ``ring``).
     boxes, box_labels: per frame, (M_i, 7) and (M_i,).
     """
 
@@ -36,6 +38,11 @@ class Batch:
     batch_size: int
     class_names: tuple[str, ...] = ("VEHICLE", "PEDESTRIAN")
     meta: list[dict] = field(default_factory=list)
+    attributes: dict[str, Tensor] = field(default_factory=dict)
+
+    def frame_points(self, i: int) -> Tensor:
+        """Indices of the points of frame ``i``."""
+        return torch.nonzero(self.point_batch == i).squeeze(1)
 
     def has(self, task: str) -> bool:
         return task in self.labels
@@ -49,6 +56,7 @@ class Batch:
             labels={k: t.to(device) for k, t in self.labels.items()},
             boxes=[b.to(device) for b in self.boxes], box_labels=[b.to(device) for b in self.box_labels],
             batch_size=self.batch_size, class_names=self.class_names, meta=self.meta,
+            attributes={k: t.to(device) for k, t in self.attributes.items()},
         )
 
 
@@ -59,22 +67,18 @@ def collate_frames(frames: Sequence[Frame], voxelizer: Voxelizer) -> Batch:
     pts = [torch.from_numpy(np.ascontiguousarray(f.points, dtype=np.float32)) for f in frames]
     vox = voxelizer(pts)
     labels: dict[str, Tensor] = {}
-    for name, kind in POINT_LABELS.items():
-        if not any(name in f.labels for f in frames):
-            continue
-        parts = []
-        for f in frames:
-            if name in f.labels:
-                arr = f.labels[name]
-                parts.append(torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32 if kind == "float" else np.int64)))
-            else:
-                shape = (f.num_points, 3) if name == "ip" else (f.num_points,)
-                parts.append(torch.full(shape, float("nan")) if kind == "float" else torch.full(shape, -1, dtype=torch.long))
-        labels[name] = torch.cat(parts)
+    names = sorted({k for f in frames for k in f.labels})
+    for name in names:
+        spec = label_spec(name)
+        parts = [np.ascontiguousarray(f.labels[name], dtype=spec.numpy_dtype) if name in f.labels else spec.unknown(f.num_points)
+                 for f in frames]
+        labels[name] = torch.from_numpy(np.concatenate(parts))
+    common = set.intersection(*(set(f.attributes) for f in frames))
+    attributes = {k: torch.from_numpy(np.concatenate([f.attributes[k] for f in frames])) for k in sorted(common)}
     return Batch(
         points=torch.cat(pts), point_batch=torch.cat([torch.full((p.shape[0],), i, dtype=torch.long) for i, p in enumerate(pts)]),
         point2voxel=vox.point2voxel, voxels=vox.to_sparse(), labels=labels,
         boxes=[torch.from_numpy(np.ascontiguousarray(f.boxes, dtype=np.float32)) for f in frames],
         box_labels=[torch.from_numpy(np.ascontiguousarray(f.box_labels, dtype=np.int64)) for f in frames],
-        batch_size=len(frames), class_names=frames[0].class_names, meta=[f.meta for f in frames],
+        batch_size=len(frames), class_names=frames[0].class_names, meta=[f.meta for f in frames], attributes=attributes,
     )

@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-#: point-wise label names and their dtype kind; -1 (ints) / NaN (floats) mean "unknown"
-POINT_LABELS = {"fg": "int", "ip": "float", "da": "int", "gc": "int", "gh": "float"}
+from mtlfw.data.labels import LABELS, label_spec
+
 DEFAULT_CLASSES = ("VEHICLE", "PEDESTRIAN")
 
 
@@ -18,10 +18,14 @@ class Frame:
     points: (N, 4) float32 x, y, z, intensity.
     boxes: (M, 7) float32 (x, y, z_center, l, w, h, yaw); ``box_labels`` (M,) int64 index into
         ``class_names``.
-    labels: per-point arrays, a subset of :data:`POINT_LABELS`: ``fg``/``da``/``gc`` (N,) int8 in
-        {0, 1} or -1 (unknown), ``ip`` (N, 3) float32 in [0, 1]^3 or NaN (not foreground),
-        ``gh`` (N,) float32 ground height in metres or NaN (unknown). A missing key means the
+    labels: per-point arrays of registered labels (:mod:`mtlfw.data.labels`), each of its
+        spec's shape: ``fg``/``da``/``gc`` (N,) int8 in {0, 1} or -1 (unknown), ``ip`` (N, 3)
+        float32 in [0, 1]^3 or NaN (not foreground), ``gh`` (N,) float32 ground height in
+        metres or NaN (unknown), and any label a plugin registers. A missing key means the
         label does not exist for this frame.
+    attributes: raw per-point facts that are not training targets, (N,) or (N, k) each: e.g.
+        ``ring`` (the laser that fired), ``material`` (synthetic: what the ray hit). Transforms
+        carry them like labels; label specs may derive labels from them.
     pose: (4, 4) float64 world_SE3_ego when known.
     """
 
@@ -31,6 +35,7 @@ class Frame:
     labels: dict[str, np.ndarray] = field(default_factory=dict)
     class_names: tuple[str, ...] = DEFAULT_CLASSES
     pose: np.ndarray | None = None
+    attributes: dict[str, np.ndarray] = field(default_factory=dict)
     meta: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -49,11 +54,14 @@ class Frame:
         if self.boxes.shape[0] and (self.box_labels.min() < 0 or self.box_labels.max() >= len(self.class_names)):
             raise ValueError(f"{src}: box_labels must index class_names {self.class_names}")
         for k, v in self.labels.items():
-            if k not in POINT_LABELS:
-                raise ValueError(f"{src}: unknown label {k!r}; known: {sorted(POINT_LABELS)}")
-            want = (n, 3) if k == "ip" else (n,)
-            if v.shape != want:
-                raise ValueError(f"{src}: label {k!r} must have shape {want}, got {v.shape}")
+            if k not in LABELS:
+                raise ValueError(f"{src}: unknown label {k!r}; registered labels: {', '.join(LABELS.names())} "
+                                 "(a plugin registers its own with mtlfw.data.labels.register_label)")
+            label_spec(k).check(v, n, src)
+        for k, v in self.attributes.items():
+            if not isinstance(v, np.ndarray) or v.ndim not in (1, 2) or v.shape[0] != n:
+                raise ValueError(f"{src}: point attribute {k!r} must be an (N,) or (N, k) array with N = {n}, "
+                                 f"got shape {getattr(v, 'shape', None)}")
 
     @property
     def num_points(self) -> int:

@@ -9,13 +9,20 @@ from dataclasses import replace
 import numpy as np
 
 from mtlfw.data.frame import Frame
+from mtlfw.data.labels import label_spec
 
 FRONT_VIEW_RANGE = (0.0, -40.0, -1.5, 70.4, 40.0, 4.0)
 FULL_RANGE = (-70.4, -70.4, -1.5, 70.4, 70.4, 4.0)
 
 
 def _select(frame: Frame, keep: np.ndarray) -> Frame:
-    return replace(frame, points=frame.points[keep], labels={k: v[keep] for k, v in frame.labels.items()})
+    return replace(frame, points=frame.points[keep], labels={k: v[keep] for k, v in frame.labels.items()},
+                   attributes={k: v[keep] for k, v in frame.attributes.items()})
+
+
+def _labels(frame: Frame, how) -> dict[str, np.ndarray]:
+    """Every label through its spec's rule: ``how(spec, value) -> value``."""
+    return {k: how(label_spec(k), v) for k, v in frame.labels.items()}
 
 
 class RangeCrop:
@@ -52,12 +59,8 @@ class RandomFlipX:
         boxes = frame.boxes.copy()
         boxes[:, 1] = -boxes[:, 1]
         boxes[:, 6] = -boxes[:, 6]
-        labels = dict(frame.labels)
-        if "ip" in labels:  # the box frame is mirrored too: its y (width) axis flips
-            ip = labels["ip"].copy()
-            ip[:, 1] = 1.0 - ip[:, 1]
-            labels["ip"] = ip
-        return replace(frame, points=pts, boxes=boxes, labels=labels)
+        # each label as its spec says (ip: the box frame is mirrored too, its y axis flips)
+        return replace(frame, points=pts, boxes=boxes, labels=_labels(frame, lambda spec, v: spec.flip_y(v)))
 
 
 class GlobalRotation:
@@ -75,8 +78,8 @@ class GlobalRotation:
         boxes = frame.boxes.copy()
         boxes[:, :2] = boxes[:, :2] @ rot.T
         boxes[:, 6] = np.angle(np.exp(1j * (boxes[:, 6] + a)))
-        # ip (box frame) and gh (a height) are invariant under rotation about z
-        return replace(frame, points=pts, boxes=boxes)
+        # vector labels turn with the frame; ip (box frame) and gh (a height) are invariant
+        return replace(frame, points=pts, boxes=boxes, labels=_labels(frame, lambda spec, v: spec.rotate_z(v, a)))
 
 
 class GlobalScaling:
@@ -91,10 +94,7 @@ class GlobalScaling:
         pts[:, :3] *= f
         boxes = frame.boxes.copy()
         boxes[:, :6] *= f
-        labels = dict(frame.labels)
-        if "gh" in labels:
-            labels["gh"] = labels["gh"] * f
-        return replace(frame, points=pts, boxes=boxes, labels=labels)
+        return replace(frame, points=pts, boxes=boxes, labels=_labels(frame, lambda spec, v: spec.scale(v, f)))
 
 
 class Compose:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from mtlfw.ops.iou import box_iou_bev_paired
+from mtlfw.geometry.iou import box_iou_bev_paired
 
 DIR_OFFSET = math.pi / 4  # direction bins split at yaw = pi/4 (mod pi), as OpenPCDet
 

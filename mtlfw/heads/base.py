@@ -1,43 +1,156 @@
-"""The head contract and the shared point-wise machinery."""
+"""The head contract: a head is its whole task, and the shared point-wise machinery.
+
+A head declares which features it consumes (``requires``), the label it learns from
+(``task``), and everything its task reports: its losses as named parts, its metrics, its
+primary score for ``val/score``, the rows it adds to the training metrics table
+(``headline``), its tables in the evaluate report (``report``) and what the predict command
+writes for it (``export``). The apps name no task: what a task reports, its head says.
+"""
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
 import torch
 from torch import Tensor, nn
 
-from mtlfw.backbones.base import Features
+from mtlfw.backbones.base import BackboneSpec, Features
 from mtlfw.data.batch import Batch
+from mtlfw.viz import BoxLayer, PointLayer, point_layer
+
+
+@dataclass(frozen=True)
+class Headline:
+    """One row a head adds to the metrics table: metric ``key`` (a key of its metrics'
+    ``compute()``), shown as ``label`` times ``scale``, beside the ``baseline`` key's value (a
+    predictor that learns nothing) when there is one."""
+
+    key: str
+    label: str | None = None
+    scale: float = 1.0
+    baseline: str | None = None
+
+
+@dataclass
+class ReportTable:
+    """A table of the evaluate report; tables of several heads with the same title and header
+    are merged into one (e.g. the segmentation table of FG, DA and GC)."""
+
+    title: str
+    header: list[str]
+    rows: list[list[str]]
+
+
+@dataclass
+class Export:
+    """What the predict command writes for one head and one frame: ``arrays`` into the frame's
+    ``.npz``, ``record`` (JSON-able) into its ``.json`` under the task's name, and picture
+    layers: point colours (a panel each) and boxes (drawn on every panel)."""
+
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+    record: Any = None
+    points: list[PointLayer] = field(default_factory=list)
+    boxes: list[BoxLayer] = field(default_factory=list)
+
+
+def feat_channels(feat) -> int:
+    """The channels of a declared feature, or the reason the backbone could not say."""
+    if feat.channels is None:
+        raise ValueError(feat.why or "the backbone does not know the channels of this feature")
+    return feat.channels
+
+
+def fmt(v: float | None, scale: float = 1.0, digits: int = 2) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v * scale:.{digits}f}"
 
 
 class Head(nn.Module):
-    """A task: its layers, loss, target encoding, decoding and metrics.
+    """A task: its layers, loss, target encoding, decoding, metrics and reports.
 
-    ``task``: the label key it learns from (``batch.labels[task]``). ``requires``: which
-    :class:`Features` field it consumes ("voxel" or "bev"); building a model whose backbone
-    does not provide it fails with a clear message.
+    ``task``: the label key it learns from (``batch.labels[task]``); ``extra_labels``: labels it
+    also reads when a frame has them. ``requires``: the :class:`Features` field it consumes
+    ("voxel" or "bev"); building a model whose backbone does not declare it fails naming both.
+    ``primary``: the metric its :meth:`primary_score` reads.
     """
 
     task: str = ""
+    extra_labels: tuple[str, ...] = ()
     requires: str = "voxel"
+    primary: str = ""
+    headline: tuple[Headline, ...] = ()
 
-    def forward(self, features: Features) -> Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @classmethod
+    def from_spec(cls, spec: BackboneSpec, **cfg: Any) -> Head:
+        """Build from the backbone's declared outputs: ``in_channels`` from the required feature."""
+        feat = spec.get(cls.requires)
+        if feat is None:  # checked by the model with both names first; a direct call gets this
+            raise ValueError(f"{cls.__name__} needs {cls.requires!r} features; the backbone provides {list(spec.provides)}")
+        if "in_channels" not in cfg:
+            cfg["in_channels"] = feat_channels(feat)
+        return cls(**cfg)
+
+    def label_names(self) -> tuple[str, ...]:
+        """Every label this head reads: the data pipeline derives those a data set lacks."""
+        return tuple(dict.fromkeys(((self.task,) if self.task else ()) + tuple(self.extra_labels)))
 
     def has_labels(self, batch: Batch) -> bool:
         """Whether this batch carries this head's labels (a task without them is skipped)."""
         return batch.has(self.task)
 
-    def loss(self, outputs: Tensor, batch: Batch) -> Tensor:  # pragma: no cover - abstract
+    def forward(self, features: Features) -> Any:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def decode(self, outputs: Tensor, batch: Batch) -> Tensor:  # pragma: no cover - abstract
+    def loss(self, outputs: Any, batch: Batch) -> dict[str, Tensor]:  # pragma: no cover - abstract
+        """The task's loss as named parts (logged as ``train/loss_<task>_<part>``)."""
         raise NotImplementedError
 
-    def metrics(self):  # pragma: no cover - abstract
+    def total_loss(self, parts: Mapping[str, Tensor]) -> Tensor:
+        """The task's loss from its parts: their sum, unless the head weighs them."""
+        return sum(parts.values())  # type: ignore[return-value]
+
+    def decode(self, outputs: Any, batch: Batch) -> Any:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def update_metrics(self, metrics, outputs: Tensor, batch: Batch) -> None:  # pragma: no cover - abstract
+    def metrics(self, exact: bool = False):  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def update_metrics(self, metrics, outputs: Any, batch: Batch) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def primary_score(self, metrics: Mapping[str, float]) -> float:
+        """The task's headline on a 0..1 scale, higher is better (for ``val/score``): the
+        ``primary`` metric itself; NaN (nothing to score yet) counts as 0."""
+        if self.primary not in metrics:
+            raise KeyError(f"head {type(self).__name__} (task {self.task!r}): primary metric {self.primary!r} is not among "
+                           f"its metrics {sorted(metrics)}; set `primary` or override primary_score")
+        v = float(metrics[self.primary])
+        return 0.0 if math.isnan(v) else v
+
+    def table_rows(self, metrics: Mapping[str, float]) -> list[tuple[str, str, str]]:
+        """(metric, value, baseline) rows for the training metrics table, from ``headline``."""
+        rows = []
+        for h in self.headline:
+            if h.key not in metrics:
+                continue
+            base = fmt(metrics.get(h.baseline), h.scale, 4) if h.baseline else ""
+            rows.append((h.label or h.key, fmt(metrics[h.key], h.scale, 4), base))
+        return rows
+
+    def report(self, metrics: Mapping[str, float], name: str) -> list[ReportTable]:
+        """The evaluate report's tables for this task (``name``: its key in the model)."""
+        rows = [[m, v, b] for m, v, b in self.table_rows(metrics)]
+        return [ReportTable(f"{name.upper()}", ["metric", "value", "learns-nothing baseline"], rows)] if rows else []
+
+    def export(self, prediction: Any, batch: Batch, i: int, name: str) -> Export:
+        """What predict writes for frame ``i`` of ``batch`` (``prediction``: this head's
+        :meth:`decode` output for the batch): per-point predictions and a picture panel."""
+        sel = batch.frame_points(i)
+        v = prediction[sel].cpu().numpy()
+        return Export(arrays={f"pred_{name}": v}, points=[point_layer(f"{name.upper()} predicted", v)])
 
 
 def to_points(voxel_values: Tensor, batch: Batch) -> tuple[Tensor, Tensor]:

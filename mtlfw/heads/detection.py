@@ -9,9 +9,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mtlfw.backbones.base import Features
+from mtlfw.backbones.base import BackboneSpec, Features
 from mtlfw.backbones.bev2d import BEVBackbone2D
 from mtlfw.data.batch import Batch
+from mtlfw.geometry.iou import nms_rotated
 from mtlfw.heads.anchors import (
     AnchorSpec,
     apply_direction,
@@ -20,14 +21,61 @@ from mtlfw.heads.anchors import (
     decode_boxes,
     make_anchors,
 )
-from mtlfw.heads.base import Head, sigmoid_focal_loss
-from mtlfw.metrics import DetectionAP
-from mtlfw.ops.iou import nms_rotated
+from mtlfw.heads.base import (
+    Export,
+    Head,
+    Headline,
+    ReportTable,
+    feat_channels,
+    fmt,
+    sigmoid_focal_loss,
+)
+from mtlfw.metrics import RANGE_BINS, DetectionAP
+from mtlfw.metrics.point import bin_name
 from mtlfw.registry import HEADS
+from mtlfw.viz import BoxLayer
+
+
+class DetectionHead(Head):
+    """What every detection head shares: boxes for every frame as its labels, mAP_BEV as
+    its primary score, the detection tables by class and range, boxes in predict."""
+
+    primary = "map_bev"
+    headline = (Headline("map_bev", "mAP_BEV"), Headline("map_3d", "mAP_3D"))
+    class_names: tuple[str, ...] = ()
+
+    def has_labels(self, batch: Batch) -> bool:
+        return len(batch.boxes) == batch.batch_size  # boxes (possibly none) exist for every frame
+
+    def metrics(self, exact: bool = False) -> DetectionAP:
+        return DetectionAP(self.class_names)
+
+    def update_metrics(self, metrics: DetectionAP, outputs, batch: Batch) -> None:
+        dets = self.decode(outputs, batch)
+        metrics.update([d["boxes"] for d in dets], [d["scores"] for d in dets], [d["labels"] for d in dets],
+                       batch.boxes, batch.box_labels)
+
+    def report(self, metrics, name: str) -> list[ReportTable]:
+        classes = sorted({k.split("/")[1] for k in metrics if k.startswith("ap_bev/")})
+        rbins = [bin_name(*b) for b in RANGE_BINS]
+        rows = []
+        for mode in ("bev", "3d"):
+            for c in classes:
+                rows.append([f"AP_{mode.upper()} {c}", *(fmt(metrics.get(f"ap_{mode}/{c}/{b}"), 100) for b in rbins)])
+            rows.append([f"mAP_{mode.upper()}", fmt(metrics.get(f"map_{mode}"), 100), "", ""])
+        return [ReportTable(f"Object detection ({name}), AP %, R40", ["", *rbins], rows)]
+
+    def export(self, prediction, batch: Batch, i: int, name: str) -> Export:
+        d = {k: v.cpu().numpy() for k, v in prediction[i].items()}
+        names = batch.class_names
+        record = [{"box": b.tolist(), "score": float(s), "class": names[int(c)]}
+                  for b, s, c in zip(d["boxes"], d["scores"], d["labels"])]
+        return Export(arrays={f"{name}_{k}": v for k, v in d.items()}, record=record,
+                      boxes=[BoxLayer(d["boxes"], (255, 220, 0), [f"{s:.2f}" for s in d["scores"]])])
 
 
 @HEADS.register("od")
-class AnchorDetectionHead(Head):
+class AnchorDetectionHead(DetectionHead):
     """3D boxes from the BEV map: a :class:`BEVBackbone2D`, then 1x1 convs for class scores,
     box residuals and a direction classifier, over two anchors (yaw 0 and 90 deg) per class
     and BEV cell.
@@ -66,11 +114,15 @@ class AnchorDetectionHead(Head):
         nn.init.normal_(self.conv_box.weight, std=0.001)
         self.score_threshold, self.nms_iou, self.pre_nms, self.max_boxes = score_threshold, nms_iou, pre_nms, max_boxes
         self.loss_weights = tuple(loss_weights)
-        self.loss_parts: dict[str, Tensor] = {}
         self._anchor_cache: dict = {}
 
-    def has_labels(self, batch: Batch) -> bool:
-        return len(batch.boxes) == batch.batch_size  # boxes (possibly none) exist for every frame
+    @classmethod
+    def from_spec(cls, spec: BackboneSpec, **cfg) -> AnchorDetectionHead:
+        if "in_channels" not in cfg:
+            cfg["in_channels"] = feat_channels(spec.bev)
+        if spec.bev_is_final:
+            cfg["bev_backbone"] = False  # the backbone already ends in its own 2D backbone
+        return cls(**cfg)
 
     def anchors_for(self, bev_shape: tuple[int, int], device) -> tuple[Tensor, Tensor]:
         key = (bev_shape, str(device))
@@ -91,7 +143,7 @@ class AnchorDetectionHead(Head):
             "shape": torch.tensor([h, w]),
         }
 
-    def loss(self, outputs: dict[str, Tensor], batch: Batch) -> Tensor:
+    def loss(self, outputs: dict[str, Tensor], batch: Batch) -> dict[str, Tensor]:
         h, w = (int(v) for v in outputs["shape"])
         anchors, acls = self.anchors_for((h, w), outputs["cls"].device)
         k = len(self.class_names)
@@ -111,11 +163,12 @@ class AnchorDetectionHead(Head):
                                               beta=1 / 9, reduction="sum") / npos)
                 dir_l.append(F.cross_entropy(outputs["dir"][i][pos], t.dir_bins[pos], reduction="sum") / npos)
         zero = outputs["box"].sum() * 0.0
-        wc, wb, wd = self.loss_weights
         n = batch.batch_size
-        cls, box, dirs = sum(cls_l) / n, (sum(box_l) if box_l else zero) / n, (sum(dir_l) if dir_l else zero) / n
-        self.loss_parts = {"cls": cls.detach(), "box": box.detach(), "dir": dirs.detach()}
-        return wc * cls + wb * box + wd * dirs
+        return {"cls": sum(cls_l) / n, "box": (sum(box_l) if box_l else zero) / n, "dir": (sum(dir_l) if dir_l else zero) / n}
+
+    def total_loss(self, parts) -> Tensor:
+        wc, wb, wd = self.loss_weights
+        return wc * parts["cls"] + wb * parts["box"] + wd * parts["dir"]
 
     @torch.no_grad()
     def decode(self, outputs: dict[str, Tensor], batch: Batch) -> list[dict[str, Tensor]]:
@@ -136,17 +189,9 @@ class AnchorDetectionHead(Head):
             out.append({"boxes": boxes[kept], "scores": s[kept], "labels": lab[kept]})
         return out
 
-    def metrics(self, exact: bool = False) -> DetectionAP:
-        return DetectionAP(self.class_names)
-
-    def update_metrics(self, metrics: DetectionAP, outputs: dict[str, Tensor], batch: Batch) -> None:
-        dets = self.decode(outputs, batch)
-        metrics.update([d["boxes"] for d in dets], [d["scores"] for d in dets], [d["labels"] for d in dets],
-                       batch.boxes, batch.box_labels)
-
 
 @HEADS.register("od_voxel")
-class VoxelDetectionHead(Head):
+class VoxelDetectionHead(DetectionHead):
     """LidarMTL's anchor-free UNet3D-OD: per decoder voxel, class scores and a box regressed
     from the voxel's mean point position p: (centre - p, log l, log w, log h, sin yaw, cos yaw).
 
@@ -168,9 +213,6 @@ class VoxelDetectionHead(Head):
         nn.init.constant_(self.cls.bias, -math.log((1 - 0.01) / 0.01))
         self.score_threshold, self.nms_iou, self.max_boxes, self.pre_nms = score_threshold, nms_iou, max_boxes, pre_nms
 
-    def has_labels(self, batch: Batch) -> bool:
-        return len(batch.boxes) == batch.batch_size
-
     def forward(self, features: Features) -> dict[str, Tensor]:
         f = features.voxel.features
         return {"cls": self.cls(f), "reg": self.reg(f)}
@@ -180,7 +222,7 @@ class VoxelDetectionHead(Head):
         return batch.voxels.features[:, :3], batch.voxels.indices[:, 0].long()
 
     def _targets(self, batch: Batch):
-        from mtlfw.ops.boxes import points_in_boxes
+        from mtlfw.geometry.boxes import points_in_boxes
 
         p, frame = self._reference(batch)
         cls = torch.full((p.shape[0],), -1, dtype=torch.long, device=p.device)
@@ -195,18 +237,21 @@ class VoxelDetectionHead(Head):
             boxes[sel[hit]] = batch.boxes[i][idx[hit]]
         return cls, boxes
 
-    def loss(self, outputs: dict[str, Tensor], batch: Batch) -> Tensor:
+    def loss(self, outputs: dict[str, Tensor], batch: Batch) -> dict[str, Tensor]:
         cls, boxes = self._targets(batch)
         pos = cls >= 0
         npos = pos.sum().clamp(min=1).float()
         onehot = F.one_hot(cls.clamp(min=0), len(self.class_names)).float() * pos[:, None]
-        loss = sigmoid_focal_loss(outputs["cls"], onehot).sum() / npos
+        parts = {"cls": sigmoid_focal_loss(outputs["cls"], onehot).sum() / npos, "box": outputs["reg"].sum() * 0.0}
         if bool(pos.any()):
             p, _ = self._reference(batch)
             b = boxes[pos]
             target = torch.cat([b[:, :3] - p[pos], torch.log(b[:, 3:6]), torch.sin(b[:, 6:7]), torch.cos(b[:, 6:7])], 1)
-            loss = loss + 2.0 * F.smooth_l1_loss(outputs["reg"][pos], target, beta=1 / 9, reduction="sum") / npos
-        return loss
+            parts["box"] = F.smooth_l1_loss(outputs["reg"][pos], target, beta=1 / 9, reduction="sum") / npos
+        return parts
+
+    def total_loss(self, parts) -> Tensor:
+        return parts["cls"] + 2.0 * parts["box"]
 
     @torch.no_grad()
     def decode(self, outputs: dict[str, Tensor], batch: Batch) -> list[dict[str, Tensor]]:
@@ -222,8 +267,3 @@ class VoxelDetectionHead(Head):
             kept = nms_rotated(boxes[keep], scores[keep], self.nms_iou, labels[keep])[: self.max_boxes]
             out.append({"boxes": boxes[keep][kept], "scores": scores[keep][kept], "labels": labels[keep][kept]})
         return out
-
-    def metrics(self, exact: bool = False) -> DetectionAP:
-        return DetectionAP(self.class_names)
-
-    update_metrics = AnchorDetectionHead.update_metrics

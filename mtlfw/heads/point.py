@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -9,17 +12,37 @@ from torch import Tensor, nn
 from mtlfw import ops
 from mtlfw.backbones.base import Features
 from mtlfw.data.batch import Batch
-from mtlfw.heads.base import PointHead, sigmoid_focal_loss, to_points
+from mtlfw.heads.base import (
+    Export,
+    Headline,
+    PointHead,
+    ReportTable,
+    fmt,
+    sigmoid_focal_loss,
+    to_points,
+)
 from mtlfw.metrics import BinarySegmentationMetrics, GroundHeightMetrics, PartLocationMetrics
+from mtlfw.metrics.point import bin_names
 from mtlfw.registry import HEADS
+from mtlfw.viz import point_layer
 
 
 def _ranges(batch: Batch) -> Tensor:
     return torch.linalg.norm(batch.points[:, :2], dim=1)
 
 
+def _binned_rows(m, rows: list[tuple[str, str]]) -> list[list[str]]:
+    """One row per (label, metric prefix): "RMSE / MAE" for every range bin."""
+    return [[label, *(f"{fmt(m.get(f'{p}rmse_{b}'))} / {fmt(m.get(f'{p}mae_{b}'))}" for b in bin_names())] for label, p in rows]
+
+
 class BinaryPointHead(PointHead):
-    """Binary segmentation per point; labels in {0, 1}, -1 = ignore."""
+    """Binary segmentation per point; labels in {0, 1}, -1 = ignore. Primary score: AP; the
+    learns-nothing baseline is the positive rate (the AP of a constant score)."""
+
+    primary = "ap"
+    headline = (Headline("ap", "AP", baseline="positive_rate"), Headline("iou", "IoU"), Headline("acc", "accuracy"))
+    colour = (255, 80, 60)
 
     def _targets(self, outputs: Tensor, batch: Batch):
         logits, y, _ = self.targets(outputs, batch)
@@ -39,6 +62,14 @@ class BinaryPointHead(PointHead):
         if y.numel():
             metrics.update(torch.sigmoid(logits.detach()), y.long())
 
+    def report(self, metrics, name: str) -> list[ReportTable]:
+        return [ReportTable("Segmentation (per point), %", ["task", "AP", "IoU", "Acc", "AP of a constant (positive rate)"],
+                            [[name.upper(), *(fmt(metrics.get(k), 100) for k in ("ap", "iou", "acc", "positive_rate"))]])]
+
+    def export(self, prediction: Tensor, batch: Batch, i: int, name: str) -> Export:
+        v = prediction[batch.frame_points(i)].cpu().numpy()
+        return Export(arrays={f"pred_{name}": v}, points=[point_layer(f"{name.upper()} predicted (p >= 0.5)", v, self.colour, 0.5)])
+
 
 @HEADS.register("fg")
 class ForegroundHead(BinaryPointHead):
@@ -53,17 +84,17 @@ class ForegroundHead(BinaryPointHead):
         # start from a low foreground prior, as for focal-loss detectors
         torch.nn.init.constant_(self.fc.bias, -2.19)
 
-    def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
+    def loss(self, outputs: Tensor, batch: Batch) -> dict[str, Tensor]:
         logits, y = self._targets(outputs, batch)
-        return sigmoid_focal_loss(logits, y, self.alpha, self.gamma).sum() / y.sum().clamp(min=1.0)
+        return {"focal": sigmoid_focal_loss(logits, y, self.alpha, self.gamma).sum() / y.sum().clamp(min=1.0)}
 
 
 class _BCEPointHead(BinaryPointHead):
-    def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
+    def loss(self, outputs: Tensor, batch: Batch) -> dict[str, Tensor]:
         logits, y = self._targets(outputs, batch)
         if y.numel() == 0:
-            return outputs.sum() * 0.0
-        return F.binary_cross_entropy_with_logits(logits, y)
+            return {"bce": outputs.sum() * 0.0}
+        return {"bce": F.binary_cross_entropy_with_logits(logits, y)}
 
 
 @HEADS.register("da")
@@ -71,6 +102,7 @@ class DrivableAreaHead(_BCEPointHead):
     """Drivable area per point (on the drivable surface and not an object); BCE."""
 
     task = "da"
+    colour = (60, 200, 255)
 
 
 @HEADS.register("gc")
@@ -78,21 +110,28 @@ class GroundHead(_BCEPointHead):
     """Ground classification per point; BCE."""
 
     task = "gc"
+    colour = (120, 220, 80)
 
 
 @HEADS.register("ip")
 class PartLocationHead(PointHead):
     """Intra-object part location: three sigmoid outputs in [0, 1]^3 (position in the object's
-    box), trained with BCE on foreground points only."""
+    box), trained with BCE on foreground points only. Primary score exp(-RMSE / 0.1); the
+    learns-nothing baselines are the constant 0.5 and the per-axis mean of the labels."""
 
     task = "ip"
     out_channels = 3
+    primary = "rmse"
+    headline = (Headline("rmse_all", "RMSE x100", baseline="const_rmse_all"), Headline("mae_all", "MAE x100", baseline="const_mae_all"))
 
-    def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
+    def primary_score(self, metrics) -> float:
+        return math.exp(-float(metrics["rmse"]) / 0.1)
+
+    def loss(self, outputs: Tensor, batch: Batch) -> dict[str, Tensor]:
         logits, y, _ = self.targets(outputs, batch)
         if y.numel() == 0:
-            return outputs.sum() * 0.0
-        return F.binary_cross_entropy_with_logits(logits, y)
+            return {"bce": outputs.sum() * 0.0}
+        return {"bce": F.binary_cross_entropy_with_logits(logits, y)}
 
     def decode(self, outputs: Tensor, batch: Batch) -> Tensor:
         v, has = self.point_outputs(torch.sigmoid(outputs), batch)
@@ -105,6 +144,15 @@ class PartLocationHead(PointHead):
         logits, y, valid = self.targets(outputs, batch)
         if y.numel():
             metrics.update(torch.sigmoid(logits.detach()), y, _ranges(batch)[valid])
+
+    def report(self, metrics, name: str) -> list[ReportTable]:
+        return [ReportTable(f"Intra-object part location ({name}, FG points), RMSE / MAE x100", ["", *bin_names()],
+                            _binned_rows(metrics, [("predicted", ""), ("constant 0.5", "const_"),
+                                                   ("per-axis mean of the labels", "mean_")]))]
+
+    def export(self, prediction: Tensor, batch: Batch, i: int, name: str) -> Export:
+        v = prediction[batch.frame_points(i)].cpu().numpy()
+        return Export(arrays={f"pred_{name}": v}, points=[point_layer(f"{name.upper()} predicted (x, y, z as RGB)", v)])
 
 
 @HEADS.register("gh")
@@ -128,7 +176,13 @@ class GroundHeightHead(PointHead):
     """
 
     task = "gh"
+    extra_labels = ("fg",)  # for the errors on foreground points
     PARAMS = ("local", "absolute")
+    primary = "rmse"
+    headline = (Headline("rmse_all", "RMSE (cm)", baseline="plane_rmse_all"), Headline("mae_all", "MAE (cm)", baseline="plane_mae_all"))
+
+    def primary_score(self, metrics) -> float:
+        return math.exp(-float(metrics["rmse"]) / 0.1)
 
     def __init__(self, in_channels: int = 16, param: str = "local", use_height: bool = True, ground_cell: float = 1.6,
                  ground_windows: tuple[int, ...] = (1, 3, 5)) -> None:
@@ -169,11 +223,11 @@ class GroundHeightHead(PointHead):
         refs = torch.cat([z, o[:, k + 3:], torch.zeros_like(z)], dim=1)
         return (torch.softmax(o[:, : k + 2], dim=1) * refs).sum(dim=1) + o[:, k + 2], has
 
-    def loss(self, outputs: Tensor, batch: Batch) -> Tensor:
+    def loss(self, outputs: Tensor, batch: Batch) -> dict[str, Tensor]:
         pred, y, _ = self.targets(outputs, batch)
         if y.numel() == 0:
-            return outputs.sum() * 0.0
-        return F.l1_loss(pred, y)
+            return {"l1": outputs.sum() * 0.0}
+        return {"l1": F.l1_loss(pred, y)}
 
     def decode(self, outputs: Tensor, batch: Batch) -> Tensor:
         v, has = self.point_outputs(outputs, batch)
@@ -187,3 +241,13 @@ class GroundHeightHead(PointHead):
         if y.numel():
             fg = batch.labels["fg"][valid] if "fg" in batch.labels else None
             metrics.update(pred.detach(), y, _ranges(batch)[valid], fg)
+
+    def report(self, metrics, name: str) -> list[ReportTable]:
+        return [ReportTable(f"Ground height ({name}), RMSE / MAE in cm", ["", *bin_names()],
+                            _binned_rows(metrics, [("GH, all points", ""), ("GH, FG points", "fg_"),
+                                                   ("plane baseline, all points", "plane_"),
+                                                   ("plane baseline, FG points", "plane_fg_")]))]
+
+    def export(self, prediction: Tensor, batch: Batch, i: int, name: str) -> Export:
+        v = prediction[batch.frame_points(i)].cpu().numpy().astype(np.float32)
+        return Export(arrays={f"pred_{name}": v}, points=[point_layer(f"{name.upper()} predicted ground height (m)", v)])

@@ -9,8 +9,8 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
+from mtlfw.geometry.iou import box_iou_3d, box_iou_bev
 from mtlfw.metrics.point import RANGE_BINS, bin_name
-from mtlfw.ops.iou import box_iou_3d, box_iou_bev
 
 DEFAULT_IOU = {"VEHICLE": 0.7, "PEDESTRIAN": 0.5}
 

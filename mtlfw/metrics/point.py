@@ -16,8 +16,15 @@ def bin_name(lo: float, hi: float) -> str:
     return f"{lo:g}-{hi:g}m"
 
 
+def bin_names(bins: Sequence[tuple[float, float]] = RANGE_BINS) -> list[str]:
+    """"all" and each range bin's name, as the binned metrics key them."""
+    return ["all"] + [bin_name(*b) for b in bins]
+
+
 class BinarySegmentationMetrics(Metric):
     """AP, IoU = TP / (TP + FP + FN) and accuracy at 0.5, per point; labels < 0 are ignored.
+    ``positive_rate``: the share of positive points, which is the AP of a predictor that
+    gives every point the same score (one that learns nothing).
 
     ``thresholds=None`` keeps every score (exact AP, list state); an int bins the scores
     (fixed-size state, for large evaluation sets).
@@ -30,6 +37,8 @@ class BinarySegmentationMetrics(Metric):
         self.ap = BinaryAveragePrecision(thresholds=thresholds)
         self.iou = BinaryJaccardIndex()
         self.acc = BinaryAccuracy()
+        self.add_state("positives", default=torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("labelled", default=torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, probs: Tensor, labels: Tensor) -> None:  # type: ignore[override]
         keep = (labels >= 0) & torch.isfinite(probs)
@@ -38,9 +47,12 @@ class BinarySegmentationMetrics(Metric):
             self.ap.update(p, y)
             self.iou.update(p, y)
             self.acc.update(p, y)
+            self.positives += (y == 1).sum()
+            self.labelled += y.numel()
 
     def compute(self) -> dict[str, Tensor]:
-        return {"ap": self.ap.compute(), "iou": self.iou.compute(), "acc": self.acc.compute()}
+        rate = self.positives / self.labelled if self.labelled > 0 else torch.tensor(float("nan"))
+        return {"ap": self.ap.compute(), "iou": self.iou.compute(), "acc": self.acc.compute(), "positive_rate": rate.float()}
 
     def reset(self) -> None:
         super().reset()
@@ -78,8 +90,7 @@ class BinnedErrors(Metric):
 
     def compute(self) -> dict[str, Tensor]:
         out = {}
-        names = ["all"] + [bin_name(*b) for b in self.bins]
-        for i, name in enumerate(names):
+        for i, name in enumerate(bin_names(self.bins)):
             n = self.n[i]
             out[f"rmse_{name}"] = torch.sqrt(self.sq[i] / n) * self.scale if n > 0 else torch.tensor(float("nan"))
             out[f"mae_{name}"] = self.ab[i] / n * self.scale if n > 0 else torch.tensor(float("nan"))
@@ -123,22 +134,49 @@ class GroundHeightMetrics(Metric):
 
 
 class PartLocationMetrics(Metric):
-    """IP: RMSE/MAE of the [0, 1]^3 part locations x100 over foreground points, overall and by range."""
+    """IP: RMSE/MAE of the [0, 1]^3 part locations x100 over foreground points, overall and by
+    range; beside them two predictors that learn nothing: the constant 0.5 (``const_``) and the
+    per-axis mean of the labels seen (``mean_``: its RMSE is the labels' standard deviation;
+    its MAE is not defined without a second pass, so only the RMSE is given)."""
 
     full_state_update = False
 
     def __init__(self, bins: Sequence[tuple[float, float]] = RANGE_BINS, **kwargs) -> None:
         super().__init__(**kwargs)
+        self.bins = tuple(tuple(b) for b in bins)
         self.err = BinnedErrors(100.0, bins)
+        self.const = BinnedErrors(100.0, bins)
+        k = len(self.bins) + 1
+        self.add_state("y_sum", default=torch.zeros(k, 3, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("y_sq", default=torch.zeros(k, 3, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("y_n", default=torch.zeros(k, dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, pred: Tensor, target: Tensor, ranges: Tensor) -> None:  # type: ignore[override]
         self.err.update(pred, target, ranges)
+        self.const.update(torch.full_like(target, 0.5), target, ranges)
+        y = target.double().reshape(target.shape[0], -1)
+        ok = torch.isfinite(y).all(dim=1)
+        y, r = y[ok], ranges[ok].double()
+        masks = [torch.ones_like(r, dtype=torch.bool)] + [(r >= lo) & (r < hi) for lo, hi in self.bins]
+        for i, m in enumerate(masks):
+            self.y_sum[i] += y[m].sum(dim=0)
+            self.y_sq[i] += (y[m] * y[m]).sum(dim=0)
+            self.y_n[i] += m.sum()
 
     def compute(self) -> dict[str, Tensor]:
         out = self.err.compute()
+        out.update({f"const_{k}": v for k, v in self.const.compute().items()})
+        for i, name in enumerate(bin_names(self.bins)):
+            n = self.y_n[i]
+            if n > 0:
+                var = (self.y_sq[i] - self.y_sum[i] ** 2 / n).clamp(min=0).sum() / (3 * n)
+                out[f"mean_rmse_{name}"] = torch.sqrt(var) * 100.0
+            else:
+                out[f"mean_rmse_{name}"] = torch.tensor(float("nan"))
         out["rmse"] = out["rmse_all"] / 100.0
         return out
 
     def reset(self) -> None:
         super().reset()
         self.err.reset()
+        self.const.reset()

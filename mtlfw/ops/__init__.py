@@ -11,7 +11,6 @@ Weights use spconv 2.x's layout, so ``model.load_state_dict(spconv_model.state_d
 works as is; see :func:`load_spconv_state_dict` for checkpoints saved in other layouts.
 """
 
-from mtlfw.ops.boxes import points_in_boxes
 from mtlfw.ops.conv import (
     SparseBatchNorm,
     SparseConv3d,
@@ -23,7 +22,6 @@ from mtlfw.ops.conv import (
     gather_gemm,
 )
 from mtlfw.ops.dense import height_compression, lowest_in_neighbourhood, pillar_scatter, to_dense
-from mtlfw.ops.iou import box_iou_3d, box_iou_bev, nms_rotated
 from mtlfw.ops.kernel_map import KernelMap, build_conv_map, build_subm_map
 from mtlfw.ops.sparse_tensor import SparseConvTensor, SparseTensor
 from mtlfw.ops.spconv_compat import load_spconv_state_dict
@@ -42,16 +40,12 @@ __all__ = [
     "SubMConv3d",
     "Voxelizer",
     "Voxels",
-    "box_iou_3d",
-    "box_iou_bev",
     "build_conv_map",
     "build_subm_map",
     "gather_gemm",
     "height_compression",
     "load_spconv_state_dict",
     "lowest_in_neighbourhood",
-    "nms_rotated",
     "pillar_scatter",
-    "points_in_boxes",
     "to_dense",
 ]

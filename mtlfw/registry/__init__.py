@@ -7,6 +7,7 @@ BACKBONES = Registry("backbone")
 HEADS = Registry("head")
 BALANCERS = Registry("balancer")
 DATASETS = Registry("dataset")
+LABELS = Registry("label")
 
 __all__ = [
     "BACKBONES",
@@ -14,6 +15,7 @@ __all__ = [
     "DATASETS",
     "ENTRY_POINT_GROUP",
     "HEADS",
+    "LABELS",
     "PluginError",
     "Registry",
     "RegistryError",

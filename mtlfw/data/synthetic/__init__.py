@@ -6,11 +6,11 @@ import numpy as np
 import torch
 
 from mtlfw.data.frame import DEFAULT_CLASSES, Frame
-from mtlfw.data.synthetic.lidar import LidarConfig, SpinningLidar
+from mtlfw.data.synthetic.lidar import MATERIALS, LidarConfig, SpinningLidar
 from mtlfw.data.synthetic.world import World, WorldConfig
-from mtlfw.ops.boxes import box_local_coords, points_in_boxes
+from mtlfw.geometry.boxes import box_local_coords, points_in_boxes
 
-__all__ = ["LidarConfig", "SpinningLidar", "World", "WorldConfig", "generate_frame", "make_frame", "sequence"]
+__all__ = ["MATERIALS", "LidarConfig", "SpinningLidar", "World", "WorldConfig", "generate_frame", "make_frame", "sequence"]
 
 
 def _ego_pose(world: World, x: float, y: float, yaw: float) -> np.ndarray:
@@ -29,9 +29,10 @@ def make_frame(world: World, lidar: SpinningLidar, ego_xy_yaw: tuple[float, floa
     Labels, all from the scene itself: fg = inside an object box; ip = position in that box
     normalised to [0, 1]^3 (NaN off foreground); da = on the drivable area and not inside an
     object; gc = a return from the terrain (road, sidewalk or curb face); gh = terrain height
-    at the point's (x, y), in the ego frame (defined everywhere).
+    at the point's (x, y), in the ego frame (defined everywhere). Point attributes: ``ring``
+    (the beam, 0 = lowest) and ``material`` (:data:`MATERIALS` index of what the ray hit).
     """
-    pts_w, material, _obj, boxes_w, _ = lidar.scan(world, ego_xy_yaw, t=t, seed=seed)
+    pts_w, material, _obj, boxes_w, _, ring = lidar.scan(world, ego_xy_yaw, t=t, seed=seed)
     pose = _ego_pose(world, *ego_xy_yaw)
     rot, trans = pose[:3, :3], pose[:3, 3]
     xyz = (pts_w[:, :3] - trans) @ rot  # world -> ego
@@ -58,7 +59,7 @@ def make_frame(world: World, lidar: SpinningLidar, ego_xy_yaw: tuple[float, floa
     return Frame(
         points=points, boxes=boxes, box_labels=labels.astype(np.int64),
         labels={"fg": fg.astype(np.int8), "ip": ip, "da": da.astype(np.int8), "gc": gc.astype(np.int8), "gh": gh},
-        class_names=DEFAULT_CLASSES, pose=pose, meta=m,
+        class_names=DEFAULT_CLASSES, pose=pose, attributes={"ring": ring, "material": material.astype(np.int8)}, meta=m,
     )
 
 

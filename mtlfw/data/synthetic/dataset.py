@@ -15,7 +15,7 @@ from mtlfw.data.synthetic import generate_frame
 from mtlfw.data.synthetic.world import WorldConfig
 
 _SPLIT_OFFSET = {"train": 0, "val": 1_000_000, "test": 2_000_000}
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: frames carry the ring and material of every point
 
 
 def default_cache_dir() -> Path:
@@ -70,6 +70,7 @@ def save_frame(frame: Frame, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {"points": frame.points, "boxes": frame.boxes, "box_labels": frame.box_labels}
     arrays.update({f"label_{k}": v for k, v in frame.labels.items()})
+    arrays.update({f"attr_{k}": v for k, v in frame.attributes.items()})
     if frame.pose is not None:
         arrays["pose"] = frame.pose
     tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
@@ -80,6 +81,7 @@ def save_frame(frame: Frame, path: Path) -> None:
 def load_frame(path: Path) -> Frame:
     with np.load(path) as z:
         labels = {k[6:]: z[k] for k in z.files if k.startswith("label_")}
-        return Frame(points=z["points"], boxes=z["boxes"], box_labels=z["box_labels"], labels=labels,
+        attributes = {k[5:]: z[k] for k in z.files if k.startswith("attr_")}
+        return Frame(points=z["points"], boxes=z["boxes"], box_labels=z["box_labels"], labels=labels, attributes=attributes,
                      class_names=tuple(json.loads(str(z["classes"]))) if "classes" in z.files else DEFAULT_CLASSES,
                      pose=z["pose"] if "pose" in z.files else None, meta=json.loads(str(z["meta"])))

@@ -21,6 +21,8 @@ def hdl32_elevations() -> np.ndarray:
 
 
 GROUND, NONE = 0, -1
+#: what a ray hit, by the ``material`` index every return carries
+MATERIALS = ("ground", "curb", "building", "pole", "trunk", "crown", "vehicle", "pedestrian")
 # intensity by material: ground, curb face, building, pole, trunk, crown, vehicle, pedestrian
 _REFLECTIVITY = np.array([0.12, 0.20, 0.35, 0.45, 0.25, 0.15, 0.55, 0.30])
 
@@ -59,8 +61,8 @@ class SpinningLidar:
     def scan(self, world: World, pose_xy_yaw: tuple[float, float, float], t: float = 0.0, seed: int = 0):
         """Returns points (N, 4) world-frame x, y, z, intensity, the material of each point
         (0 ground, 1 curb face, 2 building, 3 pole, 4 trunk, 5 crown, 6 vehicle, 7 pedestrian),
-        the object index of object hits (-1 otherwise), the object boxes at time ``t``, and the
-        sensor origin."""
+        the object index of object hits (-1 otherwise), the object boxes at time ``t``, the
+        sensor origin, and the ring (beam index, 0 = lowest beam) of each point."""
         cfg = self.config
         rng = np.random.default_rng(seed)
         ex, ey, eyaw = pose_xy_yaw
@@ -100,7 +102,9 @@ class SpinningLidar:
         refl = _REFLECTIVITY[m] * (1.0 + 0.3 * np.abs(dirs[:, 2])) / (1.0 + r / 60.0)
         inten = np.clip(refl + rng.normal(0, 0.02, r.size), 0.0, 1.0)
         points = np.concatenate([pts, inten[:, None]], axis=1)
-        return points, m, obj[hit][keep], objects, o
+        # the ring of each return: beams are numbered from the lowest (0) up, as sensors do
+        ring = (n_b - 1 - np.nonzero(hit)[0][keep]).astype(np.int16)
+        return points, m, obj[hit][keep], objects, o, ring
 
     @staticmethod
     def _ground(world: World, o, d, t_hit, mat, max_range):

@@ -1,6 +1,10 @@
-"""A third-party plugin as a user would write it: a head registered from outside mtlfw.
+"""A third-party plugin as a user would write it, from outside mtlfw: a new task with its own
+label (``sem``, per-point semantic classes: :mod:`.semantic`), a backbone (``tiny_sparse``:
+:mod:`.backbone`), a variant of a built-in head (``mlp_fg``), and config groups of its own
+(``conf/task/sem.yaml``, ``conf/model/tiny_sparse.yaml``), which the apps find on Hydra's
+search path.
 
-Found through the ``mtlfw.plugins`` entry point (see tests/test_cli.py, which installs a
+Found through the ``mtlfw.plugins`` entry point (see tests/test_plugins.py, which installs a
 temporary distribution declaring it) or a ``plugins: [mtlfw_demo_plugin]`` config list.
 """
 
@@ -14,6 +18,7 @@ from torch import nn
 
 from mtlfw.heads.point import ForegroundHead
 from mtlfw.registry import HEADS
+from mtlfw_demo_plugin import backbone, semantic  # noqa: F401  (register sem and tiny_sparse)
 
 
 @HEADS.register("mlp_fg")

@@ -7,7 +7,7 @@ import pytest
 import torch
 from shapely.geometry import Polygon
 
-from mtlfw.ops import box_iou_3d, box_iou_bev, nms_rotated
+from mtlfw.geometry import box_iou_3d, box_iou_bev, nms_rotated
 
 
 def _poly(b):
@@ -116,7 +116,7 @@ def test_shapes_and_errors():
 
 
 def test_paired_iou_equals_diagonal_of_pairwise():
-    from mtlfw.ops.iou import box_iou_bev_paired
+    from mtlfw.geometry.iou import box_iou_bev_paired
 
     rng = np.random.default_rng(7)
     a = torch.tensor(_random_boxes(rng, 200), dtype=torch.float32)

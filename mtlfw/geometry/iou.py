@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from mtlfw.ops.boxes import _check_boxes, box_corners_bev
+from mtlfw.geometry.boxes import _check_boxes, box_corners_bev
 
 
 def _cross(a: Tensor, b: Tensor) -> Tensor:

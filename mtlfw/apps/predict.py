@@ -1,0 +1,71 @@
+"""Write a checkpoint's predictions per frame of the validation split:
+
+    python -m mtlfw.predict ckpt=outputs/<date>/<time>/checkpoints/best.ckpt
+
+For each frame: ``frame_XXXXX.npz`` (the points and every head's exported arrays),
+``frame_XXXXX.json`` (each head's record, e.g. the boxes with class names) and, with
+``draw=true``, ``frame_XXXXX.png``: one BEV panel per point-wise head's prediction, over the
+configured range, with the ground-truth boxes in white and each detection head's boxes (with
+their scores) in yellow on every panel. What a task writes and draws, its head says
+(:meth:`mtlfw.heads.base.Head.export`).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from mtlfw.apps.common import load_checkpoint, run_hydra
+from mtlfw.viz import BoxLayer, render_bev
+
+
+def predict(cfg: DictConfig) -> Path:
+    from mtlfw.data.batch import collate_frames
+
+    module, dm, ckpt = load_checkpoint(cfg, "predict")
+    out_dir = Path(cfg.out_dir) if cfg.get("out_dir") else ckpt.parent / "predictions"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    frames = dm.dataset("val")
+    n = len(frames) if cfg.max_frames is None else min(len(frames), int(cfg.max_frames))
+    pcr = dm.point_cloud_range
+    for i in range(n):
+        frame = frames[i]
+        batch = collate_frames([frame], dm.voxelizer)
+        with torch.no_grad():
+            preds = module.model.predict(batch)
+        arrays: dict[str, np.ndarray] = {"points": frame.points}
+        record: dict = {"frame": i, "meta": {k: v for k, v in frame.meta.items() if isinstance(v, (int, float, str))}}
+        point_layers, box_layers = [], [BoxLayer(frame.boxes, (255, 255, 255))]
+        for task, p in preds.items():
+            ex = module.model.heads[task].export(p, batch, 0, task)
+            arrays.update(ex.arrays)
+            if ex.record is not None:
+                record[task] = ex.record
+            point_layers += ex.points
+            box_layers += ex.boxes
+        np.savez_compressed(out_dir / f"frame_{i:05d}.npz", **arrays)
+        (out_dir / f"frame_{i:05d}.json").write_text(json.dumps(record, indent=1))
+        if cfg.draw:
+            img = render_bev(frame.points, point_layers, box_layers, bounds=(pcr[0], pcr[1], pcr[3], pcr[4]),
+                             px_per_m=float(cfg.get("px_per_m", 6.0)))
+            img.save(out_dir / f"frame_{i:05d}.png")
+    print(f"wrote predictions for {n} frames to {out_dir}")
+    return out_dir
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="predict")
+def _main(cfg: DictConfig) -> None:
+    predict(cfg)
+
+
+def main() -> None:
+    run_hydra(_main)
+
+
+if __name__ == "__main__":
+    main()

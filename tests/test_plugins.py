@@ -1,0 +1,174 @@
+"""Plugins from outside mtlfw: a whole new task (its label, head, metrics, config group) and a
+backbone, trained, swept, evaluated and predicted through the documented commands."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mtlfw.data.frame import Frame
+from mtlfw.data.labels import LabelSpec, derive_labels, label_spec, register_label
+from mtlfw.data.transforms import GlobalRotation, GlobalScaling, RandomFlipX, RangeCrop
+from mtlfw.registry import LABELS
+
+REPO = Path(__file__).resolve().parents[1]
+PLUGIN_DIR = REPO / "tests" / "plugin_pkg"
+SMALL = ["data.train_frames=4", "data.val_frames=2", "data.beams=32", "data.voxel_size=[0.3,0.3,0.3]",
+         "trainer.enable_progress_bar=false", "logger.name=none"]
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("mtlfw_cache"))
+
+
+def _run(args, env_extra=None, module="mtlfw.train", timeout=600):
+    env = dict(os.environ, HYDRA_FULL_ERROR="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(PLUGIN_DIR), *(env_extra or {}).get("PYTHONPATH", "").split(os.pathsep),
+                                         env.get("PYTHONPATH", "")])
+    res = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env, capture_output=True, text=True,
+                         timeout=timeout, check=False)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-5000:]
+    return res
+
+
+def _entry_point_dist(root: Path) -> Path:
+    """A temporary installed distribution whose entry point names the demo plugin."""
+    d = root / "mtlfw_demo_plugin-0.1.dist-info"
+    d.mkdir(parents=True)
+    (d / "METADATA").write_text("Metadata-Version: 2.1\nName: mtlfw-demo-plugin\nVersion: 0.1\n")
+    (d / "entry_points.txt").write_text("[mtlfw.plugins]\ndemo = mtlfw_demo_plugin\n")
+    return root
+
+
+def test_new_task_from_the_config_plugin_list_in_a_sweep(tmp_path, cache_dir):
+    """+task=[fg,sem] with plugins=[...]: the plugin's own task config is found, its metric is in
+    the metrics table, val/score and the multirun summary."""
+    sweep = tmp_path / "sweep"
+    res = _run(["-m", "plugins=[mtlfw_demo_plugin]", "+task=[fg,sem]", "experiment=quick", *SMALL,
+                f"data.cache_dir={cache_dir}", "balancer.weights.sem=1,2", f"hydra.sweep.dir={sweep}"])
+    assert "| sem | mIoU |" in res.stdout
+    rows = json.loads((sweep / "summary.json").read_text())
+    assert len(rows) == 2
+    for r in rows:
+        assert 0.0 <= r["val/sem/miou"] <= 1.0
+        # val/score is the mean of the heads' primary scores: FG AP and the plugin's mIoU
+        assert r["val/score"] == pytest.approx((r["val/fg/ap"] + r["val/sem/miou"]) / 2)
+    md = (sweep / "summary.md").read_text()
+    header = md.splitlines()[0]
+    cols = [c.strip() for c in header.strip("|").split("|")]
+    # each head's headline metrics and their baselines, nothing else (every metric is in summary.json)
+    assert cols == ["run", "overrides", "val/score", "val/fg/ap", "val/fg/iou", "val/fg/acc", "val/fg/positive_rate",
+                    "val/sem/miou", "val/sem/acc", "val/sem/majority_miou"]
+    assert "val/sem/iou/ground" in rows[0]
+
+
+def test_new_task_and_backbone_from_an_entry_point_train_evaluate_predict(tmp_path, cache_dir):
+    """Installed through the entry point (no mention of the module anywhere): the plugin's task
+    and backbone config groups, a plugin head variant for FG; the evaluate report and the predict
+    outputs carry the new task."""
+    site = _entry_point_dist(tmp_path / "site")
+    env = {"PYTHONPATH": str(site)}
+    out = tmp_path / "run"
+    res = _run(["+task=[fg,sem]", "model=tiny_sparse", "heads.fg.name=mlp_fg", *SMALL, "trainer.max_epochs=5", "optim.lr=0.01",
+                f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"], env_extra=env)
+    assert "tiny_sparse backbone" in res.stderr + res.stdout
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["headline"]["sem"]["val/sem/miou"] == m["metrics"]["val/sem/miou"]
+    # five epochs on four frames already beat always predicting the most frequent class (measured: 0.27 vs 0.11)
+    assert m["metrics"]["val/sem/miou"] > m["metrics"]["val/sem/majority_miou"], m["metrics"]
+    ckpt = out / "checkpoints" / "last.ckpt"
+    _run([f"ckpt={ckpt}", f"hydra.run.dir={tmp_path / 'eval'}"], env_extra=env, module="mtlfw.evaluate")
+    md = (out / "checkpoints" / "last.eval.md").read_text()
+    assert "### Semantic classes (sem), IoU %" in md and "| FG |" in md
+    rec = json.loads((out / "checkpoints" / "last.eval.json").read_text())["results"]
+    assert rec["sem"]["miou"] == pytest.approx(m["metrics"]["val/sem/miou"], abs=1e-6)  # same frames, same metric
+    pred = tmp_path / "pred"
+    _run([f"ckpt={ckpt}", f"out_dir={pred}", "max_frames=1", f"hydra.run.dir={tmp_path / 'p'}"], env_extra=env,
+         module="mtlfw.predict")
+    z = np.load(pred / "frame_00000.npz")
+    assert z["pred_sem"].shape == (z["points"].shape[0],) and set(np.unique(z["pred_sem"])) <= set(range(-1, 6))
+    from PIL import Image
+
+    img = Image.open(pred / "frame_00000.png")
+    # two panels (FG, SEM) side by side over the front-view range at 6 px/m: 70.4 m up, 80 m across
+    assert img.size == (2 * (480 + 4), 422 + 4)
+
+
+def test_semantic_metrics_against_a_hand_computed_confusion_matrix():
+    sys.path.insert(0, str(PLUGIN_DIR))
+    from mtlfw_demo_plugin.semantic import SemanticMetrics
+
+    m = SemanticMetrics(3)
+    m.update(torch.tensor([0, 0, 1, 1, 2, 0]), torch.tensor([0, 0, 1, 2, 2, 1]))
+    out = {k: float(v) for k, v in m.compute().items()}
+    # class 0: TP 2, FP 1, FN 0 -> 2/3; class 1: TP 1, FP 1, FN 1 -> 1/3; class 2: TP 1, FP 0, FN 1 -> 1/2
+    assert out["miou"] == pytest.approx((2 / 3 + 1 / 3 + 1 / 2) / 3)
+    assert out["acc"] == pytest.approx(4 / 6)
+    # always class 0 (2 of 6 points): IoU 2/6 for class 0, 0 for the others
+    assert out["majority_miou"] == pytest.approx(2 / 6 / 3)
+
+
+@pytest.fixture
+def normal_label():
+    spec = register_label(LabelSpec("test_normal", "float", (3,), "vector", doc="a surface normal"))
+    yield spec
+    LABELS.unregister("test_normal")
+
+
+def test_a_registered_label_travels_through_validation_transforms_and_collate(normal_label):
+    from mtlfw.data.batch import collate_frames
+    from mtlfw.ops import Voxelizer
+
+    pts = np.array([[10.0, 2.0, 0.5, 0.1], [20.0, -3.0, 1.0, 0.2], [90.0, 0.0, 0.0, 0.0]], np.float32)
+    normals = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], np.float32)
+    f = Frame(points=pts, labels={"test_normal": normals, "gh": np.array([0.1, 0.2, 0.3], np.float32)},
+              attributes={"ring": np.array([3, 4, 5], np.int16)})
+    with pytest.raises(ValueError, match=r"label 'test_normal' must have shape \(3, 3\)"):
+        Frame(points=pts, labels={"test_normal": normals[:, :2]})
+    with pytest.raises(ValueError, match="unknown label 'nrm'; registered labels: .*test_normal"):
+        Frame(points=pts, labels={"nrm": normals})
+    rng = np.random.default_rng(0)
+    rot = GlobalRotation(np.pi / 2)
+    r = rot(f, np.random.default_rng(0))
+    a = np.random.default_rng(0).uniform(-np.pi / 2, np.pi / 2)
+    # a vector label turns with the points; a height does not
+    assert np.allclose(r.labels["test_normal"][0], [np.cos(a), np.sin(a), 0.0], atol=1e-6)
+    assert np.array_equal(r.labels["gh"], f.labels["gh"])
+    flipped = RandomFlipX(1.0)(f, rng)
+    assert np.allclose(flipped.labels["test_normal"][1], [0.0, -1.0, 0.0])
+    scaled = GlobalScaling(2.0, 2.0)(f, rng)
+    assert np.allclose(scaled.labels["test_normal"][0], [2.0, 0.0, 0.0]) and np.allclose(scaled.labels["gh"], f.labels["gh"] * 2)
+    cropped = RangeCrop((0.0, -40.0, -1.5, 70.4, 40.0, 4.0))(f)
+    assert cropped.labels["test_normal"].shape == (2, 3) and cropped.attributes["ring"].tolist() == [3, 4]
+    other = Frame(points=pts[:1].copy(), attributes={"ring": np.array([7], np.int16)})
+    b = collate_frames([cropped, other], Voxelizer([0.5] * 3, (0.0, -40.0, -1.5, 70.4, 40.0, 4.0)))
+    assert b.labels["test_normal"].shape == (3, 3) and b.labels["test_normal"].dtype == torch.float32
+    assert torch.isnan(b.labels["test_normal"][2]).all()  # the frame without the label carries its ignore value
+    assert b.attributes["ring"].tolist() == [3, 4, 7]
+
+
+def test_a_label_derived_from_point_attributes():
+    sys.path.insert(0, str(PLUGIN_DIR))
+    import mtlfw_demo_plugin  # noqa: F401  (registers "sem")
+
+    from mtlfw.data.synthetic import MATERIALS, generate_frame
+
+    f = generate_frame(5, beams=32)
+    assert "sem" not in f.labels and f.attributes["material"].shape == (f.num_points,)
+    d = derive_labels(f, ["sem", "fg"])
+    sem = d.labels["sem"]
+    mat = f.attributes["material"]
+    assert label_spec("sem").dtype == "int" and sem.shape == (f.num_points,)
+    assert (sem[mat == MATERIALS.index("vehicle")] == 1).all() and (sem[mat == MATERIALS.index("ground")] == 0).all()
+    # every vehicle/pedestrian return is a foreground point; the other way round all but a few
+    # ground returns just inside a box's bottom (measured: 20 of 1,832)
+    obj, fg = np.isin(sem, [1, 2]), f.labels["fg"] == 1
+    assert not (obj & ~fg).any() and (fg & ~obj).sum() < 0.03 * fg.sum() and (sem[fg & ~obj] == 0).all()
+    # a frame without the attribute gets no label (its task is skipped there), not a wrong one
+    assert "sem" not in derive_labels(Frame(points=f.points), ["sem"]).labels
