@@ -12,6 +12,7 @@ from torch import nn
 from mtlfw.data.batch import Batch
 from mtlfw.model import MultiTaskModel, _plain
 from mtlfw.registry import BALANCERS
+from mtlfw.registry.builtins import register_builtin
 
 #: the checkpoint format this version writes; older formats (no ``mtlfw_format`` key: 1) load
 CHECKPOINT_FORMAT = 2
@@ -23,9 +24,14 @@ class MultiTaskLitModule(L.LightningModule):
     = the mean of the heads' primary scores (weight-independent, so loss-weight sweeps can
     optimise it)."""
 
-    def __init__(self, model: Mapping[str, Any], balancer: Mapping[str, Any], optim: Mapping[str, Any]) -> None:
+    def __init__(self, model: Mapping[str, Any], balancer: Mapping[str, Any], optim: Mapping[str, Any],
+                 data_spec: Mapping[str, Any] | None = None) -> None:
+        """``data_spec``: the data settings the model is defined by (voxel size, range, ...),
+        kept in the checkpoint so that evaluate and predict voxelize as training did."""
         super().__init__()
+        register_builtin()
         self.save_hyperparameters()
+        self.data_spec = dict(data_spec or {})
         self.model = MultiTaskModel(**_plain(model))
         tasks = list(self.model.heads)
         self.balancer = BALANCERS.build(_plain(balancer), tasks=tasks)
@@ -51,11 +57,31 @@ class MultiTaskLitModule(L.LightningModule):
     def forward(self, batch: Batch):
         return self.model(batch)
 
+    def on_train_epoch_start(self) -> None:
+        self._voxels_seen = 0
+        # frame order and augmentation are a function of the epoch: a resumed run repeats them
+        dm = getattr(self.trainer, "datamodule", None)
+        if dm is not None and hasattr(dm, "set_epoch"):
+            dm.set_epoch(self.current_epoch)
+
+    def on_train_epoch_end(self) -> None:
+        seen = torch.tensor(float(getattr(self, "_voxels_seen", 0)), device=self.device)
+        if self.trainer.world_size > 1:
+            seen = self.trainer.strategy.reduce(seen, reduce_op="sum")
+        if float(seen) == 0 and self.trainer.num_training_batches > 0:
+            dm = getattr(self.trainer, "datamodule", None)
+            what = getattr(dm, "description", "the training data")
+            raise RuntimeError(f"epoch {self.current_epoch}: no frame of {what} has a point inside the point cloud "
+                               "range: nothing to train on (check the data's coordinates, data.point_cloud_range and "
+                               "the sweeps themselves)")
+
     def transfer_batch_to_device(self, batch: Any, device: torch.device, dataloader_idx: int) -> Any:
         return batch.to(device) if isinstance(batch, Batch) else super().transfer_batch_to_device(batch, device, dataloader_idx)
 
     def training_step(self, batch: Batch, batch_idx: int):
-        if batch.voxels.features.shape[0] == 0:
+        n = batch.voxels.features.shape[0]
+        self._voxels_seen = getattr(self, "_voxels_seen", 0) + n
+        if n == 0:
             return None  # every frame of this batch is empty in range: nothing to learn from
         outputs = self.model(batch)
         parts = self.model.loss_parts(outputs, batch)

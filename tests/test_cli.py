@@ -23,12 +23,13 @@ def cache_dir(tmp_path_factory):
     return str(tmp_path_factory.mktemp("mtlfw_cache"))
 
 
-def _run(args, env_extra=None, timeout=600, module="mtlfw.train"):
+def _run(args, env_extra=None, timeout=600, module="mtlfw.train", ok=True):
     env = dict(os.environ, HYDRA_FULL_ERROR="1", **(env_extra or {}))
     env["PYTHONPATH"] = os.pathsep.join([str(PLUGIN_DIR), env.get("PYTHONPATH", "")])
     res = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env, capture_output=True,
                          text=True, timeout=timeout, check=False)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-5000:]
+    if ok:
+        assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-5000:]
     return res
 
 
@@ -81,6 +82,23 @@ def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
     assert 0 <= rec["fg"]["ap"] <= 1 and 0 <= rec["da"]["iou"] <= 1
     md = (out / "checkpoints" / "last.eval.md").read_text()
     assert "| FG |" in md and "| DA |" in md
+    # the model's voxel size comes from the checkpoint, the data source may change, a conflicting override is named
+    assert "voxel size [0.3, 0.3, 0.3] (the checkpoint's)" in ev.stdout
+    ev2 = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", "data.val_frames=1", f"hydra.run.dir={tmp_path / 'eval2'}",
+                f"out_dir={tmp_path / 'eval2'}"], module="mtlfw.evaluate")
+    assert "1 validation frames" in ev2.stdout and "voxel size [0.3, 0.3, 0.3] (the checkpoint's)" in ev2.stdout
+    bad = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", "data.voxel_size=[0.2,0.2,0.2]",
+                f"hydra.run.dir={tmp_path / 'eval3'}"], module="mtlfw.evaluate", ok=False)
+    assert bad.returncode != 0 and "data.voxel_size=[0.2,0.2,0.2] contradicts the checkpoint" in bad.stderr
+    # a checkpoint of a newer format is refused with its version; the current one loads
+    from mtlfw.lit import CHECKPOINT_FORMAT, MultiTaskLitModule
+
+    ck = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ck["mtlfw_format"] == CHECKPOINT_FORMAT and ck["hyper_parameters"]["data_spec"]["voxel_size"] == [0.3] * 3
+    ck["mtlfw_format"] = CHECKPOINT_FORMAT + 1
+    torch.save(ck, tmp_path / "future.ckpt")
+    with pytest.raises(ValueError, match=f"checkpoint format {CHECKPOINT_FORMAT + 1} was written by a newer mtlfw"):
+        MultiTaskLitModule.load_from_checkpoint(tmp_path / "future.ckpt", map_location="cpu")
 
 
 def test_multirun_over_two_weights_writes_summary(tmp_path, cache_dir):
@@ -92,7 +110,7 @@ def test_multirun_over_two_weights_writes_summary(tmp_path, cache_dir):
     swept = sorted(o for r in rows for o in r["overrides"] if o.startswith("balancer.weights.gh="))
     assert swept == ["balancer.weights.gh=1", "balancer.weights.gh=5"]
     assert all("val/score" in r for r in rows)
-    assert "| run | overrides |" in (sweep / "summary.md").read_text()
+    assert "| run | status | overrides |" in (sweep / "summary.md").read_text()
 
 
 def test_ddp_two_cpu_processes_keep_balancer_and_metrics_in_sync(tmp_path, cache_dir):

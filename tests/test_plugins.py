@@ -63,8 +63,8 @@ def test_new_task_from_the_config_plugin_list_in_a_sweep(tmp_path, cache_dir):
     header = md.splitlines()[0]
     cols = [c.strip() for c in header.strip("|").split("|")]
     # each head's headline metrics and their baselines, nothing else (every metric is in summary.json)
-    assert cols == ["run", "overrides", "val/score", "val/fg/ap", "val/fg/iou", "val/fg/acc", "val/fg/positive_rate",
-                    "val/sem/miou", "val/sem/acc", "val/sem/majority_miou"]
+    assert cols == ["run", "status", "overrides", "val/score", "val/fg/ap", "val/fg/iou", "val/fg/acc", "val/fg/positive_rate",
+                    "val/sem/miou", "val/sem/acc", "val/sem/majority_miou", "error"]
     assert "val/sem/iou/ground" in rows[0]
 
 

@@ -15,15 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 
 import mtlfw.resolvers  # noqa: F401  (registers ${grid_shape:...})
 from mtlfw.registry import ENTRY_POINT_GROUP, load_plugins
-
-
-def register_builtin() -> None:
-    """Import the built-in modules so that their registry entries exist."""
-    import mtlfw.backbones
-    import mtlfw.balancers
-    import mtlfw.data.datamodule
-    import mtlfw.data.labels
-    import mtlfw.heads  # noqa: F401
+from mtlfw.registry.builtins import register_builtin
 
 
 def startup(plugins: Iterable[str] | None = ()) -> None:
@@ -94,29 +86,65 @@ def build_datamodule(cfg: DictConfig | dict, labels: Sequence[str] = ()):
     return dm
 
 
-def _data_config(cfg: DictConfig, ckpt: Path) -> dict[str, Any]:
-    """The evaluation data config: the CLI's when data was overridden, else the training run's."""
-    overridden = False
+#: data settings that define a model (its voxel grid, its classes): evaluate and predict take
+#: them from the checkpoint, whatever data source they read
+MODEL_DATA_KEYS = ("voxel_size", "point_cloud_range", "max_points_per_voxel", "class_map")
+
+
+def _overrides() -> list[str]:
     try:
         from hydra.core.hydra_config import HydraConfig
 
-        overridden = any(o.split("=")[0].lstrip("+~").startswith("data") for o in HydraConfig.get().overrides.task)
-    except ValueError:
-        pass
+        return list(HydraConfig.get().overrides.task)
+    except ValueError:  # not under Hydra
+        return []
+
+
+def _data_config(cfg: DictConfig, ckpt: Path, spec: dict[str, Any], command: str) -> dict[str, Any]:
+    """The data config to evaluate ``ckpt`` on: the command line's data when it names one, else
+    the training run's (its .hydra/config.yaml); the model-defining settings in either case
+    from the checkpoint (``spec``). An explicit override that contradicts them is an error."""
+    overrides = _overrides()
+    overridden = any(o.split("=")[0].lstrip("+~").startswith("data") for o in overrides)
     run_cfg = ckpt.parent.parent / ".hydra" / "config.yaml"
     if not overridden and run_cfg.exists():
-        return OmegaConf.to_container(OmegaConf.load(run_cfg).data, resolve=True)  # type: ignore[return-value]
-    return OmegaConf.to_container(cfg.data, resolve=True)  # type: ignore[return-value]
+        data = OmegaConf.to_container(OmegaConf.load(run_cfg).data, resolve=True)
+    else:
+        data = OmegaConf.to_container(cfg.data, resolve=True)
+    if not spec and run_cfg.exists():  # a checkpoint from before format 2: its run's settings
+        run_data = OmegaConf.to_container(OmegaConf.load(run_cfg).data, resolve=True)
+        spec = {k: run_data[k] for k in MODEL_DATA_KEYS if k in run_data}
+    for key, value in spec.items():
+        for o in overrides:
+            name = o.lstrip("+~").partition("=")[0]
+            if name == f"data.{key}":
+                mine = OmegaConf.to_container(cfg.data, resolve=True).get(key)
+                if _norm(mine) != _norm(value):
+                    raise SystemExit(f"{command}: {o} contradicts the checkpoint {ckpt}, whose model was trained with "
+                                     f"data.{key}={value}; a checkpoint is evaluated with its own {key} (leave it out)")
+        data[key] = value
+    return data  # type: ignore[return-value]
+
+
+def _norm(v: Any) -> Any:
+    if isinstance(v, (list, tuple)):
+        return [_norm(x) for x in v]
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
 
 
 def load_checkpoint(cfg: DictConfig, command: str):
-    """(module in eval mode, its data module, checkpoint path) for ``cfg.ckpt``, with plugins loaded."""
+    """(module in eval mode, its data module, checkpoint path) for ``cfg.ckpt``, with plugins
+    loaded; a missing or unreadable file is an error naming it."""
+    from mtlfw.checkpoint import CheckpointError, read_checkpoint
     from mtlfw.lit import MultiTaskLitModule
 
     startup(cfg.get("plugins") or [])
     ckpt = Path(cfg.ckpt)
-    if not ckpt.is_file():
-        raise SystemExit(f"{command}: checkpoint {ckpt} not found")
+    try:
+        read_checkpoint(ckpt)
+    except CheckpointError as e:
+        raise SystemExit(f"{command}: {e}") from None
     module = MultiTaskLitModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
-    dm = build_datamodule(_data_config(cfg, ckpt), module.model.label_names())
+    data = _data_config(cfg, ckpt, dict(module.data_spec), command)
+    dm = build_datamodule(data, module.model.label_names())
     return module, dm, ckpt

@@ -71,6 +71,8 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
 
     module, dm, ckpt = load_checkpoint(cfg, "evaluate")
     module.use_exact_metrics(bool(cfg.exact))
+    print(f"evaluating {ckpt} on {dm.description}, voxel size {list(dm.voxel_size)}"
+          + (" (the checkpoint's)" if module.data_spec.get("voxel_size") is not None else ""))
     trainer = L.Trainer(accelerator=cfg.get("accelerator", "auto"), devices=1, logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, inference_mode=False)
     trainer.validate(module, datamodule=dm, verbose=False)

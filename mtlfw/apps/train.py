@@ -11,23 +11,55 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from mtlfw.apps.common import build_datamodule, register_builtin, run_hydra, startup
+from mtlfw.apps.common import (
+    MODEL_DATA_KEYS,
+    build_datamodule,
+    register_builtin,
+    run_hydra,
+    startup,
+)
 
 log = logging.getLogger("mtlfw.train")
 
 __all__ = ["build_datamodule", "headline_metrics", "main", "metrics_table", "register_builtin", "train"]
 
 
-def _loggers(cfg: DictConfig, out: Path):
-    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+def _csv_logger(out: Path, resume_step: int | None):
+    """The run's CSV log, ``logs/version_0/metrics.csv``. Resumed at ``resume_step`` (the
+    checkpoint's global step), it continues the same file: the rows logged before that step
+    are kept and those of the interrupted part, which is trained again, are dropped."""
+    import csv
+
+    from lightning.pytorch.loggers import CSVLogger
+
+    logger = CSVLogger(save_dir=str(out), name="logs", version=0)
+    path = Path(logger.log_dir) / "metrics.csv"
+    kept, header = [], []
+    if resume_step is not None and path.is_file():
+        with path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            header = list(reader.fieldnames or [])
+            kept = [r for r in reader if r.get("step", "") != "" and int(float(r["step"])) < resume_step]
+    writer = logger.experiment  # created now: Lightning's writer clears an old metrics.csv here
+    if header:
+        with path.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=header)
+            w.writeheader()
+            w.writerows(kept)
+        writer.metrics_keys = sorted(header)
+    return logger
+
+
+def _loggers(cfg: DictConfig, out: Path, resume_step: int | None = None):
+    from lightning.pytorch.loggers import TensorBoardLogger
 
     name = cfg.logger.get("name", "csv") if cfg.get("logger") else None
     if name is None or name == "none":
         return False
     if name == "csv":
-        return CSVLogger(save_dir=str(out), name="logs")
+        return _csv_logger(out, resume_step)
     if name == "tensorboard":
-        return TensorBoardLogger(save_dir=str(out), name="tb")
+        return TensorBoardLogger(save_dir=str(out), name="tb", version=0)
     raise ValueError(f"logger.name must be csv, tensorboard or none, got {name!r}")
 
 
@@ -58,6 +90,7 @@ def train(cfg: DictConfig) -> float | None:
     import lightning as L
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, RichProgressBar
 
+    from mtlfw.checkpoint import AtomicCheckpointIO, FiniteModelCheckpoint
     from mtlfw.lit import MultiTaskLitModule
 
     startup(cfg.get("plugins") or [])
@@ -68,18 +101,30 @@ def train(cfg: DictConfig) -> float | None:
     out.mkdir(parents=True, exist_ok=True)
     model_cfg = OmegaConf.to_container(cfg.model, resolve=True)
     model_cfg["heads"] = OmegaConf.to_container(cfg.heads, resolve=True)
+    data_cfg = OmegaConf.to_container(cfg.data, resolve=True)
     module = MultiTaskLitModule(model_cfg, OmegaConf.to_container(cfg.balancer, resolve=True),
-                                OmegaConf.to_container(cfg.optim, resolve=True))
+                                OmegaConf.to_container(cfg.optim, resolve=True),
+                                data_spec={k: data_cfg[k] for k in MODEL_DATA_KEYS if k in data_cfg})
     dm = build_datamodule(cfg, module.model.label_names())
     n_params = sum(p.numel() for p in module.model.parameters())
     log.info("model: %s backbone, heads %s, %d parameters", cfg.model.backbone.name, list(cfg.heads), n_params)
-    ckpt = ModelCheckpoint(dirpath=str(out / "checkpoints"), monitor=cfg.objective, mode=cfg.objective_mode, save_top_k=1,
-                           filename="best")
+    ckpt = FiniteModelCheckpoint(dirpath=str(out / "checkpoints"), monitor=cfg.objective, mode=cfg.objective_mode,
+                                 save_top_k=1, filename="best")
     # Lightning's save_last copies last.ckpt only when the monitored checkpoint is saved, i.e. when
     # the objective improves; a second callback without a monitor writes it after every epoch
     last = ModelCheckpoint(dirpath=str(out / "checkpoints"), monitor=None, save_top_k=1, filename="last",
                            enable_version_counter=False)
-    logger = _loggers(cfg, out)
+    resume = cfg.get("resume")
+    resume_step = None
+    if resume is not None:
+        from mtlfw.checkpoint import read_checkpoint
+
+        resume = str(out / "checkpoints" / "last.ckpt") if resume == "last" else str(resume)
+        if not Path(resume).is_file():
+            raise SystemExit(f"resume={cfg.get('resume')}: no checkpoint at {resume} (the run's checkpoints/last.ckpt, "
+                             "or give resume=<path to a .ckpt>)")
+        resume_step = int(read_checkpoint(resume).get("global_step", 0))
+    logger = _loggers(cfg, out, resume_step)
     callbacks: list[Any] = [ckpt, last]
     if logger:
         callbacks.append(LearningRateMonitor(logging_interval="step"))
@@ -90,26 +135,22 @@ def train(cfg: DictConfig) -> float | None:
             pass
     for cb in cfg.get("callbacks") or []:
         callbacks.append(hydra.utils.instantiate(cb))
-    trainer = L.Trainer(**OmegaConf.to_container(cfg.trainer, resolve=True), logger=logger,
-                        callbacks=callbacks, default_root_dir=str(out), enable_model_summary=False)
-    resume = cfg.get("resume")
-    if resume == "last":
-        resume = str(out / "checkpoints" / "last.ckpt")
+    trainer = L.Trainer(**OmegaConf.to_container(cfg.trainer, resolve=True), logger=logger, callbacks=callbacks,
+                        default_root_dir=str(out), enable_model_summary=False, plugins=[AtomicCheckpointIO()])
     t0 = time.perf_counter()
     trainer.fit(module, datamodule=dm, ckpt_path=resume)
     elapsed = time.perf_counter() - t0
     metrics = {k: float(v) for k, v in module.final_metrics.items()}
     if trainer.is_global_zero:
-        overrides: list[str] = []
-        try:
-            from hydra.core.hydra_config import HydraConfig
+        from mtlfw.apps.common import _overrides
 
-            overrides = list(HydraConfig.get().overrides.task)
-        except ValueError:  # called without Hydra (tests, notebooks)
-            pass
+        overrides = _overrides()
         heads = module.model.heads
-        (out / "metrics.json").write_text(json.dumps({"metrics": metrics, "headline": headline_metrics(heads, module.task_metrics),
-                                                      "overrides": overrides, "fit_seconds": elapsed,
+        from mtlfw.apps.sweep import sweep_id
+
+        (out / "metrics.json").write_text(json.dumps({"status": "ok", "metrics": metrics,
+                                                      "headline": headline_metrics(heads, module.task_metrics),
+                                                      "overrides": overrides, "sweep_id": sweep_id(), "fit_seconds": elapsed,
                                                       "parameters": n_params}, indent=2))
         table = metrics_table(heads, module.task_metrics, metrics.get("val/score"))
         (out / "metrics.md").write_text(table + "\n")
@@ -121,7 +162,16 @@ def train(cfg: DictConfig) -> float | None:
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="train")
 def _main(cfg: DictConfig) -> float | None:
-    return train(cfg)
+    from mtlfw.apps.sweep import in_multirun, record_failure
+
+    if not in_multirun():
+        return train(cfg)
+    try:
+        return train(cfg)
+    except Exception as e:  # one failed job of a sweep: recorded for the summary, the sweep goes on
+        log.exception("this sweep job failed")
+        record_failure(Path(cfg.output_dir), e)
+        return float("nan")
 
 
 def main() -> float | None:

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import logging
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
 
 from mtlfw.registry import BALANCERS
+
+log = logging.getLogger("mtlfw.balancers")
 
 
 class Balancer(nn.Module):
@@ -21,11 +25,27 @@ class Balancer(nn.Module):
 
 
 def _check_tasks(weights: Mapping[str, float], tasks: Sequence[str], kind: str) -> dict[str, float]:
+    """The weight of each task: every task needs one, none may be negative (gradient ascent) or
+    non-finite, and not all may be zero; a zero weight is allowed and said once."""
     missing = [t for t in tasks if t not in weights]
     if missing:
         raise ValueError(f"{kind} balancer: no weight for task(s) {missing}; weights given for {sorted(weights)} "
                          f"(add one with +balancer.weights.{missing[0]}=1, or in the task's config)")
-    return {t: float(weights[t]) for t in tasks}
+    w = {}
+    for t in tasks:
+        try:
+            w[t] = float(weights[t])
+        except (TypeError, ValueError):
+            raise ValueError(f"{kind} balancer: the weight of task {t!r} must be a number, got {weights[t]!r}") from None
+        if not math.isfinite(w[t]) or w[t] < 0:
+            raise ValueError(f"{kind} balancer: the weight of task {t!r} is {w[t]}; weights must be finite and >= 0 "
+                             "(a negative weight trains that task by gradient ascent)")
+    if tasks and all(v == 0 for v in w.values()):
+        raise ValueError(f"{kind} balancer: every task's weight is 0 ({', '.join(tasks)}): nothing would be trained")
+    for t, v in w.items():
+        if v == 0:
+            log.warning("%s: weight 0, its head trains nothing (its metrics are still reported)", t)
+    return w
 
 
 @BALANCERS.register("fixed")

@@ -146,7 +146,10 @@ class AV2Dataset:
         self._cat_to_class = {c: i for i, (_, cats) in enumerate(self.class_map.items()) for c in cats}
         self.items: list[tuple[Path, int]] = []
         for log in logs:
-            for f in sorted((log / "sensors" / "lidar").glob("*.feather")):
+            sweeps = sorted((log / "sensors" / "lidar").glob("*.feather"))
+            if not sweeps:
+                raise FileNotFoundError(f"Argoverse 2: {log / 'sensors' / 'lidar'} holds no sweep (<timestamp_ns>.feather)")
+            for f in sweeps:
                 try:
                     ts = int(f.stem)
                 except ValueError:

@@ -7,7 +7,8 @@ from functools import partial
 
 import lightning as L
 import numpy as np
-from torch.utils.data import DataLoader, Dataset
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from mtlfw.data.batch import collate_frames
 from mtlfw.data.labels import derive_labels
@@ -16,24 +17,51 @@ from mtlfw.ops import Voxelizer
 from mtlfw.registry import DATASETS
 
 
+class EpochSampler(Sampler):
+    """Yields ``(index, epoch)``: the frame order of an epoch (shuffled when ``shuffle``) and the
+    epoch's number, both a pure function of ``(seed, epoch)``. The epoch travels with each index
+    to the data set (also into loader workers), so augmentation depends on nothing but the seed,
+    the frame and the epoch, and a run resumed from a checkpoint sees the very frames and
+    augmentations of the run it continues."""
+
+    def __init__(self, n: int, seed: int, shuffle: bool) -> None:
+        self.n, self.seed, self.shuffle = n, int(seed), shuffle
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        if self.shuffle:
+            g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+            order = torch.randperm(self.n, generator=g).tolist()
+        else:
+            order = range(self.n)
+        return iter([(i, self.epoch) for i in order])
+
+
 class TransformedFrames(Dataset):
     """Frames of a data set with the labels the heads need derived (where the data set lacks
-    them and their spec can derive them), then transformed (augmentation, range crop)."""
+    them and their spec can derive them), then transformed (augmentation, range crop).
+
+    Indexed by a frame index or by ``(index, epoch)`` (from :class:`EpochSampler`): the
+    augmentation of frame i in epoch e is drawn from ``(seed, i, e)``, so it differs between
+    epochs and is the same wherever and whenever it is computed."""
 
     def __init__(self, frames, transform, seed: int, augment: bool, labels: Sequence[str] = ()) -> None:
         self.frames, self.transform, self.seed, self.augment = frames, transform, seed, augment
         self.labels = tuple(labels)
-        self.calls = 0
 
     def __len__(self) -> int:
         return len(self.frames)
 
-    def __getitem__(self, i: int):
-        # augmentation differs on every visit of a frame but is reproducible from the seed
-        # (the visit counter lives in the worker that serves it)
-        rng = np.random.default_rng([self.seed, i, self.calls if self.augment else 0])
-        self.calls += 1
-        return self.transform(derive_labels(self.frames[i], self.labels), rng)
+    def __getitem__(self, key):
+        i, epoch = key if isinstance(key, tuple) else (key, 0)
+        rng = np.random.default_rng([self.seed, int(i), int(epoch) if self.augment else 0])
+        return self.transform(derive_labels(self.frames[int(i)], self.labels), rng)
 
 
 class FrameDataModule(L.LightningDataModule):
@@ -47,13 +75,15 @@ class FrameDataModule(L.LightningDataModule):
     def __init__(self, train_set, val_set, batch_size: int = 2, val_batch_size: int | None = None, num_workers: int = 0,
                  voxel_size: Sequence[float] = (0.1, 0.1, 0.1), point_cloud_range: Sequence[float] = FRONT_VIEW_RANGE,
                  max_voxels: int | None = None, max_points_per_voxel: int | None = None, augment: dict | bool = True,
-                 seed: int = 0, labels: Sequence[str] = ()) -> None:
+                 seed: int = 0, labels: Sequence[str] = (), name: str = "data set") -> None:
         super().__init__()
+        self.name = name
         self.train_set, self.val_set = train_set, val_set
         self.batch_size = batch_size
         self.val_batch_size = val_batch_size or batch_size
         self.num_workers = num_workers
         self.point_cloud_range = tuple(point_cloud_range)
+        self.voxel_size = tuple(float(v) for v in voxel_size)
         self.voxelizer = Voxelizer(voxel_size, point_cloud_range, max_voxels, max_points_per_voxel)
         aug = augment if isinstance(augment, dict) else ({} if augment else None)
         self.train_tf = build_transforms(point_cloud_range, aug is not None, **(aug or {}))
@@ -61,6 +91,7 @@ class FrameDataModule(L.LightningDataModule):
         self.seed = seed
         self._train = TransformedFrames(train_set, self.train_tf, seed, True, labels)
         self._val = TransformedFrames(val_set, self.val_tf, seed, False, labels)
+        self._train_sampler = EpochSampler(len(self._train), seed, shuffle=True)
 
     def request_labels(self, labels: Sequence[str]) -> None:
         """Derive these labels where a data set lacks them (the labels the model's heads read)."""
@@ -73,16 +104,27 @@ class FrameDataModule(L.LightningDataModule):
             raise ValueError(f"FrameDataModule.dataset: split must be 'train' or 'val', got {split!r}")
         return self._train if split == "train" else self._val
 
-    def _loader(self, ds, batch_size, shuffle):
-        return DataLoader(ds, batch_size=batch_size, shuffle=shuffle, num_workers=self.num_workers,
+    @property
+    def description(self) -> str:
+        """What the data is, for messages: the data set, its size and the range."""
+        return (f"{self.name} ({len(self._train)} training / {len(self._val)} validation frames, "
+                f"point cloud range {list(self.point_cloud_range)})")
+
+    def set_epoch(self, epoch: int) -> None:
+        """The training epoch about to start: its frame order and augmentation follow from it
+        (called by the LightningModule at every epoch start, also after a resume)."""
+        self._train_sampler.set_epoch(epoch)
+
+    def _loader(self, ds, batch_size, sampler):
+        return DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=self.num_workers,
                           collate_fn=partial(collate_frames, voxelizer=self.voxelizer),
                           persistent_workers=self.num_workers > 0)
 
     def train_dataloader(self):
-        return self._loader(self._train, self.batch_size, True)
+        return self._loader(self._train, self.batch_size, self._train_sampler)
 
     def val_dataloader(self):
-        return self._loader(self._val, self.val_batch_size, False)
+        return self._loader(self._val, self.val_batch_size, EpochSampler(len(self._val), self.seed, False))
 
 
 @DATASETS.register("synthetic")
@@ -93,7 +135,7 @@ def synthetic_datamodule(train_frames: int = 16, val_frames: int = 4, seed: int 
     return FrameDataModule(
         SyntheticDataset(train_frames, "train", seed, beams, cache_dir, world),
         SyntheticDataset(val_frames, "val", seed, beams, cache_dir, world),
-        seed=seed, **kwargs,
+        seed=seed, name="the synthetic data set", **kwargs,
     )
 
 
@@ -111,4 +153,4 @@ def av2_datamodule(root: str, train_split: str | None = "val", val_split: str | 
         return ds if n is None or n >= len(ds) else Subset(ds, range(n))
 
     return FrameDataModule(limit(AV2Dataset(root, train_split, class_map), train_frames),
-                           limit(AV2Dataset(root, val_split, class_map), val_frames), **kwargs)
+                           limit(AV2Dataset(root, val_split, class_map), val_frames), name=f"Argoverse 2 at {root}", **kwargs)

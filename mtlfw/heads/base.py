@@ -157,6 +157,8 @@ def to_points(voxel_values: Tensor, batch: Batch) -> tuple[Tensor, Tensor]:
     """Hand voxel predictions back to points: (values per point, mask of points that have a voxel)."""
     p2v = batch.point2voxel
     has = p2v >= 0
+    if voxel_values.shape[0] == 0:  # no point of the batch in range (or all NaN): nothing to hand back
+        return voxel_values.new_zeros((p2v.shape[0], *voxel_values.shape[1:])), has
     return voxel_values[p2v.clamp(min=0)], has
 
 

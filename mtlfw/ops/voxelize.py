@@ -39,6 +39,12 @@ class Voxels:
 def grid_cells(point_cloud_range: Sequence[float], cell_size: Sequence[float]) -> tuple[int, ...]:
     """Cells per axis of a range: ``ceil((max - min) / size)``, rounded first so that
     70.4 / 0.1 is 704 cells, not 705. ``cell_size`` may cover the first 2 or all 3 axes (x, y, z)."""
+    if len(point_cloud_range) != 6:
+        raise ValueError(f"point_cloud_range must be 6 values (x_min, y_min, z_min, x_max, y_max, z_max), got {list(point_cloud_range)}")
+    if not all(float(c) > 0 for c in cell_size):
+        raise ValueError(f"voxel/pillar size must be > 0 on every axis, got {list(cell_size)}")
+    if not all(point_cloud_range[i + 3] > point_cloud_range[i] for i in range(3)):
+        raise ValueError(f"point_cloud_range must have max > min on every axis, got {list(point_cloud_range)}")
     return tuple(
         math.ceil(round((point_cloud_range[i + 3] - point_cloud_range[i]) / cell_size[i], 6)) for i in range(len(cell_size))
     )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import zipfile
 from dataclasses import asdict
 from pathlib import Path
 
@@ -58,12 +59,36 @@ class SyntheticDataset:
         if path is not None and path.exists():
             try:
                 return load_frame(path)
-            except (OSError, ValueError, KeyError):
-                path.unlink(missing_ok=True)  # a torn write: regenerate
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+                path.unlink(missing_ok=True)  # a torn or corrupt file: regenerate it
+        if path is not None:
+            remove_stale_temporaries(path.parent)
         frame = generate_frame(seed, beams=self.beams, world_config=self.world_config)
         if path is not None:
             save_frame(frame, path)
         return frame
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def remove_stale_temporaries(folder: Path) -> None:
+    """Remove ``*.<pid>.tmp.npz`` files whose writer process no longer runs (a killed writer)."""
+    for tmp in folder.glob("*.tmp.npz"):
+        parts = tmp.name.split(".")
+        try:
+            pid = int(parts[-3])
+        except (IndexError, ValueError):
+            continue
+        if pid != os.getpid() and not _pid_alive(pid):
+            tmp.unlink(missing_ok=True)
 
 
 def save_frame(frame: Frame, path: Path) -> None:
@@ -74,8 +99,12 @@ def save_frame(frame: Frame, path: Path) -> None:
     if frame.pose is not None:
         arrays["pose"] = frame.pose
     tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-    np.savez(tmp, meta=json.dumps(frame.meta), classes=json.dumps(list(frame.class_names)), **arrays)
-    os.replace(tmp, path)
+    try:
+        np.savez(tmp, meta=json.dumps(frame.meta), classes=json.dumps(list(frame.class_names)), **arrays)
+        os.replace(tmp, path)
+    except BaseException:  # a failed write (disk full) leaves no torn file behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def load_frame(path: Path) -> Frame:

@@ -47,3 +47,18 @@ class RankDump(Callback):
                "metrics": pl_module.final_metrics, "weights_head": first, "pid": os.getpid()}
         (self.out_dir / f"rank{trainer.global_rank}.json").write_text(json.dumps(rec))
         torch.distributed.barrier() if torch.distributed.is_initialized() else None
+
+
+class FillDisk(Callback):
+    """After the first epoch's checkpoints, fills the file system of ``path`` until ``leave_mb``
+    MB are free (for the full-disk test)."""
+
+    def __init__(self, path: str, leave_mb: float = 4.0) -> None:
+        self.path, self.leave = Path(path), int(leave_mb * 2**20)
+
+    def on_train_epoch_start(self, trainer, pl_module) -> None:
+        if trainer.current_epoch != 1:  # the first epoch's checkpoints are on disk by now
+            return
+        free = os.statvfs(self.path).f_bavail * os.statvfs(self.path).f_frsize
+        with open(self.path / "filler.bin", "wb") as f:
+            f.write(b"\0" * max(free - self.leave, 0))

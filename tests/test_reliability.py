@@ -1,0 +1,293 @@
+"""Nothing lost, nothing silently wrong: each case reproduced the way it fails (a killed
+process, a corrupt file, a full disk, two processes at once, a bad config)."""
+
+import csv
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+PLUGIN_DIR = REPO / "tests" / "plugin_pkg"
+SMALL = ["data.train_frames=6", "data.val_frames=2", "data.beams=32", "data.voxel_size=[0.4,0.4,0.4]",
+         "trainer.enable_progress_bar=false"]
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("mtlfw_cache"))
+
+
+def _env():
+    env = dict(os.environ, HYDRA_FULL_ERROR="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(PLUGIN_DIR), env.get("PYTHONPATH", "")])
+    return env
+
+
+def _run(args, module="mtlfw.train", ok=True, timeout=600):
+    res = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=_env(), capture_output=True, text=True,
+                         timeout=timeout, check=False)
+    if ok:
+        assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-5000:]
+    return res
+
+
+def _state(path: Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def _csv_rows(run: Path) -> list[dict]:
+    files = sorted((run / "logs").glob("version_*/metrics.csv"))
+    assert len(files) == 1, files  # one log, continued in place
+    with files[0].open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _losses(rows):
+    return {int(r["step"]): r["train/loss"] for r in rows if r.get("train/loss")}
+
+
+def _kill_when(proc: subprocess.Popen, ckpt: Path, epoch: int, timeout: float = 300) -> None:
+    """SIGKILL ``proc`` (its whole process group) once ``ckpt`` holds ``epoch``, a moment into the next one."""
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        assert proc.poll() is None, "the run ended before it could be killed: make it longer"
+        if ckpt.exists():
+            try:
+                if _state(ckpt)["epoch"] >= epoch:
+                    break
+            except (OSError, RuntimeError, EOFError):  # mid-rename on the other process's side: look again
+                pass
+        time.sleep(0.05)
+    time.sleep(0.3)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+
+def test_resume_after_sigkill_ends_bitwise_equal_to_the_uninterrupted_run(tmp_path, cache_dir):
+    args = ["+task=[fg,ip,gh]", *SMALL, "trainer.max_epochs=5", f"data.cache_dir={cache_dir}"]
+    full = tmp_path / "full"
+    _run([*args, f"hydra.run.dir={full}"])
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *args, f"hydra.run.dir={cut}"], cwd=REPO, env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    _kill_when(proc, cut / "checkpoints" / "last.ckpt", epoch=2)  # killed in the fourth epoch
+    assert not (cut / "metrics.json").exists()
+    _run([*args, f"hydra.run.dir={cut}", "resume=last"])
+    a, b = _state(full / "checkpoints" / "last.ckpt"), _state(cut / "checkpoints" / "last.ckpt")
+    assert a["epoch"] == b["epoch"] == 4
+    for k, v in a["state_dict"].items():
+        assert torch.equal(v, b["state_dict"][k]), k
+    ma = json.loads((full / "metrics.json").read_text())["metrics"]
+    mb = json.loads((cut / "metrics.json").read_text())["metrics"]
+    assert ma == mb
+    # the CSV log continues in one file: every step once, with the uninterrupted run's losses
+    la, lb = _losses(_csv_rows(full)), _losses(_csv_rows(cut))
+    assert la == lb and sorted(la) == list(range(15))
+
+
+def test_ddp_run_killed_and_resumed_completes_equal_to_the_uninterrupted_one(tmp_path, cache_dir):
+    args = ["+task=[fg,gh]", *SMALL, "trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.max_epochs=4",
+            "data.train_frames=8", f"data.cache_dir={cache_dir}", "logger.name=none"]
+    full = tmp_path / "full"
+    _run([*args, f"hydra.run.dir={full}"], timeout=900)
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *args, f"hydra.run.dir={cut}"], cwd=REPO, env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    _kill_when(proc, cut / "checkpoints" / "last.ckpt", epoch=1)
+    _run([*args, f"hydra.run.dir={cut}", "resume=last"], timeout=900)
+    a, b = _state(full / "checkpoints" / "last.ckpt"), _state(cut / "checkpoints" / "last.ckpt")
+    assert a["epoch"] == b["epoch"] == 3
+    for k, v in a["state_dict"].items():
+        assert torch.equal(v, b["state_dict"][k]), k
+
+
+def test_a_failing_sweep_job_is_in_the_summary_and_the_others_count(tmp_path, cache_dir):
+    sweep = tmp_path / "sweep"
+    base = ["-m", "+task=[fg]", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}", "logger.name=none",
+            f"hydra.sweep.dir={sweep}"]
+    res = _run([*base, "data.voxel_size=[0.4,0.4,0.4],[0.4,0,0.4],[0.5,0.5,0.5]"], ok=False)
+    assert res.returncode != 0 and "sweep: 1 of 3 jobs failed (1)" in res.stderr + res.stdout
+    rows = json.loads((sweep / "summary.json").read_text())
+    assert [r["status"] for r in rows] == ["ok", "failed", "ok"]
+    assert "voxel/pillar size must be > 0 on every axis" in rows[1]["error"]
+    assert all("val/score" in rows[i] for i in (0, 2))
+    md = (sweep / "summary.md").read_text()
+    assert "| 1 | failed |" in md and "2 of 3 jobs finished; 1 failed: 1" in md
+    # the same folder again with one job: the summary lists exactly this sweep's job
+    _run([*base, "data.voxel_size=[0.5,0.5,0.5]"])
+    rows = json.loads((sweep / "summary.json").read_text())
+    assert len(rows) == 1 and rows[0]["status"] == "ok"
+    assert "data.voxel_size=[0.5,0.5,0.5]" in rows[0]["overrides"]
+
+
+@pytest.mark.parametrize("kind", ["fixed", "kendall"])
+def test_negative_and_all_zero_loss_weights_are_errors_a_zero_weight_is_said_once(kind, caplog):
+    from mtlfw.balancers import FixedWeights, KendallUncertainty
+
+    cls = {"fixed": FixedWeights, "kendall": KendallUncertainty}[kind]
+    with pytest.raises(ValueError, match=f"{kind} balancer: the weight of task 'fg' is -5.0; weights must be finite and >= 0"):
+        cls(["fg", "gh"], {"fg": -5, "gh": 1})
+    with pytest.raises(ValueError, match=r"every task's weight is 0 \(fg, gh\)"):
+        cls(["fg", "gh"], {"fg": 0, "gh": 0})
+    with pytest.raises(ValueError, match="weight of task 'gh' is nan"):
+        cls(["fg", "gh"], {"fg": 1, "gh": float("nan")})
+    with caplog.at_level(logging.WARNING, logger="mtlfw.balancers"):
+        bal = cls(["fg", "gh"], {"fg": 0, "gh": 1})
+    said = [r.getMessage() for r in caplog.records if "weight 0" in r.getMessage()]
+    assert said == ["fg: weight 0, its head trains nothing (its metrics are still reported)"]
+    fg = torch.tensor(3.0, requires_grad=True)
+    bal.combine({"fg": fg, "gh": torch.tensor(1.0)}).backward()
+    assert fg.grad.item() == 0.0
+
+
+def test_no_point_in_range_stops_with_an_error_and_writes_no_best_checkpoint(tmp_path, cache_dir):
+    out = tmp_path / "run"
+    res = _run(["+task=[fg]", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}", "logger.name=none",
+                "data.point_cloud_range=[500.0,500.0,-1.5,570.4,580.0,4.0]", f"hydra.run.dir={out}"], ok=False)
+    assert res.returncode != 0
+    assert ("no frame of the synthetic data set (6 training / 2 validation frames, point cloud range "
+            "[500.0, 500.0, -1.5, 570.4, 580.0, 4.0]) has a point inside the point cloud range") in res.stderr
+    assert not (out / "checkpoints" / "best.ckpt").exists()
+
+
+def test_a_nan_objective_never_becomes_best(tmp_path):
+    from mtlfw.checkpoint import FiniteModelCheckpoint
+
+    class _Trainer:
+        current_epoch = 0
+
+    cb = FiniteModelCheckpoint(dirpath=str(tmp_path), monitor="val/score", mode="max", filename="best")
+    cb._save_topk_checkpoint(_Trainer(), {"val/score": torch.tensor(float("nan"))})
+    assert cb.best_model_path == "" and not list(tmp_path.iterdir())
+
+
+def test_corrupt_cached_frames_are_regenerated_and_stale_temporaries_removed(tmp_path):
+    from mtlfw.data.synthetic.dataset import SyntheticDataset
+
+    ds = SyntheticDataset(3, "val", seed=9, beams=32, cache_dir=tmp_path)
+    fresh = [ds[i] for i in range(3)]
+    files = sorted(ds.cache_dir.glob("*.npz"))
+    files[0].write_bytes(files[0].read_bytes()[: files[0].stat().st_size // 2])  # torn
+    files[1].write_bytes(b"")  # 0 bytes
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True).stdout.strip()
+    stale = ds.cache_dir / f"{ds.frame_seed(2)}.{dead}.tmp.npz"
+    stale.write_bytes(b"half a frame")
+    again = SyntheticDataset(3, "val", seed=9, beams=32, cache_dir=tmp_path)
+    for a, b in zip(fresh, (again[0], again[1])):
+        assert np.array_equal(a.points, b.points) and np.array_equal(a.labels["ip"], b.labels["ip"], equal_nan=True)
+    assert not stale.exists()
+    assert np.load(files[0])["points"].shape == fresh[0].points.shape  # rewritten whole
+
+
+def test_two_processes_generating_the_same_frames_at_once_give_identical_valid_files(tmp_path):
+    code = ("import sys; from mtlfw.data.synthetic.dataset import SyntheticDataset; "
+            "ds = SyntheticDataset(4, 'train', seed=21, beams=32, cache_dir=sys.argv[1]); [ds[i] for i in range(4)]")
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path)]) for _ in range(2)]
+    assert [p.wait(timeout=300) for p in procs] == [0, 0]
+    from mtlfw.data.synthetic import generate_frame
+    from mtlfw.data.synthetic.dataset import SyntheticDataset, load_frame
+
+    ds = SyntheticDataset(4, "train", seed=21, beams=32, cache_dir=tmp_path)
+    files = sorted(ds.cache_dir.glob("*.npz"))
+    assert len(files) == 4 and not list(ds.cache_dir.glob("*.tmp.npz"))
+    ref = generate_frame(ds.frame_seed(0), beams=32)
+    assert np.array_equal(load_frame(ds.cache_dir / f"{ds.frame_seed(0)}.npz").points, ref.points)
+
+
+def test_unreadable_checkpoints_are_named(tmp_path):
+    from mtlfw.checkpoint import CheckpointError, read_checkpoint
+
+    good = tmp_path / "good.ckpt"
+    torch.save({"state_dict": {"w": torch.randn(1000)}, "epoch": 0}, good)
+    (tmp_path / "empty.ckpt").write_bytes(b"")
+    (tmp_path / "random.ckpt").write_bytes(np.random.default_rng(0).bytes(5000))
+    (tmp_path / "torn.ckpt").write_bytes(good.read_bytes()[:2000])
+    torch.save([1, 2, 3], tmp_path / "list.ckpt")
+    assert read_checkpoint(good)["epoch"] == 0
+    for name, msg in (("empty", "is empty"), ("random", "is not a readable checkpoint"),
+                      ("torn", "is not a readable checkpoint"), ("list", "is not a Lightning checkpoint"),
+                      ("missing", "not found")):
+        with pytest.raises(CheckpointError, match=str(tmp_path / f"{name}.ckpt") + ".*" + msg):
+            read_checkpoint(tmp_path / f"{name}.ckpt")
+    res = _run([f"ckpt={tmp_path / 'random.ckpt'}"], module="mtlfw.evaluate", ok=False)
+    assert res.returncode != 0 and f"evaluate: {tmp_path / 'random.ckpt'} is not a readable checkpoint" in res.stderr
+
+
+def test_a_failed_checkpoint_write_leaves_the_previous_file_intact(tmp_path, monkeypatch):
+    from mtlfw.checkpoint import AtomicCheckpointIO
+
+    io = AtomicCheckpointIO()
+    path = tmp_path / "last.ckpt"
+    io.save_checkpoint({"state_dict": {"w": torch.ones(10)}, "epoch": 1}, path)
+
+    real_save = torch.save
+
+    def full_disk(obj, f, *a, **k):  # writes part of the file, then the disk is full
+        f.write(b"x" * 100)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        io.save_checkpoint({"state_dict": {"w": torch.zeros(10)}, "epoch": 2}, path)
+    monkeypatch.setattr(torch, "save", real_save)
+    assert _state(path)["epoch"] == 1 and list(tmp_path.iterdir()) == [path]
+
+
+def test_a_full_disk_during_training_keeps_the_last_good_checkpoint(tmp_path, cache_dir):
+    """A real full disk: the run's folder on a small tmpfs, filled up after the first epoch's
+    checkpoints (by a callback of the demo plugin)."""
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(mnt)], capture_output=True, check=False).returncode:
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        out = mnt / "run"
+        res = _run(["+task=[fg]", *SMALL, "trainer.max_epochs=3", f"data.cache_dir={cache_dir}", "logger.name=none",
+                    f"hydra.run.dir={out}", f"+callbacks=[{{_target_: mtlfw_demo_plugin.FillDisk, path: '{mnt}', leave_mb: 4}}]"],
+                   ok=False)
+        assert res.returncode != 0 and "No space left on device" in res.stderr
+        assert _state(out / "checkpoints" / "last.ckpt")["epoch"] == 0
+        assert not [p for p in (out / "checkpoints").iterdir() if p.name.endswith(".tmp")]
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
+
+
+def test_empty_av2_lidar_folder_is_named(tmp_path):
+    from mtlfw.data.av2 import AV2Dataset
+
+    log = tmp_path / "log1"
+    (log / "sensors" / "lidar").mkdir(parents=True)
+    with pytest.raises(FileNotFoundError, match=f"{log / 'sensors' / 'lidar'} holds no sweep"):
+        AV2Dataset(log)
+
+
+def test_frames_with_no_point_in_range_give_empty_outputs():
+    from mtlfw.apps.common import register_builtin
+    from mtlfw.data.batch import collate_frames
+    from mtlfw.data.frame import Frame
+    from mtlfw.model import MultiTaskModel
+    from mtlfw.ops import Voxelizer
+    from mtlfw.resolvers import grid_shape
+
+    register_builtin()
+    pcr = (0.0, -40.0, -1.5, 70.4, 40.0, 4.0)
+    heads = {t: {"name": t} for t in ("fg", "ip", "da", "gc", "gh")} | {"od": {"name": "od", "point_cloud_range": list(pcr)}}
+    model = MultiTaskModel({"name": "unet3d", "grid_shape": grid_shape(pcr, [0.2] * 3)}, heads).eval()
+    for pts in (np.full((50, 4), np.nan, np.float32), np.full((50, 4), -100.0, np.float32)):
+        batch = collate_frames([Frame(points=pts, labels={"fg": np.zeros(50, np.int8)})], Voxelizer([0.2] * 3, pcr))
+        with torch.no_grad():
+            pred = model.predict(batch)
+            losses = model.losses(model(batch), batch)
+        assert pred["fg"].shape == (50,) and torch.isnan(pred["fg"]).all() and pred["ip"].shape == (50, 3)
+        assert pred["od"][0]["boxes"].shape == (0, 7)
+        assert all(torch.isfinite(v) for v in losses.values())
