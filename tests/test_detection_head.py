@@ -156,3 +156,75 @@ def test_pointpillars_and_voxel_head_train_and_decode(batch):
     with pytest.raises(ValueError, match="must be divisible by the 2D backbone's stride 8"):
         MultiTaskModel({"name": "pointpillars", "point_cloud_range": PCR, "pillar_size": [0.16, 0.16]},
                        {"od": {"name": "od", "point_cloud_range": PCR}})
+
+
+def _frames_for_plausibility():
+    frames = [("synthetic", RangeCrop(PCR)(generate_frame(6, beams=32)))]
+    from tests.conftest import AV2_LOG
+
+    if AV2_LOG.is_dir():
+        from mtlfw.data.av2 import AV2Dataset
+
+        frames.append(("av2", RangeCrop(PCR)(AV2Dataset(AV2_LOG)[0])))
+    return frames
+
+
+@pytest.mark.parametrize("head", ["od", "pointpillars", "od_voxel"])
+@pytest.mark.parametrize("scale", [1.0, 300.0])
+def test_untrained_detection_heads_decode_only_plausible_boxes(head, scale):
+    """Random weights, and random weights blown up x300 (wild residuals): every decoded box is
+    finite, centred within the range + margin, and sized within 3x of its class's prior."""
+    register_builtin()
+    sizes = {"VEHICLE": {"size": [5.49, 1.99, 1.96], "z": 1.04}, "PEDESTRIAN": {"size": [0.65, 0.62, 1.70], "z": 1.03}}
+    if head == "od":
+        bb = {"name": "unet3d", "grid_shape": grid_shape(PCR, VOX)}
+        hc = {"name": "od", "point_cloud_range": PCR, "anchors": sizes, "bev_backbone": {"filters": [16, 16], "upsample_filters": [16, 16]}}
+    elif head == "pointpillars":
+        bb = {"name": "pointpillars", "point_cloud_range": PCR, "pillar_size": [0.4, 0.4], "filters": [16, 16, 16],
+              "upsample_filters": [16, 16, 16]}
+        hc = {"name": "od", "point_cloud_range": PCR, "anchors": sizes}
+    else:
+        bb = {"name": "unet3d"}
+        hc = {"name": "od_voxel", "point_cloud_range": PCR, "anchors": sizes, "score_threshold": 0.0}
+    torch.manual_seed(0)
+    model = MultiTaskModel(bb, {"od": {**hc, "score_threshold": 0.0, "pre_nms": 300}}).eval()
+    h = model.heads["od"]
+    with torch.no_grad():
+        for name, p in h.named_parameters():
+            if name.startswith(("conv_box", "conv_cls", "reg", "cls")):
+                p.mul_(scale)
+    lo = torch.tensor([PCR[0] - 10, PCR[1] - 10, PCR[2] - 5])
+    hi = torch.tensor([PCR[3] + 10, PCR[4] + 10, PCR[5] + 5])
+    prior = torch.tensor([sizes["VEHICLE"]["size"], sizes["PEDESTRIAN"]["size"]])
+    for src, frame in _frames_for_plausibility():
+        batch = collate_frames([frame], Voxelizer(VOX, PCR))
+        with torch.no_grad():
+            det = model.predict(batch)["od"][0]
+        b, lab = det["boxes"], det["labels"]
+        if scale == 1.0:  # score threshold 0: boxes are decoded, so the limits are exercised
+            assert b.shape[0] > 0, (src, head)
+        assert torch.isfinite(b).all() and torch.isfinite(det["scores"]).all(), (src, head)
+        assert ((b[:, :3] >= lo) & (b[:, :3] <= hi)).all(), (src, head, b[:, :3].min(0), b[:, :3].max(0))
+        ratio = b[:, 3:6] / prior[lab]
+        assert (ratio >= 1 / 3 - 1e-4).all() and (ratio <= 3 + 1e-4).all(), (src, head, ratio.min(), ratio.max())
+
+
+def test_per_class_score_thresholds_and_nms_come_from_the_config():
+    from hydra import compose, initialize_config_module
+    from omegaconf import OmegaConf
+
+    register_builtin()
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        cfg = compose("train", overrides=["+task=od", "heads.od.score_threshold.PEDESTRIAN=0.3", "heads.od.nms_iou=0.2"])
+    model = MultiTaskModel(OmegaConf.to_container(cfg.model.backbone, resolve=True), OmegaConf.to_container(cfg.heads, resolve=True))
+    h = model.heads["od"]
+    assert h.score_thresholds.tolist() == pytest.approx([0.1, 0.3]) and h.nms_iou == 0.2
+    assert (h.pre_nms, h.max_boxes, h.center_range) == (4096, 500, (-10.0, -50.0, -6.5, 80.4, 50.0, 9.0))
+    boxes = torch.tensor([[10.0, 0, 1, 4.6, 2, 1.8, 0], [20.0, 0, 1, 0.6, 0.6, 1.7, 0], [30.0, 0, 30.0, 4.6, 2, 1.8, 0],
+                          [40.0, 0, 1, 40.0, 2, 1.8, 0], [50.0, 0, float("nan"), 4.6, 2, 1.8, 0]])
+    scores = torch.tensor([0.2, 0.2, 0.9, 0.9, 0.9])
+    labels = torch.tensor([0, 1, 0, 0, 0])
+    out = h.postprocess(boxes, scores, labels)
+    # the pedestrian is under its 0.3 threshold; z = 30 m is outside the range + margin; a 40 m vehicle
+    # is over 3x its anchor; a NaN box is dropped: only the first box stays
+    assert out["boxes"].shape[0] == 1 and out["boxes"][0, 0] == 10.0

@@ -67,12 +67,16 @@ def encode_boxes(boxes: Tensor, anchors: Tensor) -> Tensor:
     ], dim=1)
 
 
-def decode_boxes(codes: Tensor, anchors: Tensor) -> Tensor:
-    """Inverse of :func:`encode_boxes`."""
+def decode_boxes(codes: Tensor, anchors: Tensor, max_log_size: float | None = None) -> Tensor:
+    """Inverse of :func:`encode_boxes`. ``max_log_size``: the size residuals are clamped to
+    ``[-max_log_size, max_log_size]`` first, so a decoded box is at most ``exp(max_log_size)``
+    times larger or smaller than its anchor on each axis (an untrained head's residuals
+    would otherwise give boxes of 10^9 m)."""
     diag = torch.sqrt(anchors[:, 3] ** 2 + anchors[:, 4] ** 2)
+    size = codes[:, 3:6] if max_log_size is None else codes[:, 3:6].clamp(-max_log_size, max_log_size)
     return torch.stack([
         codes[:, 0] * diag + anchors[:, 0], codes[:, 1] * diag + anchors[:, 1], codes[:, 2] * anchors[:, 5] + anchors[:, 2],
-        torch.exp(codes[:, 3]) * anchors[:, 3], torch.exp(codes[:, 4]) * anchors[:, 4], torch.exp(codes[:, 5]) * anchors[:, 5],
+        torch.exp(size[:, 0]) * anchors[:, 3], torch.exp(size[:, 1]) * anchors[:, 4], torch.exp(size[:, 2]) * anchors[:, 5],
         codes[:, 6] + anchors[:, 6],
     ], dim=1)
 

@@ -35,14 +35,67 @@ from mtlfw.metrics.point import bin_name
 from mtlfw.registry import HEADS
 from mtlfw.viz import BoxLayer
 
+DEFAULT_SIZES = {"VEHICLE": (4.6, 1.95, 1.75), "PEDESTRIAN": (0.65, 0.62, 1.70), "CYCLIST": (1.76, 0.6, 1.73)}
+
 
 class DetectionHead(Head):
     """What every detection head shares: boxes for every frame as its labels, mAP_BEV as
-    its primary score, the detection tables by class and range, boxes in predict."""
+    its primary score, the detection tables by class and range, boxes in predict, and the
+    post-processing that makes every decoded box plausible (:meth:`postprocess`)."""
 
     primary = "map_bev"
     headline = (Headline("map_bev", "mAP_BEV"), Headline("map_3d", "mAP_3D"))
     class_names: tuple[str, ...] = ()
+
+    def setup_postprocess(self, point_cloud_range: Sequence[float] | None, score_threshold: float | Mapping[str, float],
+                          nms_iou: float, pre_nms: int, max_boxes: int, center_margin: Sequence[float],
+                          sizes: Mapping[str, Sequence[float]], size_factor: float) -> None:
+        """Per-class score thresholds (a number for all, or class -> number), rotated NMS (IoU,
+        boxes kept before and after it), the range box centres must lie in (the point cloud
+        range widened by ``center_margin`` (x, y, z) metres, OpenPCDet's post-center limit
+        range) and the size limits: each class's prior size (its anchor) divided and
+        multiplied by ``size_factor``."""
+        if isinstance(score_threshold, Mapping):
+            unknown = sorted(set(score_threshold) - set(self.class_names))
+            if unknown:
+                raise ValueError(f"detection head: score_threshold for unknown class(es) {unknown}; classes {list(self.class_names)}")
+            thr = [float(score_threshold.get(c, 0.1)) for c in self.class_names]
+        else:
+            thr = [float(score_threshold)] * len(self.class_names)
+        if size_factor <= 1:
+            raise ValueError(f"detection head: size_factor must be > 1, got {size_factor}")
+        self.register_buffer("score_thresholds", torch.tensor(thr), persistent=False)
+        prior = torch.tensor([list(sizes.get(c, DEFAULT_SIZES.get(c, (4.6, 1.95, 1.75)))) for c in self.class_names],
+                             dtype=torch.float32)
+        self.register_buffer("size_min", prior / size_factor, persistent=False)
+        self.register_buffer("size_max", prior * size_factor, persistent=False)
+        self.max_log_size = math.log(size_factor)
+        self.nms_iou, self.pre_nms, self.max_boxes = float(nms_iou), int(pre_nms), int(max_boxes)
+        if point_cloud_range is not None:
+            m = [float(v) for v in center_margin]
+            r = [float(v) for v in point_cloud_range]
+            self.center_range = (r[0] - m[0], r[1] - m[1], r[2] - m[2], r[3] + m[0], r[4] + m[1], r[5] + m[2])
+        else:
+            self.center_range = None
+
+    def postprocess(self, boxes: Tensor, scores: Tensor, labels: Tensor) -> dict[str, Tensor]:
+        """Keep finite boxes scoring at least their class's threshold, with the centre inside
+        the centre range and the size inside the class's limits; the ``pre_nms`` best go
+        through per-class rotated NMS; the ``max_boxes`` best remain, ranked by score."""
+        ok = torch.isfinite(boxes).all(dim=1) & torch.isfinite(scores) & (scores >= self.score_thresholds[labels])
+        if self.center_range is not None:
+            lo = boxes.new_tensor(self.center_range[:3])
+            hi = boxes.new_tensor(self.center_range[3:])
+            ok &= ((boxes[:, :3] >= lo) & (boxes[:, :3] <= hi)).all(dim=1)
+        eps = 1e-4
+        ok &= ((boxes[:, 3:6] >= self.size_min[labels] * (1 - eps)) & (boxes[:, 3:6] <= self.size_max[labels] * (1 + eps))).all(dim=1)
+        keep = torch.nonzero(ok).squeeze(1)
+        if keep.numel() > self.pre_nms:
+            keep = keep[torch.topk(scores[keep], self.pre_nms).indices]
+        b, s, lab = boxes[keep], scores[keep], labels[keep]
+        b[:, 6] = torch.remainder(b[:, 6] + math.pi, 2 * math.pi) - math.pi
+        kept = nms_rotated(b, s, self.nms_iou, lab)[: self.max_boxes]
+        return {"boxes": b[kept], "scores": s[kept], "labels": lab[kept]}
 
     def has_labels(self, batch: Batch) -> bool:
         return len(batch.boxes) == batch.batch_size  # boxes (possibly none) exist for every frame
@@ -82,7 +135,11 @@ class AnchorDetectionHead(DetectionHead):
 
     Losses: sigmoid focal loss for classes, smooth L1 for boxes (with the sin-difference yaw
     encoding), cross entropy for direction, each normalised by the positives, weighted
-    1 / 2 / 0.2 as OpenPCDet. Decoding: score threshold, top-k, per-class rotated NMS.
+    1 / 2 / 0.2 as OpenPCDet. Decoding: size residuals clamped to ``size_factor`` times the
+    anchor, then :meth:`DetectionHead.postprocess` (per-class score thresholds, centre range,
+    top-k, per-class rotated NMS), with OpenPCDet's defaults (score 0.1, 4096 boxes before NMS,
+    500 after) but NMS IoU 0.1 (OpenPCDet's 0.01 on KITTI suppresses neighbours among the
+    bumper-to-bumper parked cars of the synthetic world).
     """
 
     task = "od"
@@ -90,8 +147,9 @@ class AnchorDetectionHead(DetectionHead):
 
     def __init__(self, in_channels: int, point_cloud_range: Sequence[float], class_names: Sequence[str] = ("VEHICLE", "PEDESTRIAN"),
                  anchors: Mapping[str, Mapping] | None = None, thresholds: Mapping[str, Sequence[float]] | None = None,
-                 bev_backbone: Mapping | bool | None = None, score_threshold: float = 0.1, nms_iou: float = 0.1,
-                 pre_nms: int = 1000, max_boxes: int = 100, loss_weights: Sequence[float] = (1.0, 2.0, 0.2)) -> None:
+                 bev_backbone: Mapping | bool | None = None, score_threshold: float | Mapping[str, float] = 0.1,
+                 nms_iou: float = 0.1, pre_nms: int = 4096, max_boxes: int = 500, loss_weights: Sequence[float] = (1.0, 2.0, 0.2),
+                 center_margin: Sequence[float] = (10.0, 10.0, 5.0), size_factor: float = 3.0) -> None:
         super().__init__()
         self.class_names = tuple(class_names)
         anchors = anchors or {"VEHICLE": {"size": [4.6, 1.95, 1.75], "z": 0.875},
@@ -112,7 +170,8 @@ class AnchorDetectionHead(DetectionHead):
         self.conv_dir = nn.Conv2d(c, self.num_anchors * 2, 1)
         nn.init.constant_(self.conv_cls.bias, -math.log((1 - 0.01) / 0.01))
         nn.init.normal_(self.conv_box.weight, std=0.001)
-        self.score_threshold, self.nms_iou, self.pre_nms, self.max_boxes = score_threshold, nms_iou, pre_nms, max_boxes
+        self.setup_postprocess(self.point_cloud_range, score_threshold, nms_iou, pre_nms, max_boxes, center_margin,
+                               {c: anchors[c]["size"] for c in self.class_names}, size_factor)
         self.loss_weights = tuple(loss_weights)
         self._anchor_cache: dict = {}
 
@@ -177,16 +236,11 @@ class AnchorDetectionHead(DetectionHead):
         anchors, _ = self.anchors_for((h, w), outputs["cls"].device)
         out = []
         for i in range(outputs["cls"].shape[0]):
-            scores, labels = torch.sigmoid(outputs["cls"][i]).max(dim=1)
-            keep = torch.nonzero(scores >= self.score_threshold).squeeze(1)
-            if keep.numel() > self.pre_nms:
-                keep = keep[torch.topk(scores[keep], self.pre_nms).indices]
-            boxes = decode_boxes(outputs["box"][i][keep], anchors[keep])
+            scores, labels = torch.sigmoid(outputs["cls"][i].float()).max(dim=1)
+            keep = torch.nonzero(scores >= self.score_thresholds[labels]).squeeze(1)
+            boxes = decode_boxes(outputs["box"][i][keep].float(), anchors[keep], self.max_log_size)
             boxes[:, 6] = apply_direction(boxes[:, 6], outputs["dir"][i][keep].argmax(dim=1))
-            boxes[:, 6] = torch.remainder(boxes[:, 6] + math.pi, 2 * math.pi) - math.pi
-            s, lab = scores[keep], labels[keep]
-            kept = nms_rotated(boxes, s, self.nms_iou, lab)[: self.max_boxes]
-            out.append({"boxes": boxes[kept], "scores": s[kept], "labels": lab[kept]})
+            out.append(self.postprocess(boxes, scores[keep], labels[keep]))
         return out
 
 
@@ -196,22 +250,27 @@ class VoxelDetectionHead(DetectionHead):
     from the voxel's mean point position p: (centre - p, log l, log w, log h, sin yaw, cos yaw).
 
     A voxel is positive for the class of the box that contains p. Sigmoid focal loss over all
-    voxels (normalised by positives) and smooth L1 on the positives' boxes; decoding keeps
-    voxels above ``score_threshold`` and runs per-class rotated NMS.
+    voxels (normalised by positives) and smooth L1 on the positives' boxes. Decoding clamps
+    each box's size to its class's prior size (``anchors``) divided and multiplied by
+    ``size_factor``, then :meth:`DetectionHead.postprocess`.
     """
 
     task = "od"
     requires = "voxel"
 
     def __init__(self, in_channels: int = 16, class_names: Sequence[str] = ("VEHICLE", "PEDESTRIAN"),
-                 score_threshold: float = 0.2, nms_iou: float = 0.1, max_boxes: int = 100, pre_nms: int = 2000) -> None:
+                 score_threshold: float | Mapping[str, float] = 0.2, nms_iou: float = 0.1, max_boxes: int = 500,
+                 pre_nms: int = 4096, point_cloud_range: Sequence[float] | None = None,
+                 anchors: Mapping[str, Mapping] | None = None, center_margin: Sequence[float] = (10.0, 10.0, 5.0),
+                 size_factor: float = 3.0) -> None:
         super().__init__()
         self.class_names = tuple(class_names)
         k = len(self.class_names)
         self.cls = nn.Linear(in_channels, k)
         self.reg = nn.Linear(in_channels, 8)
         nn.init.constant_(self.cls.bias, -math.log((1 - 0.01) / 0.01))
-        self.score_threshold, self.nms_iou, self.max_boxes, self.pre_nms = score_threshold, nms_iou, max_boxes, pre_nms
+        sizes = {c: (anchors or {}).get(c, {}).get("size", DEFAULT_SIZES.get(c, (4.6, 1.95, 1.75))) for c in self.class_names}
+        self.setup_postprocess(point_cloud_range, score_threshold, nms_iou, pre_nms, max_boxes, center_margin, sizes, size_factor)
 
     def forward(self, features: Features) -> dict[str, Tensor]:
         f = features.voxel.features
@@ -256,14 +315,8 @@ class VoxelDetectionHead(DetectionHead):
     @torch.no_grad()
     def decode(self, outputs: dict[str, Tensor], batch: Batch) -> list[dict[str, Tensor]]:
         p, frame = self._reference(batch)
-        scores, labels = torch.sigmoid(outputs["cls"]).max(dim=1)
-        r = outputs["reg"]
-        boxes = torch.cat([p + r[:, :3], torch.exp(r[:, 3:6].clamp(max=4)), torch.atan2(r[:, 6:7], r[:, 7:8])], 1)
-        out = []
-        for i in range(batch.batch_size):
-            keep = torch.nonzero((frame == i) & (scores >= self.score_threshold)).squeeze(1)
-            if keep.numel() > self.pre_nms:
-                keep = keep[torch.topk(scores[keep], self.pre_nms).indices]
-            kept = nms_rotated(boxes[keep], scores[keep], self.nms_iou, labels[keep])[: self.max_boxes]
-            out.append({"boxes": boxes[keep][kept], "scores": scores[keep][kept], "labels": labels[keep][kept]})
-        return out
+        scores, labels = torch.sigmoid(outputs["cls"].float()).max(dim=1)
+        r = outputs["reg"].float()
+        size = torch.minimum(torch.maximum(torch.exp(r[:, 3:6].clamp(-30, 30)), self.size_min[labels]), self.size_max[labels])
+        boxes = torch.cat([p + r[:, :3], size, torch.atan2(r[:, 6:7], r[:, 7:8])], 1)
+        return [self.postprocess(boxes[frame == i], scores[frame == i], labels[frame == i]) for i in range(batch.batch_size)]

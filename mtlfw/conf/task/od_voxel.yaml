@@ -4,3 +4,5 @@ heads:
   od:
     name: od_voxel
     class_names: [VEHICLE, PEDESTRIAN]
+    point_cloud_range: ${data.point_cloud_range}
+    anchors: ${anchors.classes}  # the class size priors that bound decoded sizes
