@@ -43,8 +43,10 @@ def make_frame(world: World, lidar: SpinningLidar, ego_xy_yaw: tuple[float, floa
         boxes[:, :3] = (boxes[:, :3] - trans) @ rot
         boxes[:, 6] = np.angle(np.exp(1j * (boxes[:, 6] - yaw)))
     boxes = boxes.astype(np.float32)
-    # keep boxes that are seen or near: the label set is every object within 100 m
-    near = np.hypot(boxes[:, 0], boxes[:, 1]) <= lidar.config.max_range if boxes.shape[0] else np.zeros(0, bool)
+    # keep boxes that are seen or near: the label set is every object any part of which lies within
+    # the sensor's range (so a far object's returns are never left without their box)
+    reach = np.hypot(boxes[:, 3], boxes[:, 4]) / 2 if boxes.shape[0] else np.zeros(0)
+    near = np.hypot(boxes[:, 0], boxes[:, 1]) - reach <= lidar.config.max_range if boxes.shape[0] else np.zeros(0, bool)
     boxes, labels = boxes[near], world.object_labels[near]
     tp = torch.from_numpy(points[:, :3])
     tb = torch.from_numpy(boxes)

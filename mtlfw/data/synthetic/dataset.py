@@ -16,7 +16,7 @@ from mtlfw.data.synthetic import generate_frame
 from mtlfw.data.synthetic.world import WorldConfig
 
 _SPLIT_OFFSET = {"train": 0, "val": 1_000_000, "test": 2_000_000}
-CACHE_VERSION = 2  # 2: frames carry the ring and material of every point
+CACHE_VERSION = 4  # 2: ring and material per point; 3: cars have a cabin; 4: boxes of objects reaching into range
 
 
 def default_cache_dir() -> Path:

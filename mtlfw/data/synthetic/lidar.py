@@ -41,6 +41,31 @@ class LidarConfig:
     object_margin: float = 0.05
 
 
+def vehicle_bodies(objects: np.ndarray, labels: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """The solid boxes that reflect each object, inside its labelled box by ``margin``, and the
+    object each belongs to. Cars and vans (up to 6.5 m) are shaped as real ones are, so that
+    their front and rear differ: a lower body over the whole length (55 % of the height) and
+    a cabin on it over the rear 55 % of the length; trucks, buses and pedestrians are one box."""
+    out, owner = [], []
+    for i, b in enumerate(objects):
+        x, y, z, length, width, height, yaw = b
+        inner = np.maximum(np.array([length, width, height]) - 2 * margin, 0.05)
+        if labels[i] != 0 or length > 6.5:
+            out.append([x, y, z, *inner, yaw])
+            owner.append(i)
+            continue
+        l_in, w_in, h_in = inner
+        bottom = z - h_in / 2
+        h_body = 0.55 * h_in
+        out.append([x, y, bottom + h_body / 2, l_in, w_in, h_body, yaw])
+        l_cab = 0.55 * l_in
+        shift = -(l_in - l_cab) / 2  # flush with the rear
+        out.append([x + shift * np.cos(yaw), y + shift * np.sin(yaw), bottom + h_body + (h_in - h_body) / 2, l_cab,
+                    0.92 * w_in, h_in - h_body, yaw])
+        owner += [i, i]
+    return np.asarray(out, dtype=np.float64).reshape(-1, 7), np.asarray(owner, dtype=np.int64)
+
+
 class SpinningLidar:
     """Casts ``beams x (360 / azimuth_step)`` rays from the sensor and returns the first hit
     of each against the terrain (with curbs), structures and objects, so nearer surfaces
@@ -82,12 +107,11 @@ class SpinningLidar:
 
         self._ground(world, o, d, t_hit, mat, cfg.max_range)
         objects = world.objects_at(t)
-        bodies = objects.copy()
-        bodies[:, 3:6] = np.maximum(bodies[:, 3:6] - 2 * cfg.object_margin, 0.05)
-        boxes = [(world.structures, world.materials, None), (bodies, np.where(world.object_labels == 0, 6, 7), True)]
-        for arr, mats, is_obj in boxes:
-            for i in range(arr.shape[0]):
-                self._box(o, d, az, arr[i], int(mats[i]), i if is_obj else -1, t_hit, mat, obj, cfg.max_range)
+        bodies, owner = vehicle_bodies(objects, world.object_labels, cfg.object_margin)
+        for i in range(world.structures.shape[0]):
+            self._box(o, d, az, world.structures[i], int(world.materials[i]), -1, t_hit, mat, obj, cfg.max_range)
+        for body, i in zip(bodies, owner):
+            self._box(o, d, az, body, 6 if world.object_labels[i] == 0 else 7, int(i), t_hit, mat, obj, cfg.max_range)
         for s in world.spheres_arr:
             self._sphere(o, d, az, s, t_hit, mat, obj, cfg.max_range)
 
