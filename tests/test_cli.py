@@ -176,3 +176,15 @@ def test_predict_writes_per_frame_outputs_and_pictures(tmp_path, cache_dir):
     rec = json.loads((pred_dir / "frame_00000.json").read_text())
     assert isinstance(rec["od"], list)
     assert (pred_dir / "frame_00000.png").stat().st_size > 1000
+
+
+def test_bf16_mixed_precision_trains_and_keeps_fp32_checkpoints(tmp_path, cache_dir):
+    out = tmp_path / "bf16"
+    _run(["+task=[fg,gh,od]", "experiment=quick", *SMALL, "data.voxel_size=[0.2,0.2,0.2]", "trainer.precision=bf16-mixed",
+          f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"])
+    import torch
+
+    ck = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert all(v.dtype in (torch.float32, torch.int64) for v in ck["state_dict"].values())
+    m = json.loads((out / "metrics.json").read_text())["metrics"]
+    assert all(np.isfinite(m[k]) for k in ("val/fg/ap", "val/gh/rmse"))

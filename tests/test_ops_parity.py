@@ -120,3 +120,36 @@ def test_spconv_1x_checkpoint_layout_loads():
     assert torch.equal(ours.weight, ref.weight)
     with pytest.raises(ValueError, match="expects"):
         ops.load_spconv_state_dict(ours, {"weight": torch.zeros(5, 3, 3, 3, 4)})
+
+
+def test_sparse_ops_selected_from_the_config_give_the_same_outputs():
+    """model.backbone.sparse_ops=spconv builds the same UNet3D on spconv's kernels: with our
+    weights it gives our features (a Batch goes in either way)."""
+    from hydra import compose, initialize_config_module
+    from omegaconf import OmegaConf
+
+    from mtlfw.apps.common import register_builtin
+    from mtlfw.model import MultiTaskModel
+
+    register_builtin()
+    heads = {"fg": {"name": "fg"}}
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        a = compose("train", overrides=["+task=fg"])
+        b = compose("train", overrides=["+task=fg", "model.backbone.sparse_ops=spconv"])
+    ours = MultiTaskModel(OmegaConf.to_container(a.model.backbone, resolve=True), heads).eval()
+    theirs = MultiTaskModel(OmegaConf.to_container(b.model.backbone, resolve=True), heads).eval()
+    theirs.load_state_dict(ours.state_dict())
+    assert isinstance(theirs.backbone.conv_input[0], sp.SubMConv3d)
+    shape = (28, 400, 352)
+    idx = random_sites(5000, shape, 1)
+
+    class _B:  # the part of a Batch a backbone reads
+        voxels = ops.SparseTensor(torch.randn(idx.shape[0], 4), idx, shape, 1)
+
+    with torch.no_grad(), single_thread():
+        y_ref = theirs.backbone(_B()).voxel
+    with torch.no_grad():
+        y = ours.backbone(_B()).voxel
+    assert_same_sparse(y, y_ref)
+    with pytest.raises(ValueError, match="sparse_ops must be 'mtlfw' or 'spconv', got 'cuda'"):
+        MultiTaskModel({"name": "unet3d", "sparse_ops": "cuda"}, heads)

@@ -14,6 +14,22 @@ from mtlfw.registry import BACKBONES
 BN_EPS = 1e-3
 
 
+def resolve_sparse_ops(sparse_ops: ModuleType | str) -> ModuleType:
+    """The sparse conv namespace named by ``sparse_ops`` ("mtlfw" or "spconv"), or the module given."""
+    if not isinstance(sparse_ops, str):
+        return sparse_ops
+    if sparse_ops == "mtlfw":
+        return ops
+    if sparse_ops == "spconv":
+        try:
+            import spconv.pytorch as sp
+        except ImportError as e:
+            raise ImportError(f"model.backbone.sparse_ops=spconv needs spconv 2.x: pip install spconv (CPU) or "
+                              f"spconv-cu<version> for CUDA ({e})") from e
+        return sp
+    raise ValueError(f"sparse_ops must be 'mtlfw' or 'spconv', got {sparse_ops!r}")
+
+
 def conv_block(cin: int, cout: int, kind: str, key: str, kernel=3, stride=1, padding=0,
                bn_momentum: float = 0.1, m: ModuleType = ops) -> nn.Module:
     """conv (no bias) + BatchNorm1d + ReLU; ``kind`` is subm, spconv or inverse; ``m`` the sparse
@@ -75,8 +91,10 @@ class UNet3D(Backbone):
     16, 16 with skip concatenation, submanifold convs and sparse inverse convs back to the
     input voxels. Every kernel 3x3x3, BatchNorm + ReLU, no conv bias.
 
-    ``sparse_ops``: the sparse conv namespace to build with, ``mtlfw.ops`` (default) or
-    ``spconv.pytorch``: the same network on spconv, for parity checks and benchmarks.
+    ``sparse_ops``: the sparse conv implementation, ``"mtlfw"`` (ours, the default) or
+    ``"spconv"`` (spconv 2.x, e.g. its CUDA kernels on a GPU; ``model.backbone.sparse_ops=spconv``),
+    or the namespace module itself (``mtlfw.ops``, ``spconv.pytorch``). The weights are the same
+    either way, so a checkpoint trained with one runs with the other.
 
     ``input_norm``: standardise the input voxel features with a (non-affine) BatchNorm first.
 
@@ -96,11 +114,11 @@ class UNet3D(Backbone):
 
     def __init__(self, in_channels: int = 4, bev: bool = True, decoder: bool = True, bev_channels: int = 128,
                  bn_momentum: float = 0.1, grid_shape: tuple[int, int, int] | None = None,
-                 sparse_ops: ModuleType = ops, input_norm: bool = True) -> None:
+                 sparse_ops: ModuleType | str = "mtlfw", input_norm: bool = True) -> None:
         super().__init__()
         self.in_channels = in_channels
         self.grid_shape = tuple(grid_shape) if grid_shape is not None else None
-        m = sparse_ops
+        m = self._ops = resolve_sparse_ops(sparse_ops)
 
         def blk(cin, cout, kind, key, **kw):
             return conv_block(cin, cout, kind, key, bn_momentum=bn_momentum, m=m, **kw)
@@ -157,6 +175,8 @@ class UNet3D(Backbone):
     def forward(self, x) -> Features:
         x = getattr(x, "voxels", x)  # a Batch, or the voxel SparseTensor itself
         inputs = x
+        if self._ops is not ops and isinstance(x, ops.SparseTensor):  # built on spconv: hand it spconv's tensor
+            x = self._ops.SparseConvTensor(x.features, x.indices.int(), list(x.spatial_shape), x.batch_size)
         if self.input_norm is not None:
             x = x.replace_feature(self.input_norm(x.features))
         x = self.conv_input(x)
@@ -184,9 +204,9 @@ class LidarBEV(UNet3D):
     """LidarBEV: the UNet3D encoder and its BEV branch, no decoder (detection only)."""
 
     def __init__(self, in_channels: int = 4, bn_momentum: float = 0.1, grid_shape=None, bev_channels: int = 128,
-                 input_norm: bool = True) -> None:
+                 input_norm: bool = True, sparse_ops: ModuleType | str = "mtlfw") -> None:
         super().__init__(in_channels, bev=True, decoder=False, bev_channels=bev_channels, bn_momentum=bn_momentum,
-                         grid_shape=grid_shape, input_norm=input_norm)
+                         grid_shape=grid_shape, input_norm=input_norm, sparse_ops=sparse_ops)
 
     @classmethod
     def from_config(cls, needs, **cfg) -> LidarBEV:

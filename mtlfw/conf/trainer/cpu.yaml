@@ -7,3 +7,4 @@ deterministic: false
 enable_progress_bar: true
 inference_mode: false  # validation under no_grad: metric states stay normal tensors across validate/fit
 gradient_clip_val: 10.0  # as OpenPCDet: the detection head sees rare gradient spikes early on
+precision: 32-true  # bf16-mixed: autocast to bfloat16 (losses, metrics, checkpoints stay fp32)
