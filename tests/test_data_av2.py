@@ -81,3 +81,20 @@ def test_missing_and_malformed_files_are_named(av2_log, tmp_path):
         AV2Dataset(log)[0]
     with pytest.raises(FileNotFoundError, match="does not exist"):
         AV2Dataset(tmp_path / "nope")
+
+
+def test_derived_sweeps_are_cached_and_read_back_equal(av2_log, tmp_path, monkeypatch):
+    import numpy as np
+
+    ds = AV2Dataset(av2_log, cache_dir=tmp_path)
+    first = ds[1]
+    assert len(list(tmp_path.glob("*.npz"))) == 1
+    monkeypatch.setattr(AV2Dataset, "_derive", lambda *a: (_ for _ in ()).throw(AssertionError("derived again")))
+    again = AV2Dataset(av2_log, cache_dir=tmp_path)[1]
+    assert np.array_equal(first.points, again.points) and np.array_equal(first.boxes, again.boxes)
+    assert all(np.array_equal(first.labels[k], again.labels[k], equal_nan=True) for k in first.labels)
+    assert first.meta == again.meta and np.array_equal(first.attributes["ring"], again.attributes["ring"])
+    # another class map is another cache entry
+    monkeypatch.undo()
+    AV2Dataset(av2_log, class_map={"PEDESTRIAN": ["PEDESTRIAN"]}, cache_dir=tmp_path)[1]
+    assert len(list(tmp_path.glob("*.npz"))) == 2

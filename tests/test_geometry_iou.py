@@ -122,3 +122,19 @@ def test_paired_iou_equals_diagonal_of_pairwise():
     a = torch.tensor(_random_boxes(rng, 200), dtype=torch.float32)
     b = torch.tensor(_random_boxes(rng, 200), dtype=torch.float32)
     assert torch.allclose(box_iou_bev_paired(a, b), torch.diagonal(box_iou_bev(a, b)), atol=1e-7)
+
+
+def test_points_in_boxes_equals_the_all_pairs_test_with_overlaps():
+    """The per-box crop gives exactly the all-pairs answer, lowest index winning where boxes overlap."""
+    from mtlfw.geometry.boxes import points_in_boxes, points_to_box_frame
+
+    g = torch.Generator().manual_seed(3)
+    pts = torch.rand(20000, 4, generator=g) * torch.tensor([60.0, 60, 4, 1]) - torch.tensor([30.0, 30, 1, 0])
+    b = torch.cat([torch.rand(40, 2, generator=g) * 50 - 25, torch.rand(40, 1, generator=g),
+                   torch.rand(40, 3, generator=g) * 5 + 0.3, torch.rand(40, 1, generator=g) * 6.3 - 3.1], 1)
+    b[:8] = b[8:16] + 0.2  # overlapping pairs
+    local = points_to_box_frame(pts[:, :3], b)
+    inside = (local.abs() <= b[:, 3:6][None] / 2).all(dim=-1)
+    want = torch.where(inside.any(1), inside.to(torch.uint8).argmax(1), torch.full((pts.shape[0],), -1))
+    got = points_in_boxes(pts, b)
+    assert torch.equal(got, want) and (got >= 0).sum() > 500 and (inside.sum(1) > 1).any()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -9,9 +10,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mtlfw.data.cache import cache_root, cached
 from mtlfw.data.frame import DEFAULT_CLASSES, Frame
 from mtlfw.data.geometry import points_in_polygons, quat_to_matrix, quat_to_yaw
 from mtlfw.geometry.boxes import box_local_coords, points_in_boxes
+
+#: the version of the label derivation; cached frames of another version are derived again
+LABEL_VERSION = 1
 
 
 def read_feather(path: str | Path, columns: list[str] | None = None, optional: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
@@ -125,9 +130,15 @@ class AV2Dataset:
 
     Where the raster has no value the point's gh is NaN and gc/da are -1 (ignored).
     ``meta["num_interior_pts"]`` keeps the annotation's own point count per kept box.
+
+    ``cache_dir``: derived frames are cached there as ``.npz`` ("default": under
+    ``~/.cache/mtlfw/av2``; None: no cache), keyed by the sweep's and its log's files (path,
+    size, modification time), the class map and :data:`LABEL_VERSION`, so a later epoch reads
+    a sweep with all its labels in a few milliseconds instead of deriving them again.
     """
 
-    def __init__(self, root: str | Path, split: str | None = None, class_map: dict[str, list[str]] | None = None) -> None:
+    def __init__(self, root: str | Path, split: str | None = None, class_map: dict[str, list[str]] | None = None,
+                 cache_dir: str | Path | None = "default") -> None:
         root = Path(root)
         if not root.exists():
             raise FileNotFoundError(f"Argoverse 2: root {root} does not exist")
@@ -155,6 +166,7 @@ class AV2Dataset:
                 except ValueError:
                     raise ValueError(f"Argoverse 2: sweep file {f} must be named <timestamp_ns>.feather") from None
                 self.items.append((log, ts))
+        self.cache_dir = (cache_root() / "av2") if cache_dir == "default" else (Path(cache_dir) if cache_dir else None)
         self._maps: dict[Path, LogMap] = {}
         self._ann: dict[Path, dict[str, np.ndarray]] = {}
         self._poses: dict[Path, dict[str, np.ndarray]] = {}
@@ -183,10 +195,22 @@ class AV2Dataset:
         m[:3, 3] = [poses["tx_m"][i], poses["ty_m"][i], poses["tz_m"][i]]
         return m
 
+    def _cache_path(self, log: Path, ts: int) -> Path | None:
+        if self.cache_dir is None:
+            return None
+        files = [log / "sensors" / "lidar" / f"{ts}.feather", log / "annotations.feather", log / "city_SE3_egovehicle.feather",
+                 *sorted((log / "map").glob("*"))]
+        stamp = [(str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns) for f in files if f.exists()]
+        key = json.dumps({"v": LABEL_VERSION, "files": stamp, "classes": self.class_map}, sort_keys=True)
+        return self.cache_dir / f"{hashlib.sha1(key.encode()).hexdigest()[:20]}.npz"
+
     def __getitem__(self, index: int) -> Frame:
         if not 0 <= index < len(self.items):
             raise IndexError(f"AV2Dataset index {index} out of range [0, {len(self.items)})")
         log, ts = self.items[index]
+        return cached(self._cache_path(log, ts), lambda: self._derive(log, ts))
+
+    def _derive(self, log: Path, ts: int) -> Frame:
         lmap, ann, _ = self._log(log)
         sweep = log / "sensors" / "lidar" / f"{ts}.feather"
         points, attributes = read_lidar_sweep(sweep, attributes=True)

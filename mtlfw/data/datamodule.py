@@ -142,9 +142,10 @@ def synthetic_datamodule(train_frames: int = 16, val_frames: int = 4, seed: int 
 @DATASETS.register("av2")
 def av2_datamodule(root: str, train_split: str | None = "val", val_split: str | None = "val",
                    class_map: dict | None = None, train_frames: int | None = None, val_frames: int | None = None,
-                   **kwargs) -> FrameDataModule:
+                   cache_dir: str | None = "default", **kwargs) -> FrameDataModule:
     """Argoverse 2 sensor logs under ``root`` (``sensor/<split>/<log_id>/``, or one log folder);
-    ``train_frames`` / ``val_frames`` keep only the first that many sweeps (None: all)."""
+    ``train_frames`` / ``val_frames`` keep only the first that many sweeps (None: all);
+    ``cache_dir``: where sweeps with their derived labels are cached ("default", a path, or None)."""
     from torch.utils.data import Subset
 
     from mtlfw.data.av2 import AV2Dataset
@@ -152,5 +153,6 @@ def av2_datamodule(root: str, train_split: str | None = "val", val_split: str | 
     def limit(ds, n):
         return ds if n is None or n >= len(ds) else Subset(ds, range(n))
 
-    return FrameDataModule(limit(AV2Dataset(root, train_split, class_map), train_frames),
-                           limit(AV2Dataset(root, val_split, class_map), val_frames), name=f"Argoverse 2 at {root}", **kwargs)
+    return FrameDataModule(limit(AV2Dataset(root, train_split, class_map, cache_dir), train_frames),
+                           limit(AV2Dataset(root, val_split, class_map, cache_dir), val_frames), name=f"Argoverse 2 at {root}",
+                           **kwargs)

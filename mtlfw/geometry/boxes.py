@@ -29,20 +29,38 @@ def points_in_boxes(points: Tensor, boxes: Tensor, chunk: int = 65536) -> Tensor
     """Index of the box containing each point, or -1: (N, 3+) x (M, 7) -> (N,) int64.
 
     A point on a face counts as inside. Where boxes overlap, the lowest index wins.
-    Runs in chunks of points so memory stays O(chunk * M); device-agnostic.
+    The cost scales with the points near each box, not with N x M: points are sorted by x
+    once, each box tests only the points within its BEV circumradius in x and y (exactly, in
+    its own frame). Device-agnostic; ``chunk`` bounds the candidates tested at once.
     """
     _check_boxes(boxes, "boxes")
     n, m = points.shape[0], boxes.shape[0]
     out = torch.full((n,), -1, dtype=torch.long, device=points.device)
     if n == 0 or m == 0:
         return out
+    xyz = points[:, :3]
+    if xyz.device.type == "cpu":  # numpy's quicksort is ~6x faster than torch.sort on one CPU thread
+        import numpy as np
+
+        order = torch.from_numpy(np.argsort(xyz[:, 0].detach().contiguous().numpy()))
+        xs = xyz[order, 0]
+    else:
+        xs, order = torch.sort(xyz[:, 0])
+    reach = torch.sqrt(boxes[:, 3] ** 2 + boxes[:, 4] ** 2) / 2 * (1 + 1e-6) + 1e-6
+    lo = torch.searchsorted(xs, boxes[:, 0] - reach).tolist()
+    hi = torch.searchsorted(xs, boxes[:, 0] + reach, right=True).tolist()
     half = boxes[:, 3:6] / 2
-    for s in range(0, n, chunk):
-        local = points_to_box_frame(points[s : s + chunk, :3], boxes)
-        inside = (local.abs() <= half[None]).all(dim=-1)  # (n, M)
-        hit = inside.any(dim=1)
-        first = inside.to(torch.uint8).argmax(dim=1)
-        out[s : s + chunk] = torch.where(hit, first, torch.full_like(first, -1))
+    for j in range(m):
+        for s in range(lo[j], hi[j], chunk):
+            cand = order[s : min(hi[j], s + chunk)]
+            p = xyz[cand]
+            near = (p[:, 1] - boxes[j, 1]).abs() <= reach[j]
+            cand, p = cand[near], p[near]
+            if cand.numel() == 0:
+                continue
+            local = points_to_box_frame(p, boxes[j : j + 1])[:, 0]
+            inside = (local.abs() <= half[j]).all(dim=1) & (out[cand] < 0)
+            out[cand[inside]] = j
     return out
 
 

@@ -3,6 +3,8 @@ name: av2
 root: ${oc.env:MTLFW_AV2_ROOT,../shared/data/av2}
 train_split: val
 val_split: val
+# sweeps with their derived labels are cached here (default: ~/.cache/mtlfw/av2; null: off)
+cache_dir: default
 batch_size: 2
 num_workers: 0
 voxel_size: [0.1, 0.1, 0.1]

@@ -1,0 +1,90 @@
+"""Data pipeline benchmark: frames per second per loader worker (one thread), as a DataLoader
+worker runs it, for the synthetic world and an Argoverse 2 log.
+
+    python benchmarks/bench_data.py [--av2 ../shared/data/av2] [--reps 5]
+
+Rows, each timed in the same run (medians): reading an AV2 sweep's points alone (the floor),
+deriving every label of a sweep (no cache), reading it back from the label cache, and for the
+synthetic world generating a frame and reading it from its cache; then the transform + collate
+of a training batch. Ratios against reading the points are printed beside each time. Writes
+benchmarks/results/data.json and data.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_ops import median_time  # the sibling script's timer
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--av2", type=Path, default=REPO.parent / "shared" / "data" / "av2")
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)  # a loader worker's share
+    from mtlfw.data.av2 import AV2Dataset, read_lidar_sweep
+    from mtlfw.data.batch import collate_frames
+    from mtlfw.data.synthetic import generate_frame
+    from mtlfw.data.synthetic.dataset import SyntheticDataset
+    from mtlfw.data.transforms import FRONT_VIEW_RANGE, build_transforms
+    from mtlfw.ops import Voxelizer
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.av2.exists():
+            plain = AV2Dataset(args.av2, cache_dir=None)
+            cached = AV2Dataset(args.av2, cache_dir=Path(tmp) / "av2")
+            log, ts = plain.items[0]
+            sweep = log / "sensors" / "lidar" / f"{ts}.feather"
+            plain[0], cached[0]  # the log's map and annotations are read once per log; the cache is filled
+            base = median_time(lambda: read_lidar_sweep(sweep), args.reps)
+            f = plain[0]
+            info = f"{f.num_points:,} points, {len(f.boxes)} boxes"
+            rows.append(("AV2 sweep: points alone", info, base, base))
+            rows.append(("AV2 sweep: every label derived (no cache)", info, median_time(lambda: plain[0], args.reps), base))
+            rows.append(("AV2 sweep: every label, from the label cache", info, median_time(lambda: cached[0], args.reps), base))
+        f = generate_frame(1)
+        info = f"{f.num_points:,} points, {len(f.boxes)} boxes"
+        syn = SyntheticDataset(1, "val", seed=0, cache_dir=Path(tmp) / "syn")
+        syn[0]
+        gen = median_time(lambda: generate_frame(1), max(2, args.reps // 2))
+        rows.append(("synthetic frame: generated (64 beams)", info, gen, None))
+        rows.append(("synthetic frame: from the cache", info, median_time(lambda: syn[0], args.reps), None))
+        tf = build_transforms(FRONT_VIEW_RANGE, True)
+        vox = Voxelizer([0.2] * 3, FRONT_VIEW_RANGE)
+        import numpy as np
+
+        frames = [f, f]
+        rows.append(("augment + crop + collate of a batch of 2 (0.2 m voxels)", info,
+                     median_time(lambda: collate_frames([tf(x, np.random.default_rng(0)) for x in frames], vox), args.reps), None))
+    lines = ["| step | frame | time (1 thread) | frames/s per worker | x reading the points |", "|---|---|---|---|---|"]
+    out = []
+    for name, info, t, base in rows:
+        ratio = f"{t / base:.1f}x" if base else ""
+        lines.append(f"| {name} | {info} | {t * 1e3:.1f} ms | {1 / t:.0f} | {ratio} |")
+        out.append({"step": name, "frame": info, "seconds": t, "per_worker_fps": 1 / t,
+                    "ratio_to_points": (t / base) if base else None})
+    meta = {"torch": torch.__version__, "threads": 1, "machine": platform.machine(), "reps": args.reps,
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "data.json").write_text(json.dumps({"meta": meta, "rows": out}, indent=2))
+    md = "\n".join(lines)
+    (args.out / "data.md").write_text(f"# Data pipeline: frames per second per loader worker\n\n{json.dumps(meta)}\n\n{md}\n")
+    print(md)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,83 @@
+"""An on-disk cache of frames (``.npz``): atomic writes, torn files detected, stale temporaries
+of killed writers removed. Used by the synthetic world and the Argoverse 2 reader."""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from mtlfw.data.frame import DEFAULT_CLASSES, Frame
+
+LOAD_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile)
+
+
+def cache_root() -> Path:
+    """``$MTLFW_CACHE_DIR`` or ``~/.cache/mtlfw``."""
+    return Path(os.environ.get("MTLFW_CACHE_DIR", Path.home() / ".cache" / "mtlfw"))
+
+
+def cached(path: Path | None, make) -> Frame:
+    """The frame cached at ``path``, else ``make()`` written there (None: no cache). A torn or
+    corrupt file is made again; stale temporaries of killed writers are removed first."""
+    if path is None:
+        return make()
+    if path.exists():
+        try:
+            return load_frame(path)
+        except LOAD_ERRORS:
+            path.unlink(missing_ok=True)
+    remove_stale_temporaries(path.parent) if path.parent.exists() else None
+    frame = make()
+    save_frame(frame, path)
+    return frame
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def remove_stale_temporaries(folder: Path) -> None:
+    """Remove ``*.<pid>.tmp.npz`` files whose writer process no longer runs (a killed writer)."""
+    for tmp in folder.glob("*.tmp.npz"):
+        parts = tmp.name.split(".")
+        try:
+            pid = int(parts[-3])
+        except (IndexError, ValueError):
+            continue
+        if pid != os.getpid() and not _pid_alive(pid):
+            tmp.unlink(missing_ok=True)
+
+
+def save_frame(frame: Frame, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {"points": frame.points, "boxes": frame.boxes, "box_labels": frame.box_labels}
+    arrays.update({f"label_{k}": v for k, v in frame.labels.items()})
+    arrays.update({f"attr_{k}": v for k, v in frame.attributes.items()})
+    if frame.pose is not None:
+        arrays["pose"] = frame.pose
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+    try:
+        np.savez(tmp, meta=json.dumps(frame.meta), classes=json.dumps(list(frame.class_names)), **arrays)
+        os.replace(tmp, path)
+    except BaseException:  # a failed write (disk full) leaves no torn file behind
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def load_frame(path: Path) -> Frame:
+    with np.load(path) as z:
+        labels = {k[6:]: z[k] for k in z.files if k.startswith("label_")}
+        attributes = {k[5:]: z[k] for k in z.files if k.startswith("attr_")}
+        return Frame(points=z["points"], boxes=z["boxes"], box_labels=z["box_labels"], labels=labels, attributes=attributes,
+                     class_names=tuple(json.loads(str(z["classes"]))) if "classes" in z.files else DEFAULT_CLASSES,
+                     pose=z["pose"] if "pose" in z.files else None, meta=json.loads(str(z["meta"])))
