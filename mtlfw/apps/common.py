@@ -91,7 +91,7 @@ def build_datamodule(cfg: DictConfig | dict, labels: Sequence[str] = ()):
 MODEL_DATA_KEYS = ("voxel_size", "point_cloud_range", "max_points_per_voxel", "class_map")
 
 
-def _overrides() -> list[str]:
+def hydra_overrides() -> list[str]:
     try:
         from hydra.core.hydra_config import HydraConfig
 
@@ -104,7 +104,7 @@ def _data_config(cfg: DictConfig, ckpt: Path, spec: dict[str, Any], command: str
     """The data config to evaluate ``ckpt`` on: the command line's data when it names one, else
     the training run's (its .hydra/config.yaml); the model-defining settings in either case
     from the checkpoint (``spec``). An explicit override that contradicts them is an error."""
-    overrides = _overrides()
+    overrides = hydra_overrides()
     overridden = any(o.split("=")[0].lstrip("+~").startswith("data") for o in overrides)
     run_cfg = ckpt.parent.parent / ".hydra" / "config.yaml"
     if not overridden and run_cfg.exists():

@@ -42,12 +42,12 @@ def sweep_id() -> str | None:
 
 def record_failure(out: Path, error: BaseException) -> None:
     """A failed job's ``metrics.json``: its overrides and the error's last line (the traceback is in its log)."""
-    from mtlfw.apps.common import _overrides
+    from mtlfw.apps.common import hydra_overrides
 
     out.mkdir(parents=True, exist_ok=True)
     line = f"{type(error).__name__}: {error}".strip().splitlines()
     (out / "metrics.json").write_text(json.dumps({
-        "status": "failed", "error": line[0].replace("|", "/") if line else type(error).__name__, "overrides": _overrides(),
+        "status": "failed", "error": line[0].replace("|", "/") if line else type(error).__name__, "overrides": hydra_overrides(),
         "sweep_id": sweep_id(), "traceback": traceback.format_exception(error)[-3:], "metrics": {}}, indent=2))
 
 

@@ -142,9 +142,9 @@ def train(cfg: DictConfig) -> float | None:
     elapsed = time.perf_counter() - t0
     metrics = {k: float(v) for k, v in module.final_metrics.items()}
     if trainer.is_global_zero:
-        from mtlfw.apps.common import _overrides
+        from mtlfw.apps.common import hydra_overrides
 
-        overrides = _overrides()
+        overrides = hydra_overrides()
         heads = module.model.heads
         from mtlfw.apps.sweep import sweep_id
 

@@ -1,8 +1,8 @@
 """Registered task heads."""
 
 from mtlfw.backbones.bev2d import BEVBackbone2D
-from mtlfw.heads.base import Head, PointHead, sigmoid_focal_loss
-from mtlfw.heads.detection import AnchorDetectionHead, VoxelDetectionHead
+from mtlfw.heads.base import Export, Head, Headline, PointHead, ReportTable, sigmoid_focal_loss
+from mtlfw.heads.detection import AnchorDetectionHead, DetectionHead, VoxelDetectionHead
 from mtlfw.heads.point import (
     DrivableAreaHead,
     ForegroundHead,
@@ -14,13 +14,17 @@ from mtlfw.heads.point import (
 __all__ = [
     "AnchorDetectionHead",
     "BEVBackbone2D",
+    "DetectionHead",
     "DrivableAreaHead",
+    "Export",
     "ForegroundHead",
     "GroundHead",
     "GroundHeightHead",
     "Head",
+    "Headline",
     "PartLocationHead",
     "PointHead",
+    "ReportTable",
     "VoxelDetectionHead",
     "sigmoid_focal_loss",
 ]
