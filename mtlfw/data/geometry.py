@@ -10,29 +10,35 @@ import numpy as np
 def points_in_polygons(xy: np.ndarray, polygons: Sequence[np.ndarray]) -> np.ndarray:
     """(N,) bool: inside any polygon (even-odd rule per polygon; a union over polygons).
 
-    Each polygon is a (V, 2) array of vertices, open or closed. Vectorised over points; a
-    bounding-box test skips far polygons.
+    Each polygon is a (V, 2) array of vertices, open or closed. The points are sorted by y
+    once; each edge tests only the points whose y lies in its span (a ray to +x crosses the
+    edge only there), so the cost scales with the points near the boundary, not N x V.
     """
-    inside = np.zeros(xy.shape[0], dtype=bool)
-    x, y = xy[:, 0], xy[:, 1]
+    n = xy.shape[0]
+    inside = np.zeros(n, dtype=bool)
+    if n == 0:
+        return inside
+    order = np.argsort(xy[:, 1], kind="stable")
+    ys = xy[order, 1]
+    xs = xy[order, 0]
     for poly in polygons:
         poly = np.asarray(poly, dtype=np.float64)
         if poly.shape[0] < 3:
             continue
-        lo, hi = poly.min(0), poly.max(0)
-        cand = np.nonzero((x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1]) & ~inside)[0]
-        if cand.size == 0:
-            continue
-        px, py = x[cand], y[cand]
-        odd = np.zeros(cand.size, dtype=bool)
+        odd = np.zeros(n, dtype=bool)  # in sorted order
         x1, y1 = poly[:, 0], poly[:, 1]
         x2, y2 = np.roll(x1, -1), np.roll(y1, -1)
-        for a, b, c, d in zip(x1, y1, x2, y2):
-            crosses = (b > py) != (d > py)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                xint = a + (py - b) * (c - a) / (d - b)
-            odd ^= crosses & (px < xint)
-        inside[cand[odd]] = True
+        lo_y, hi_y = np.minimum(y1, y2), np.maximum(y1, y2)
+        # the crossing rule (b > py) != (d > py) holds exactly for lo_y <= py < hi_y
+        starts = np.searchsorted(ys, lo_y, side="left")
+        ends = np.searchsorted(ys, hi_y, side="left")
+        for a, b, c, d, s0, s1 in zip(x1, y1, x2, y2, starts, ends):
+            if s1 <= s0:
+                continue
+            py, px = ys[s0:s1], xs[s0:s1]
+            xint = a + (py - b) * (c - a) / (d - b)
+            odd[s0:s1] ^= px < xint
+        inside[order[odd]] = True
     return inside
 
 
