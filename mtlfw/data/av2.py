@@ -224,9 +224,13 @@ class AV2Dataset:
         mapped = cls >= 0
         boxes, box_labels = boxes_all[mapped], cls[mapped]
         tp = torch.from_numpy(points[:, :3])
-        inside = points_in_boxes(tp, torch.from_numpy(boxes))
-        other = (points_in_boxes(tp, torch.from_numpy(boxes_all[~mapped])) >= 0).numpy()
+        # one pass over the mapped boxes then the others: the lowest index wins, so a point is
+        # foreground where any mapped box holds it, and "other" only where nothing mapped does
+        hit = points_in_boxes(tp, torch.from_numpy(np.concatenate([boxes, boxes_all[~mapped]])))
+        n_mapped = boxes.shape[0]
+        inside = torch.where(hit < n_mapped, hit, torch.full_like(hit, -1))
         fg = (inside >= 0).numpy()
+        other = (hit >= n_mapped).numpy()
         ip = box_local_coords(tp, torch.from_numpy(boxes), inside).numpy().astype(np.float32)
         # ground height: raster in the city frame, moved into the ego frame
         rot, trans = pose[:3, :3], pose[:3, 3]
