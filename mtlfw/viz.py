@@ -18,6 +18,8 @@ from mtlfw.geometry.boxes import box_corners_bev
 GREY = (90, 90, 90)
 UNKNOWN = (160, 0, 160)
 #: colours of class ids 0, 1, 2, ... (binary labels use 0 -> grey, 1 -> the layer's colour)
+#: the colour of a positive point of each binary label, in label pictures and prediction panels
+LABEL_COLOURS = {"fg": (255, 80, 60), "da": (60, 200, 255), "gc": (120, 220, 80)}
 PALETTE = np.array([(175, 145, 105), (255, 80, 60), (60, 200, 255), (120, 220, 80), (250, 190, 40), (190, 110, 255),
                     (40, 160, 120), (255, 140, 200), (150, 90, 40), (230, 230, 230)], np.uint8)
 
@@ -89,8 +91,7 @@ def point_layer(title: str, values: np.ndarray, binary_colour: tuple[int, int, i
 
 def label_layers(frame) -> list[PointLayer]:
     """One panel per label of a :class:`~mtlfw.data.frame.Frame`, in label-name order."""
-    colours = {"fg": (255, 80, 60), "da": (60, 200, 255), "gc": (120, 220, 80)}
-    return [point_layer(f"{k.upper()} label", v, colours.get(k, (255, 80, 60))) for k, v in sorted(frame.labels.items())]
+    return [point_layer(f"{k.upper()} label", v, LABEL_COLOURS.get(k, LABEL_COLOURS["fg"])) for k, v in sorted(frame.labels.items())]
 
 
 def render_bev(points: np.ndarray, layers: Sequence[PointLayer], boxes: Sequence[BoxLayer] = (),

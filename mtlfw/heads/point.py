@@ -24,7 +24,7 @@ from mtlfw.heads.base import (
 from mtlfw.metrics import BinarySegmentationMetrics, GroundHeightMetrics, PartLocationMetrics
 from mtlfw.metrics.point import bin_names
 from mtlfw.registry import HEADS
-from mtlfw.viz import point_layer
+from mtlfw.viz import LABEL_COLOURS, point_layer
 
 
 def _ranges(batch: Batch) -> Tensor:
@@ -42,7 +42,7 @@ class BinaryPointHead(PointHead):
 
     primary = "ap"
     headline = (Headline("ap", "AP", baseline="positive_rate"), Headline("iou", "IoU"), Headline("acc", "accuracy"))
-    colour = (255, 80, 60)
+    colour = LABEL_COLOURS["fg"]
 
     def _targets(self, outputs: Tensor, batch: Batch):
         logits, y, _ = self.targets(outputs, batch)
@@ -102,7 +102,7 @@ class DrivableAreaHead(_BCEPointHead):
     """Drivable area per point (on the drivable surface and not an object); BCE."""
 
     task = "da"
-    colour = (60, 200, 255)
+    colour = LABEL_COLOURS["da"]
 
 
 @HEADS.register("gc")
@@ -110,7 +110,7 @@ class GroundHead(_BCEPointHead):
     """Ground classification per point; BCE."""
 
     task = "gc"
-    colour = (120, 220, 80)
+    colour = LABEL_COLOURS["gc"]
 
 
 @HEADS.register("ip")
