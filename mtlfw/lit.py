@@ -45,6 +45,15 @@ class MultiTaskLitModule(L.LightningModule):
         """Rebuild the validation metrics (``exact``: AP from every score, for evaluation)."""
         self.val_metrics = nn.ModuleDict({t: h.metrics(exact=exact) for t, h in self.model.heads.items()})
 
+    @classmethod
+    def from_checkpoint(cls, checkpoint: dict[str, Any]) -> MultiTaskLitModule:
+        """The module of a checkpoint dict already read (e.g. by
+        :func:`mtlfw.checkpoint.read_checkpoint`), as ``load_from_checkpoint`` builds it from a file."""
+        module = cls(**checkpoint["hyper_parameters"])
+        module.on_load_checkpoint(checkpoint)
+        module.load_state_dict(checkpoint["state_dict"])
+        return module
+
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["mtlfw_format"] = CHECKPOINT_FORMAT
 

@@ -107,18 +107,16 @@ def _data_config(cfg: DictConfig, ckpt: Path, spec: dict[str, Any], command: str
     overrides = hydra_overrides()
     overridden = any(o.split("=")[0].lstrip("+~").startswith("data") for o in overrides)
     run_cfg = ckpt.parent.parent / ".hydra" / "config.yaml"
-    if not overridden and run_cfg.exists():
-        data = OmegaConf.to_container(OmegaConf.load(run_cfg).data, resolve=True)
-    else:
-        data = OmegaConf.to_container(cfg.data, resolve=True)
-    if not spec and run_cfg.exists():  # a checkpoint from before format 2: its run's settings
-        run_data = OmegaConf.to_container(OmegaConf.load(run_cfg).data, resolve=True)
+    run_data = OmegaConf.to_container(OmegaConf.load(run_cfg).data, resolve=True) if run_cfg.exists() else None
+    cli_data = OmegaConf.to_container(cfg.data, resolve=True)
+    data = dict(run_data if run_data is not None and not overridden else cli_data)
+    if not spec and run_data is not None:  # a checkpoint from before format 2: its run's settings
         spec = {k: run_data[k] for k in MODEL_DATA_KEYS if k in run_data}
     for key, value in spec.items():
         for o in overrides:
             name = o.lstrip("+~").partition("=")[0]
             if name == f"data.{key}":
-                mine = OmegaConf.to_container(cfg.data, resolve=True).get(key)
+                mine = cli_data.get(key)
                 if _norm(mine) != _norm(value):
                     raise SystemExit(f"{command}: {o} contradicts the checkpoint {ckpt}, whose model was trained with "
                                      f"data.{key}={value}; a checkpoint is evaluated with its own {key} (leave it out)")
@@ -141,10 +139,10 @@ def load_checkpoint(cfg: DictConfig, command: str):
     startup(cfg.get("plugins") or [])
     ckpt = Path(cfg.ckpt)
     try:
-        read_checkpoint(ckpt)
+        checkpoint = read_checkpoint(ckpt)
     except CheckpointError as e:
         raise SystemExit(f"{command}: {e}") from None
-    module = MultiTaskLitModule.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
+    module = MultiTaskLitModule.from_checkpoint(checkpoint).eval()  # the file is read once
     data = _data_config(cfg, ckpt, dict(module.data_spec), command)
     dm = build_datamodule(data, module.model.label_names())
     return module, dm, ckpt
