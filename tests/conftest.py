@@ -28,3 +28,33 @@ def av2_sweeps(av2_log):
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+PLUGIN_DIR = REPO / "tests" / "plugin_pkg"
+
+
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory) -> str:
+    """One synthetic-frame cache for every test that runs the apps (frames are keyed by content)."""
+    return str(tmp_path_factory.mktemp("mtlfw_cache"))
+
+
+def app_env(pythonpath=()) -> dict:
+    """The environment of an app subprocess: full Hydra errors, the demo plugins importable."""
+    import os
+
+    env = dict(os.environ, HYDRA_FULL_ERROR="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(PLUGIN_DIR), *map(str, pythonpath), env.get("PYTHONPATH", "")])
+    return env
+
+
+def run_app(args, module="mtlfw.train", ok=True, timeout=600, pythonpath=()):
+    """Run ``python -m <module> <args>`` from the repository root; with ``ok``, assert it succeeded."""
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=app_env(pythonpath), capture_output=True,
+                         text=True, timeout=timeout, check=False)
+    if ok:
+        assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-5000:]
+    return res

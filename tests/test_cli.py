@@ -1,36 +1,16 @@
 """The Hydra CLI end to end: training learns, multirun sweeps, plugins, DDP on CPU."""
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_app as _run
 from hydra import compose, initialize_config_module
 
-REPO = Path(__file__).resolve().parents[1]
-PLUGIN_DIR = REPO / "tests" / "plugin_pkg"
 SMALL = [
     "data.train_frames=4", "data.val_frames=2", "data.beams=32", "data.voxel_size=[0.3,0.3,0.3]",
     "trainer.enable_progress_bar=false", "logger.name=none",
 ]
-
-
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("mtlfw_cache"))
-
-
-def _run(args, env_extra=None, timeout=600, module="mtlfw.train", ok=True):
-    env = dict(os.environ, HYDRA_FULL_ERROR="1", **(env_extra or {}))
-    env["PYTHONPATH"] = os.pathsep.join([str(PLUGIN_DIR), env.get("PYTHONPATH", "")])
-    res = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env, capture_output=True,
-                         text=True, timeout=timeout, check=False)
-    if ok:
-        assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-5000:]
-    return res
 
 
 def test_training_improves_fg_ap_and_gh_rmse(tmp_path, cache_dir):

@@ -2,39 +2,21 @@
 backbone, trained, swept, evaluated and predicted through the documented commands."""
 
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import PLUGIN_DIR, run_app
 
 from mtlfw.data.frame import Frame
 from mtlfw.data.labels import LabelSpec, derive_labels, label_spec, register_label
 from mtlfw.data.transforms import GlobalRotation, GlobalScaling, RandomFlipX, RangeCrop
 from mtlfw.registry import LABELS
 
-REPO = Path(__file__).resolve().parents[1]
-PLUGIN_DIR = REPO / "tests" / "plugin_pkg"
 SMALL = ["data.train_frames=4", "data.val_frames=2", "data.beams=32", "data.voxel_size=[0.3,0.3,0.3]",
          "trainer.enable_progress_bar=false", "logger.name=none"]
-
-
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("mtlfw_cache"))
-
-
-def _run(args, env_extra=None, module="mtlfw.train", timeout=600):
-    env = dict(os.environ, HYDRA_FULL_ERROR="1")
-    env["PYTHONPATH"] = os.pathsep.join([str(PLUGIN_DIR), *(env_extra or {}).get("PYTHONPATH", "").split(os.pathsep),
-                                         env.get("PYTHONPATH", "")])
-    res = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env, capture_output=True, text=True,
-                         timeout=timeout, check=False)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-5000:]
-    return res
 
 
 def _entry_point_dist(root: Path) -> Path:
@@ -50,7 +32,7 @@ def test_new_task_from_the_config_plugin_list_in_a_sweep(tmp_path, cache_dir):
     """+task=[fg,sem] with plugins=[...]: the plugin's own task config is found, its metric is in
     the metrics table, val/score and the multirun summary."""
     sweep = tmp_path / "sweep"
-    res = _run(["-m", "plugins=[mtlfw_demo_plugin]", "+task=[fg,sem]", "experiment=quick", *SMALL,
+    res = run_app(["-m", "plugins=[mtlfw_demo_plugin]", "+task=[fg,sem]", "experiment=quick", *SMALL,
                 f"data.cache_dir={cache_dir}", "balancer.weights.sem=1,2", f"hydra.sweep.dir={sweep}"])
     assert "| sem | mIoU |" in res.stdout
     rows = json.loads((sweep / "summary.json").read_text())
@@ -73,23 +55,23 @@ def test_new_task_and_backbone_from_an_entry_point_train_evaluate_predict(tmp_pa
     and backbone config groups, a plugin head variant for FG; the evaluate report and the predict
     outputs carry the new task."""
     site = _entry_point_dist(tmp_path / "site")
-    env = {"PYTHONPATH": str(site)}
+    env = {"pythonpath": [site]}
     out = tmp_path / "run"
-    res = _run(["+task=[fg,sem]", "model=tiny_sparse", "heads.fg.name=mlp_fg", *SMALL, "trainer.max_epochs=5", "optim.lr=0.01",
-                f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"], env_extra=env)
+    res = run_app(["+task=[fg,sem]", "model=tiny_sparse", "heads.fg.name=mlp_fg", *SMALL, "trainer.max_epochs=5", "optim.lr=0.01",
+                f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"], **env)
     assert "tiny_sparse backbone" in res.stderr + res.stdout
     m = json.loads((out / "metrics.json").read_text())
     assert m["headline"]["sem"]["val/sem/miou"] == m["metrics"]["val/sem/miou"]
     # five epochs on four frames already beat always predicting the most frequent class (measured: 0.27 vs 0.11)
     assert m["metrics"]["val/sem/miou"] > m["metrics"]["val/sem/majority_miou"], m["metrics"]
     ckpt = out / "checkpoints" / "last.ckpt"
-    _run([f"ckpt={ckpt}", f"hydra.run.dir={tmp_path / 'eval'}"], env_extra=env, module="mtlfw.evaluate")
+    run_app([f"ckpt={ckpt}", f"hydra.run.dir={tmp_path / 'eval'}"], **env, module="mtlfw.evaluate")
     md = (out / "checkpoints" / "last.eval.md").read_text()
     assert "### Semantic classes (sem), IoU %" in md and "| FG |" in md
     rec = json.loads((out / "checkpoints" / "last.eval.json").read_text())["results"]
     assert rec["sem"]["miou"] == pytest.approx(m["metrics"]["val/sem/miou"], abs=1e-6)  # same frames, same metric
     pred = tmp_path / "pred"
-    _run([f"ckpt={ckpt}", f"out_dir={pred}", "max_frames=1", f"hydra.run.dir={tmp_path / 'p'}"], env_extra=env,
+    run_app([f"ckpt={ckpt}", f"out_dir={pred}", "max_frames=1", f"hydra.run.dir={tmp_path / 'p'}"], **env,
          module="mtlfw.predict")
     z = np.load(pred / "frame_00000.npz")
     assert z["pred_sem"].shape == (z["points"].shape[0],) and set(np.unique(z["pred_sem"])) <= set(range(-1, 6))

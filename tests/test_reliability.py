@@ -14,30 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import REPO, app_env
+from conftest import run_app as _run
 
-REPO = Path(__file__).resolve().parents[1]
-PLUGIN_DIR = REPO / "tests" / "plugin_pkg"
 SMALL = ["data.train_frames=6", "data.val_frames=2", "data.beams=32", "data.voxel_size=[0.4,0.4,0.4]",
          "trainer.enable_progress_bar=false"]
-
-
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-    return str(tmp_path_factory.mktemp("mtlfw_cache"))
-
-
-def _env():
-    env = dict(os.environ, HYDRA_FULL_ERROR="1")
-    env["PYTHONPATH"] = os.pathsep.join([str(PLUGIN_DIR), env.get("PYTHONPATH", "")])
-    return env
-
-
-def _run(args, module="mtlfw.train", ok=True, timeout=600):
-    res = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=_env(), capture_output=True, text=True,
-                         timeout=timeout, check=False)
-    if ok:
-        assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-5000:]
-    return res
 
 
 def _state(path: Path) -> dict:
@@ -77,7 +58,7 @@ def test_resume_after_sigkill_ends_bitwise_equal_to_the_uninterrupted_run(tmp_pa
     full = tmp_path / "full"
     _run([*args, f"hydra.run.dir={full}"])
     cut = tmp_path / "cut"
-    proc = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *args, f"hydra.run.dir={cut}"], cwd=REPO, env=_env(),
+    proc = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *args, f"hydra.run.dir={cut}"], cwd=REPO, env=app_env(),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     _kill_when(proc, cut / "checkpoints" / "last.ckpt", epoch=2)  # killed in the fourth epoch
     assert not (cut / "metrics.json").exists()
@@ -100,7 +81,7 @@ def test_ddp_run_killed_and_resumed_completes_equal_to_the_uninterrupted_one(tmp
     full = tmp_path / "full"
     _run([*args, f"hydra.run.dir={full}"], timeout=900)
     cut = tmp_path / "cut"
-    proc = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *args, f"hydra.run.dir={cut}"], cwd=REPO, env=_env(),
+    proc = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *args, f"hydra.run.dir={cut}"], cwd=REPO, env=app_env(),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     _kill_when(proc, cut / "checkpoints" / "last.ckpt", epoch=1)
     _run([*args, f"hydra.run.dir={cut}", "resume=last"], timeout=900)
