@@ -29,11 +29,11 @@ from bench_ops import median_time  # the sibling script's timer
 
 PAPER = ["od_head=paper", "data.voxel_size=[0.1,0.1,0.1]"]
 MODELS = {
-    "LidarMTL (UNet3D + BEV head + 5 point heads), paper head, 0.1 m": ["+task=all", *PAPER],
+    "LidarMTL (UNet3D + BEV head + 5 point heads), paper head, 0.1 m": ["+task=lidarmtl", *PAPER],
     "LidarBEV (encoder + BEV head), paper head, 0.1 m": ["+task=od", "model=lidarbev", *PAPER],
     "PointPillars, 0.2 m pillars": ["+task=od", "model=pointpillars"],
     "UNet3D-OD (anchor-free), 0.1 m": ["+task=od_voxel", "data.voxel_size=[0.1,0.1,0.1]"],
-    "LidarMTL, CPU preset (small head, 0.2 m)": ["+task=all"],
+    "LidarMTL, CPU preset (small head, 0.2 m)": ["+task=lidarmtl"],
     "LidarBEV, CPU preset (small head, 0.2 m)": ["+task=od", "model=lidarbev"],
 }
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping
 from typing import Any
 
@@ -40,6 +41,9 @@ class MultiTaskLitModule(L.LightningModule):
         self.final_metrics: dict[str, float] = {}
         #: per task, its metrics of the last validation epoch (unprefixed keys)
         self.task_metrics: dict[str, dict[str, float]] = {}
+        #: wall-clock seconds spent in training epochs so far (validation excluded), carried
+        #: through checkpoints; logged as ``time/train_s`` at every epoch end
+        self.train_seconds = 0.0
 
     def use_exact_metrics(self, exact: bool = True) -> None:
         """Rebuild the validation metrics (``exact``: AP from every score, for evaluation)."""
@@ -56,17 +60,20 @@ class MultiTaskLitModule(L.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["mtlfw_format"] = CHECKPOINT_FORMAT
+        checkpoint["mtlfw_train_seconds"] = self.train_seconds
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         fmt = checkpoint.get("mtlfw_format", 1)
         if fmt > CHECKPOINT_FORMAT:
             raise ValueError(f"checkpoint format {fmt} was written by a newer mtlfw; this version reads formats "
                              f"1..{CHECKPOINT_FORMAT}: upgrade mtlfw")
+        self.train_seconds = float(checkpoint.get("mtlfw_train_seconds", 0.0))
 
     def forward(self, batch: Batch):
         return self.model(batch)
 
     def on_train_epoch_start(self) -> None:
+        self._epoch_t0 = time.perf_counter()
         self._voxels_seen = 0
         # frame order and augmentation are a function of the epoch: a resumed run repeats them
         dm = getattr(self.trainer, "datamodule", None)
@@ -74,6 +81,8 @@ class MultiTaskLitModule(L.LightningModule):
             dm.set_epoch(self.current_epoch)
 
     def on_train_epoch_end(self) -> None:
+        self.train_seconds += time.perf_counter() - getattr(self, "_epoch_t0", time.perf_counter())
+        self.log("time/train_s", self.train_seconds, sync_dist=False)
         seen = torch.tensor(float(getattr(self, "_voxels_seen", 0)), device=self.device)
         if self.trainer.world_size > 1:
             seen = self.trainer.strategy.reduce(seen, reduce_op="sum")

@@ -13,9 +13,11 @@ SMALL = [
 ]
 
 
-def test_training_improves_fg_ap_and_gh_rmse(tmp_path, cache_dir):
-    """FG AP and GH RMSE improve on held-out worlds, and GH beats the ego ground-plane baseline
-    there. Measured: FG AP 0.04 -> 0.81; GH RMSE 30.5 -> 14.0 cm vs 19.9 cm for the plane."""
+def test_training_improves_fg_ap_gh_and_ip_rmse(tmp_path, cache_dir):
+    """FG AP, GH RMSE and IP RMSE improve on held-out worlds, and GH and IP beat the baselines
+    that learn nothing there (GH: the ego ground plane; IP: the constant 0.5 and the per-axis
+    mean of the labels). Measured: FG AP 0.04 -> 0.81; GH RMSE 30.5 -> 14.0 cm vs 19.9 cm for
+    the plane."""
     import lightning as L
 
     from mtlfw.lit import MultiTaskLitModule
@@ -23,7 +25,7 @@ def test_training_improves_fg_ap_and_gh_rmse(tmp_path, cache_dir):
 
     register_builtin()
     with initialize_config_module("mtlfw.conf", version_base="1.3"):
-        cfg = compose("train", overrides=["+task=[fg,gh]", *SMALL, f"data.cache_dir={cache_dir}", "trainer.max_epochs=16",
+        cfg = compose("train", overrides=["+task=[fg,gh,ip]", *SMALL, f"data.cache_dir={cache_dir}", "trainer.max_epochs=16",
                                           "data.train_frames=6", "optim.lr=0.005", f"output_dir={tmp_path}"])
     from omegaconf import OmegaConf
 
@@ -40,6 +42,8 @@ def test_training_improves_fg_ap_and_gh_rmse(tmp_path, cache_dir):
     assert after["val/fg/ap"] > before["val/fg/ap"] + 0.2, (before, after)
     assert after["val/gh/rmse_all"] < 0.7 * before["val/gh/rmse_all"], (before, after)
     assert after["val/gh/rmse_all"] < 0.8 * after["val/gh/plane_rmse_all"], after
+    ip = {k: after[f"val/ip/{k}"] for k in ("rmse_all", "const_rmse_all", "mean_rmse_all")}
+    assert ip["rmse_all"] < before["val/ip/rmse_all"] and ip["rmse_all"] < min(ip["const_rmse_all"], ip["mean_rmse_all"]), ip
 
 
 def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
@@ -111,7 +115,7 @@ def test_ddp_two_cpu_processes_keep_balancer_and_metrics_in_sync(tmp_path, cache
 
 def test_paper_experiment_and_grid_compose():
     with initialize_config_module("mtlfw.conf", version_base="1.3"):
-        cfg = compose("train", overrides=["+task=all", "experiment=lidarmtl_paper"])
+        cfg = compose("train", overrides=["+task=lidarmtl", "experiment=lidarmtl_paper"])
         assert cfg.optim.lr == 0.01 and cfg.data.batch_size == 4 and cfg.trainer.max_epochs == 80
         assert list(cfg.data.voxel_size) == [0.1, 0.1, 0.1] and cfg.trainer.accelerator == "gpu"
         assert set(cfg.heads) == {"fg", "ip", "da", "gc", "gh", "od"}
@@ -125,7 +129,7 @@ def test_params_command_reports_unet3d_and_lidarmtl_counts():
 
     with initialize_config_module("mtlfw.conf", version_base="1.3"):
         cfg = compose("train", overrides=["+task=[fg,ip,da,gc,gh]"])
-        paper = compose("train", overrides=["+task=all", "od_head=paper", "data.voxel_size=[0.1,0.1,0.1]"])
+        paper = compose("train", overrides=["+task=lidarmtl", "od_head=paper", "data.voxel_size=[0.1,0.1,0.1]"])
     rows = report(cfg)
     assert rows["backbone (unet3d)"] == 1_897_952
     # FG, DA, GC 16->1; IP 16->3; GH (16 + 3 heights above the local lowest returns) -> 6

@@ -98,3 +98,59 @@ def test_derived_sweeps_are_cached_and_read_back_equal(av2_log, tmp_path, monkey
     monkeypatch.undo()
     AV2Dataset(av2_log, class_map={"PEDESTRIAN": ["PEDESTRIAN"]}, cache_dir=tmp_path)[1]
     assert len(list(tmp_path.glob("*.npz"))) == 2
+
+
+def test_detection_overfits_the_two_sweeps_and_boxes_land_on_the_annotations(ds, tmp_path):
+    """The AV2 box convention holds end to end (reader -> targets -> decoding): the centre
+    head, trained 60 steps on the log's two sweeps (front view, 0.2 m voxels), decodes boxes on
+    the annotated large vehicles (length >= 4 m, >= 50 points) at BEV IoU >= 0.7, with the
+    heading right (within 20 deg, not 180 off). Writes the BEV picture of sweep 0 (annotations
+    white, predictions yellow with their scores)."""
+    import math
+
+    from mtlfw.data.batch import collate_frames
+    from mtlfw.data.transforms import RangeCrop
+    from mtlfw.geometry import box_iou_bev
+    from mtlfw.model import MultiTaskModel
+    from mtlfw.ops import Voxelizer
+    from mtlfw.resolvers import grid_shape
+    from mtlfw.train import register_builtin
+    from mtlfw.viz import BoxLayer, render_bev
+
+    pcr, vox = (0.0, -40.0, -1.5, 70.4, 40.0, 4.0), (0.2, 0.2, 0.2)
+    register_builtin()
+    torch.manual_seed(0)
+    frames = [RangeCrop(pcr)(ds[i]) for i in range(len(ds))]
+    batch = collate_frames(frames, Voxelizer(vox, pcr))
+    anchors = {"VEHICLE": {"size": [4.63, 2.04, 1.84], "z": 0.71}, "PEDESTRIAN": {"size": [0.71, 0.74, 1.68], "z": 0.34}}
+    model = MultiTaskModel({"name": "lidarbev", "grid_shape": grid_shape(pcr, vox)},
+                           {"od": {"name": "od_center", "point_cloud_range": pcr, "anchors": anchors,
+                                   "bev_backbone": {"layer_nums": [3, 3], "filters": [64, 128], "upsample_strides": [2, 4],
+                                                    "upsample_filters": [128, 128]}}})
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(60):
+        loss = model.losses(model(batch), batch)["od"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    with torch.no_grad():
+        dets = model.heads["od"].decode(model(batch)["od"], batch)
+    found, total = 0, 0
+    for i, (frame, det) in enumerate(zip(frames, dets)):
+        idx = points_in_boxes(torch.from_numpy(frame.points[:, :3].copy()), torch.from_numpy(frame.boxes)).numpy()
+        counts = np.bincount(idx[idx >= 0], minlength=frame.boxes.shape[0])
+        large = (frame.box_labels == 0) & (frame.boxes[:, 3] >= 4.0) & (counts >= 50)
+        gt = torch.from_numpy(frame.boxes[large])
+        iou = box_iou_bev(det["boxes"], gt)
+        best, j = iou.max(dim=0)
+        dyaw = torch.remainder(det["boxes"][j, 6] - gt[:, 6] + math.pi, 2 * math.pi) - math.pi
+        ok = (best >= 0.7) & (dyaw.abs() < math.radians(20))
+        found, total = found + int(ok.sum()), total + int(large.sum())
+        if i == 0:
+            img = render_bev(frame.points, [], [BoxLayer(frame.boxes, (255, 255, 255)),
+                                                BoxLayer(det["boxes"].numpy(), (255, 220, 0), [f"{s:.2f}" for s in det["scores"]])],
+                             bounds=(pcr[0], pcr[1], pcr[3], pcr[4]))
+            img.save(tmp_path / "av2_overfit.png")
+    assert total >= 5
+    assert found >= 0.8 * total, (found, total)

@@ -10,7 +10,13 @@ from mtlfw.data.frame import Frame
 from mtlfw.data.geometry import points_in_polygons
 from mtlfw.data.synthetic import generate_frame
 from mtlfw.data.synthetic.dataset import SyntheticDataset
-from mtlfw.data.transforms import GlobalRotation, GlobalScaling, RandomFlipX, RangeCrop
+from mtlfw.data.transforms import (
+    DropEmptyBoxes,
+    GlobalRotation,
+    GlobalScaling,
+    RandomFlipX,
+    RangeCrop,
+)
 from mtlfw.geometry.boxes import box_local_coords, points_in_boxes
 from mtlfw.ops import Voxelizer
 
@@ -141,3 +147,20 @@ def test_model_handles_a_batch_with_an_empty_frame(frame):
     sum(losses.values()).backward()
     only_empty = collate_frames([empty], vox)
     assert only_empty.voxels.features.shape[0] == 0
+
+
+def test_boxes_the_sensor_does_not_see_are_dropped(frame):
+    """Boxes with fewer than min_box_points points go (the synthetic world keeps occluded
+    objects: ~30 % of its boxes hold no point); points and labels stay as they are."""
+    cropped = RangeCrop((0.0, -40.0, -1.5, 70.4, 40.0, 4.0))(frame)
+    idx = points_in_boxes(torch.from_numpy(cropped.points[:, :3].copy()), torch.from_numpy(cropped.boxes)).numpy()
+    counts = np.bincount(idx[idx >= 0], minlength=cropped.boxes.shape[0])
+    assert (counts == 0).any() and (counts > 0).any()
+    out = DropEmptyBoxes(1)(cropped)
+    assert out.boxes.shape[0] == int((counts >= 1).sum())
+    assert np.array_equal(out.boxes, cropped.boxes[counts >= 1]) and np.array_equal(out.box_labels, cropped.box_labels[counts >= 1])
+    assert out.points is cropped.points and all(out.labels[k] is cropped.labels[k] for k in cropped.labels)
+    assert DropEmptyBoxes(10)(cropped).boxes.shape[0] == int((counts >= 10).sum())
+    assert DropEmptyBoxes(0)(cropped) is cropped
+    with pytest.raises(ValueError, match="min_box_points must be >= 0"):
+        DropEmptyBoxes(-1)

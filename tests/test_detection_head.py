@@ -169,16 +169,16 @@ def _frames_for_plausibility():
     return frames
 
 
-@pytest.mark.parametrize("head", ["od", "pointpillars", "od_voxel"])
+@pytest.mark.parametrize("head", ["od", "od_center", "pointpillars", "od_voxel"])
 @pytest.mark.parametrize("scale", [1.0, 300.0])
 def test_untrained_detection_heads_decode_only_plausible_boxes(head, scale):
     """Random weights, and random weights blown up x300 (wild residuals): every decoded box is
     finite, centred within the range + margin, and sized within 3x of its class's prior."""
     register_builtin()
     sizes = {"VEHICLE": {"size": [5.49, 1.99, 1.96], "z": 1.04}, "PEDESTRIAN": {"size": [0.65, 0.62, 1.70], "z": 1.03}}
-    if head == "od":
+    if head in ("od", "od_center"):
         bb = {"name": "unet3d", "grid_shape": grid_shape(PCR, VOX)}
-        hc = {"name": "od", "point_cloud_range": PCR, "anchors": sizes, "bev_backbone": {"filters": [16, 16], "upsample_filters": [16, 16]}}
+        hc = {"name": head, "point_cloud_range": PCR, "anchors": sizes, "bev_backbone": {"filters": [16, 16], "upsample_filters": [16, 16]}}
     elif head == "pointpillars":
         bb = {"name": "pointpillars", "point_cloud_range": PCR, "pillar_size": [0.4, 0.4], "filters": [16, 16, 16],
               "upsample_filters": [16, 16, 16]}
@@ -187,11 +187,12 @@ def test_untrained_detection_heads_decode_only_plausible_boxes(head, scale):
         bb = {"name": "unet3d"}
         hc = {"name": "od_voxel", "point_cloud_range": PCR, "anchors": sizes, "score_threshold": 0.0}
     torch.manual_seed(0)
-    model = MultiTaskModel(bb, {"od": {**hc, "score_threshold": 0.0, "pre_nms": 300}}).eval()
+    top_k = {"max_peaks": 300} if head == "od_center" else {"pre_nms": 300}
+    model = MultiTaskModel(bb, {"od": {**hc, "score_threshold": 0.0, **top_k}}).eval()
     h = model.heads["od"]
     with torch.no_grad():
         for name, p in h.named_parameters():
-            if name.startswith(("conv_box", "conv_cls", "reg", "cls")):
+            if name.startswith(("conv_box", "conv_cls", "reg", "cls", "heatmap.3", "regression.3")):
                 p.mul_(scale)
     lo = torch.tensor([PCR[0] - 10, PCR[1] - 10, PCR[2] - 5])
     hi = torch.tensor([PCR[3] + 10, PCR[4] + 10, PCR[5] + 5])
@@ -228,3 +229,46 @@ def test_per_class_score_thresholds_and_nms_come_from_the_config():
     # the pedestrian is under its 0.3 threshold; z = 30 m is outside the range + margin; a 40 m vehicle
     # is over 3x its anchor; a NaN box is dropped: only the first box stays
     assert out["boxes"].shape[0] == 1 and out["boxes"][0, 0] == 10.0
+
+
+def test_center_head_targets_decode_back_to_their_boxes(batch):
+    """The centre head's targets, handed to its decoder as outputs (heatmap logits, regression
+    at the centre cells), give back every ground-truth box exactly (BEV IoU 1)."""
+    from mtlfw.geometry import box_iou_bev
+
+    register_builtin()
+    model = MultiTaskModel({"name": "lidarbev", "grid_shape": grid_shape(PCR, VOX)},
+                           {"od": {"name": "od_center", "point_cloud_range": PCR, "bev_backbone": _od_head_preset("small")}})
+    head = model.heads["od"]
+    with torch.no_grad():
+        out = model(batch)["od"]
+    k, h, w = out["heatmap"].shape[1:]
+    assert (k, h, w) == (2, 100, 88)  # stride 4: 0.8 m cells
+    heat, cells, target, dirs, _labels = head.targets(batch.boxes[0], batch.box_labels[0], h, w)
+    assert cells.numel() == batch.boxes[0].shape[0] > 5  # every box of the cropped frame is on the map
+    assert float(heat.max()) == 1.0 and int(heat.eq(1).sum()) == cells.unique().numel()
+    reg = torch.zeros(10, h * w)
+    reg[:8, cells] = target.T
+    reg[8:, cells] = torch.nn.functional.one_hot(dirs, 2).T * 10.0
+    det = head.decode({"heatmap": torch.logit(heat.clamp(1e-6, 1 - 1e-6))[None], "reg": reg.reshape(1, 10, h, w)}, batch)[0]
+    assert det["boxes"].shape[0] == cells.numel()
+    iou = box_iou_bev(det["boxes"], batch.boxes[0])
+    assert torch.allclose(iou.max(dim=0).values, torch.ones(cells.numel()), atol=1e-4)
+    assert torch.equal(det["labels"][iou.argmax(dim=0)], batch.box_labels[0])
+    dyaw = torch.remainder(det["boxes"][iou.argmax(dim=0), 6] - batch.boxes[0][:, 6] + math.pi, 2 * math.pi) - math.pi
+    assert dyaw.abs().max() < 1e-4  # the heading too, not only the axis
+
+
+def test_center_head_overfits_one_frame(batch):
+    """40 Adam steps on one frame: the heatmap + regression loss falls and decoded boxes land on
+    the ground truth (measured: loss 5.0 -> 1.5, 9 of 16 boxes found at BEV IoU >= 0.7)."""
+    from mtlfw.geometry import box_iou_bev
+
+    torch.manual_seed(0)
+    register_builtin()
+    model = MultiTaskModel({"name": "lidarbev", "grid_shape": grid_shape(PCR, VOX)},
+                           {"od": {"name": "od_center", "point_cloud_range": PCR, "bev_backbone": _od_head_preset("small")}})
+    losses, det = _fit_and_decode(model, batch, 40)
+    assert losses[-1] < 0.4 * losses[0], losses
+    best = box_iou_bev(det["boxes"], batch.boxes[0]).max(dim=0).values
+    assert (best >= 0.7).sum() >= 5, best

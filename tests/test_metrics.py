@@ -91,6 +91,32 @@ def test_detection_ap_iou_thresholds_bev_vs_3d():
     assert float(r["ap_3d/VEHICLE/0-30m"]) == 0.0  # 3D IoU 1.0/2.0 = 0.5 < 0.7
 
 
+def test_detection_ap_at_the_strict_and_the_loose_iou_threshold():
+    """A car found with BEV IoU 0.6 (shifted 1 m along its 4 m length: 3 / 5 overlap) misses at
+    0.7 and hits at 0.5; a pedestrian at IoU 1/3 misses at 0.5 and hits at 0.25. The loose
+    keys carry their threshold, and the report shows both rows."""
+    m = DetectionAP(["VEHICLE", "PEDESTRIAN"])
+    gt = torch.tensor([_box(10, 0), _box(12, 5, 0.6, 0.6)])
+    pred = torch.tensor([_box(11, 0), _box(12.3, 5, 0.6, 0.6)])  # pedestrian: 0.3 / 0.9 overlap
+    m.update([pred], [torch.tensor([0.9, 0.8])], [torch.tensor([0, 1])], [gt], [torch.tensor([0, 1])])
+    r = {k: float(v) for k, v in m.compute().items()}
+    assert r["ap_bev/VEHICLE/0-30m"] == 0.0 and r["ap_bev@0.5/VEHICLE/0-30m"] == pytest.approx(1.0)
+    assert r["ap_bev/PEDESTRIAN/0-30m"] == 0.0 and r["ap_bev@0.25/PEDESTRIAN/0-30m"] == pytest.approx(1.0)
+    assert r["map_bev"] == 0.0 and r["map_bev_loose"] == pytest.approx(1.0)
+    assert r["ap_3d@0.5/VEHICLE/0-30m"] == pytest.approx(1.0)  # same height: 3D IoU = BEV IoU
+    from mtlfw.heads import AnchorDetectionHead
+    from mtlfw.train import register_builtin
+
+    register_builtin()
+    head = AnchorDetectionHead(16, (0.0, -40.0, -1.5, 70.4, 40.0, 4.0), bev_backbone=False)
+    rows = {row[0]: row[1] for row in head.report(r, "od")[0].rows}
+    assert rows["AP_BEV VEHICLE @0.7"] == "0.00" and rows["AP_BEV VEHICLE @0.5"] == "100.00"
+    assert rows["AP_BEV PEDESTRIAN @0.25"] == "100.00" and rows["mAP_BEV (loose IoU)"] == "100.00"
+    strict_only = DetectionAP(["VEHICLE"], loose_iou_thresholds=None)
+    strict_only.update([pred[:1]], [torch.tensor([0.9])], [torch.tensor([0])], [gt[:1]], [torch.tensor([0])])
+    assert not any("@" in k or "loose" in k for k in strict_only.compute())
+
+
 def test_point_metrics_match_sklearn_and_ignore_unlabelled():
     rng = np.random.default_rng(0)
     p = rng.random(5000)

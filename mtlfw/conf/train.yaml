@@ -1,4 +1,4 @@
-# python -m mtlfw.train +task=all          (tasks are chosen with +task=...)
+# python -m mtlfw.train +task=all          (tasks are chosen with +task=...; +task=lidarmtl: the paper's heads)
 defaults:
   - data: synthetic
   # anchor sizes of the detection head: statistics of the data set (python -m mtlfw.stats)

@@ -174,6 +174,12 @@ class AV2Dataset:
     def __len__(self) -> int:
         return len(self.items)
 
+    @property
+    def identity(self) -> str:
+        """Names these sweeps and how they are labelled (the ground-truth database's cache key)."""
+        sweeps = hashlib.sha1(json.dumps([[str(log.resolve()), ts] for log, ts in self.items]).encode()).hexdigest()[:16]
+        return f"av2:{sweeps}:{json.dumps(self.class_map, sort_keys=True)}:{LABEL_VERSION}"
+
     def _log(self, log: Path):
         if log not in self._maps:
             self._maps[log] = LogMap.load(log)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from functools import partial
+from pathlib import Path
 
 import lightning as L
 import numpy as np
@@ -75,7 +76,8 @@ class FrameDataModule(L.LightningDataModule):
     def __init__(self, train_set, val_set, batch_size: int = 2, val_batch_size: int | None = None, num_workers: int = 0,
                  voxel_size: Sequence[float] = (0.1, 0.1, 0.1), point_cloud_range: Sequence[float] = FRONT_VIEW_RANGE,
                  max_voxels: int | None = None, max_points_per_voxel: int | None = None, augment: dict | bool = True,
-                 seed: int = 0, labels: Sequence[str] = (), name: str = "data set") -> None:
+                 seed: int = 0, labels: Sequence[str] = (), name: str = "data set", gt_sampling: dict | None = None,
+                 min_box_points: int = 1) -> None:
         super().__init__()
         self.name = name
         self.train_set, self.val_set = train_set, val_set
@@ -86,8 +88,12 @@ class FrameDataModule(L.LightningDataModule):
         self.voxel_size = tuple(float(v) for v in voxel_size)
         self.voxelizer = Voxelizer(voxel_size, point_cloud_range, max_voxels, max_points_per_voxel)
         aug = augment if isinstance(augment, dict) else ({} if augment else None)
-        self.train_tf = build_transforms(point_cloud_range, aug is not None, **(aug or {}))
-        self.val_tf = build_transforms(point_cloud_range, False)
+        self.train_tf = build_transforms(point_cloud_range, aug is not None, **(aug or {}), min_box_points=min_box_points)
+        self.gt_sampler = None
+        if gt_sampling:  # pasted first, before the frame is flipped, turned and scaled (as OpenPCDet)
+            self.gt_sampler = make_gt_sampler(train_set, gt_sampling)
+            self.train_tf.transforms.insert(0, self.gt_sampler)
+        self.val_tf = build_transforms(point_cloud_range, False, min_box_points=min_box_points)
         self.seed = seed
         self._train = TransformedFrames(train_set, self.train_tf, seed, True, labels)
         self._val = TransformedFrames(val_set, self.val_tf, seed, False, labels)
@@ -121,10 +127,32 @@ class FrameDataModule(L.LightningDataModule):
                           persistent_workers=self.num_workers > 0)
 
     def train_dataloader(self):
+        if self.gt_sampler is not None:
+            self.gt_sampler.database  # noqa: B018 - read or built here, once, before loader workers start
         return self._loader(self._train, self.batch_size, self._train_sampler)
 
     def val_dataloader(self):
         return self._loader(self._val, self.val_batch_size, EpochSampler(len(self._val), self.seed, False))
+
+
+def make_gt_sampler(train_set, cfg: dict):
+    """The ground-truth sampling transform of ``data.gt_sampling``: ``sample`` (class -> objects
+    pasted per frame), ``min_points`` (objects with fewer are not in the database, default 5),
+    ``database`` ("default": cached under the cache root per data set, or a path),
+    ``ground_radius`` (metres)."""
+    from mtlfw.data.gt_database import GTSampling, build_database, database_path
+
+    unknown = sorted(set(cfg) - {"sample", "min_points", "database", "ground_radius", "ground_label"})
+    if unknown:
+        raise ValueError(f"data.gt_sampling: unknown key(s) {unknown}; known: sample, min_points, database, ground_radius, "
+                         "ground_label")
+    if not cfg.get("sample"):
+        raise ValueError("data.gt_sampling needs `sample`: class -> objects pasted per frame, e.g. {VEHICLE: 15, PEDESTRIAN: 10}")
+    min_points = int(cfg.get("min_points", 5))
+    where = cfg.get("database", "default")
+    path = database_path(train_set, min_points) if where in (None, "default") else Path(where)
+    return GTSampling(path, dict(cfg["sample"]), cfg.get("ground_label", "gh"), float(cfg.get("ground_radius", 2.0)),
+                      build=partial(build_database, train_set, min_points))
 
 
 @DATASETS.register("synthetic")

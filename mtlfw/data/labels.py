@@ -46,7 +46,8 @@ class LabelSpec:
     ``derive``: optional ``frame -> array | None``, to make the label from what a frame
     already holds (its points, boxes, ``attributes``) when the data set does not provide it;
     None (or a None result) leaves it absent for that frame, so its task is skipped there.
-    A subclass may override :meth:`flip_y`, :meth:`rotate_z` and :meth:`scale` instead.
+    A subclass may override :meth:`flip_y`, :meth:`rotate_z`, :meth:`scale` and
+    :meth:`translate_z` instead.
     """
 
     name: str
@@ -111,6 +112,13 @@ class LabelSpec:
         out[:, 0] = c * value[:, 0] - s * value[:, 1]
         out[:, 1] = s * value[:, 0] + c * value[:, 1]
         return out
+
+    def translate_z(self, value: np.ndarray, dz: np.ndarray | float) -> np.ndarray:
+        """The label of points moved up by ``dz`` metres (per point or one for all), the scene
+        under them with them (ground-truth sampling): a height moves, all else is unchanged."""
+        if self.transform == "height":
+            return (value + np.asarray(dz, np.float32)).astype(value.dtype, copy=False)
+        return value
 
     def scale(self, value: np.ndarray, factor: float) -> np.ndarray:
         if self.transform in ("height", "vector"):

@@ -97,6 +97,32 @@ class GlobalScaling:
         return replace(frame, points=pts, boxes=boxes, labels=_labels(frame, lambda spec, v: spec.scale(v, f)))
 
 
+class DropEmptyBoxes:
+    """Drop boxes holding fewer than ``min_points`` points of the frame (after the crop: points
+    out of range do not count). An object the sensor does not see cannot be learnt or found,
+    and the benchmarks do not score it (Argoverse 2, nuScenes and Waymo drop boxes without a
+    LiDAR point). ``min_points=0`` keeps every box."""
+
+    def __init__(self, min_points: int = 1) -> None:
+        if min_points < 0:
+            raise ValueError(f"min_box_points must be >= 0, got {min_points}")
+        self.min_points = int(min_points)
+
+    def __call__(self, frame: Frame, rng: np.random.Generator | None = None) -> Frame:
+        if self.min_points == 0 or frame.boxes.shape[0] == 0:
+            return frame
+        import torch
+
+        from mtlfw.geometry.boxes import points_in_boxes
+
+        idx = points_in_boxes(torch.from_numpy(np.ascontiguousarray(frame.points[:, :3])), torch.from_numpy(frame.boxes)).numpy()
+        counts = np.bincount(idx[idx >= 0], minlength=frame.boxes.shape[0])
+        keep = counts >= self.min_points
+        if keep.all():
+            return frame
+        return replace(frame, boxes=frame.boxes[keep], box_labels=frame.box_labels[keep])
+
+
 class Compose:
     def __init__(self, transforms: Sequence) -> None:
         self.transforms = list(transforms)
@@ -108,8 +134,10 @@ class Compose:
 
 
 def build_transforms(point_cloud_range: Sequence[float], augment: bool, flip: float = 0.5,
-                     rotation: float = np.pi / 4, scaling: tuple[float, float] = (0.95, 1.05)) -> Compose:
-    """Augmentation (when ``augment``) then the range crop, as a training or evaluation pipeline."""
+                     rotation: float = np.pi / 4, scaling: tuple[float, float] = (0.95, 1.05),
+                     min_box_points: int = 0) -> Compose:
+    """Augmentation (when ``augment``), the range crop, then (``min_box_points`` > 0) the boxes
+    with fewer points dropped: a training or evaluation pipeline."""
     ts: list = []
     if augment:
         if flip > 0:
@@ -119,4 +147,6 @@ def build_transforms(point_cloud_range: Sequence[float], augment: bool, flip: fl
         if scaling is not None and tuple(scaling) != (1.0, 1.0):
             ts.append(GlobalScaling(*scaling))
     ts.append(RangeCrop(point_cloud_range))
+    if min_box_points > 0:
+        ts.append(DropEmptyBoxes(min_box_points))
     return Compose(ts)

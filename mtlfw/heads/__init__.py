@@ -2,6 +2,7 @@
 
 from mtlfw.backbones.bev2d import BEVBackbone2D
 from mtlfw.heads.base import Export, Head, Headline, PointHead, ReportTable, sigmoid_focal_loss
+from mtlfw.heads.center import CenterDetectionHead
 from mtlfw.heads.detection import AnchorDetectionHead, DetectionHead, VoxelDetectionHead
 from mtlfw.heads.point import (
     DrivableAreaHead,
@@ -14,6 +15,7 @@ from mtlfw.heads.point import (
 __all__ = [
     "AnchorDetectionHead",
     "BEVBackbone2D",
+    "CenterDetectionHead",
     "DetectionHead",
     "DrivableAreaHead",
     "Export",

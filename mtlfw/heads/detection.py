@@ -31,6 +31,7 @@ from mtlfw.heads.base import (
     sigmoid_focal_loss,
 )
 from mtlfw.metrics import RANGE_BINS, DetectionAP
+from mtlfw.metrics.detection import DEFAULT_IOU
 from mtlfw.metrics.point import bin_name
 from mtlfw.registry import HEADS
 from mtlfw.viz import BoxLayer
@@ -44,7 +45,7 @@ class DetectionHead(Head):
     post-processing that makes every decoded box plausible (:meth:`postprocess`)."""
 
     primary = "map_bev"
-    headline = (Headline("map_bev", "mAP_BEV"), Headline("map_3d", "mAP_3D"))
+    headline = (Headline("map_bev", "mAP_BEV"), Headline("map_3d", "mAP_3D"), Headline("map_bev_loose", "mAP_BEV (loose IoU)"))
     class_names: tuple[str, ...] = ()
 
     def setup_postprocess(self, point_cloud_range: Sequence[float] | None, score_threshold: float | Mapping[str, float],
@@ -109,13 +110,22 @@ class DetectionHead(Head):
                        batch.boxes, batch.box_labels)
 
     def report(self, metrics, name: str) -> list[ReportTable]:
+        """AP by class and range at the class's IoU threshold and at the looser one, and mAP."""
         classes = sorted({k.split("/")[1] for k in metrics if k.startswith("ap_bev/")})
         rbins = [bin_name(*b) for b in RANGE_BINS]
         rows = []
         for mode in ("bev", "3d"):
             for c in classes:
-                rows.append([f"AP_{mode.upper()} {c}", *(fmt(metrics.get(f"ap_{mode}/{c}/{b}"), 100) for b in rbins)])
+                loose = sorted({k.split("/")[0] for k in metrics if k.startswith(f"ap_{mode}@") and k.split("/")[1] == c})
+                strict = DEFAULT_IOU.get(c)
+                label = f"AP_{mode.upper()} {c}" + (f" @{strict:g}" if strict is not None else "")
+                rows.append([label, *(fmt(metrics.get(f"ap_{mode}/{c}/{b}"), 100) for b in rbins)])
+                for key in loose:
+                    rows.append([f"AP_{mode.upper()} {c} @{key.split('@')[1]}",
+                                 *(fmt(metrics.get(f"{key}/{c}/{b}"), 100) for b in rbins)])
             rows.append([f"mAP_{mode.upper()}", fmt(metrics.get(f"map_{mode}"), 100), "", ""])
+            if f"map_{mode}_loose" in metrics:
+                rows.append([f"mAP_{mode.upper()} (loose IoU)", fmt(metrics.get(f"map_{mode}_loose"), 100), "", ""])
         return [ReportTable(f"Object detection ({name}), AP %, R40", ["", *rbins], rows)]
 
     def export(self, prediction, batch: Batch, i: int, name: str) -> Export:

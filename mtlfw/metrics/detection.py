@@ -12,7 +12,9 @@ from torchmetrics import Metric
 from mtlfw.geometry.iou import box_iou_3d, box_iou_bev
 from mtlfw.metrics.point import RANGE_BINS, bin_name
 
-DEFAULT_IOU = {"VEHICLE": 0.7, "PEDESTRIAN": 0.5}
+DEFAULT_IOU = {"VEHICLE": 0.7, "PEDESTRIAN": 0.5, "CYCLIST": 0.5}
+#: the second, looser IoU threshold per class (KITTI's "moderate" overlap for easy comparison)
+LOOSE_IOU = {"VEHICLE": 0.5, "PEDESTRIAN": 0.25, "CYCLIST": 0.25}
 
 
 def interpolated_ap(scores: Tensor, tp: Tensor, num_gt: int, recall_points: int = 40) -> float:
@@ -84,12 +86,18 @@ class DetectionAP(Metric):
     Range of an object or detection: the BEV distance of its centre from the sensor. In a
     range bin, ground truth outside the bin is ignored, and so are detections matched to it;
     unmatched detections outside the bin are ignored too (see :func:`match_frame`).
+
+    Keys: ``ap_{bev,3d}/<class>/<bin>`` and ``map_{bev,3d}`` at the class's ``iou_thresholds``
+    (VEHICLE 0.7, PEDESTRIAN 0.5); at the ``loose_iou_thresholds`` (VEHICLE 0.5, PEDESTRIAN
+    0.25) the same with the threshold in the key, ``ap_bev@0.5/VEHICLE/0-30m``, and
+    ``map_{bev,3d}_loose``. ``loose_iou_thresholds=None`` leaves those out.
     """
 
     full_state_update = False
 
     def __init__(self, class_names: Sequence[str] = ("VEHICLE", "PEDESTRIAN"), iou_thresholds: Mapping[str, float] | None = None,
-                 range_bins: Sequence[tuple[float, float]] = RANGE_BINS, recall_points: int = 40, **kwargs) -> None:
+                 range_bins: Sequence[tuple[float, float]] = RANGE_BINS, recall_points: int = 40,
+                 loose_iou_thresholds: Mapping[str, float] | None = LOOSE_IOU, **kwargs) -> None:
         super().__init__(**kwargs)
         if recall_points not in (40, 11):
             raise ValueError(f"recall_points must be 40 (R40) or 11 (R11), got {recall_points}")
@@ -99,6 +107,12 @@ class DetectionAP(Metric):
         if missing:
             raise ValueError(f"DetectionAP: no IoU threshold for class(es) {missing}")
         self.thr = {c: float(thr[c]) for c in self.class_names}
+        self.loose_thr = None
+        if loose_iou_thresholds is not None:
+            missing = [c for c in self.class_names if c not in loose_iou_thresholds]
+            if missing:
+                raise ValueError(f"DetectionAP: no loose IoU threshold for class(es) {missing}")
+            self.loose_thr = {c: float(loose_iou_thresholds[c]) for c in self.class_names}
         self.range_bins = tuple(tuple(b) for b in range_bins)
         self.recall_points = recall_points
         self.add_state("preds", default=[], dist_reduce_fx="cat")
@@ -131,25 +145,28 @@ class DetectionAP(Metric):
     def compute(self) -> dict[str, Tensor]:
         frames = [(p.cpu(), g.cpu()) for p, g in self._frames()]
         out: dict[str, Tensor] = {}
+        levels = [(self.thr, "", "")] + ([(self.loose_thr, "@{t:g}", "_loose")] if self.loose_thr else [])
         for mode, iou_fn in (("bev", box_iou_bev), ("3d", box_iou_3d)):
-            aps = []
             ious = [iou_fn(p[:, :7], g[:, :7]) for p, g in frames]
-            for ci, cname in enumerate(self.class_names):
-                for lo, hi in self.range_bins:
-                    all_s, all_t, n_gt = [], [], 0
-                    for (p, g), iou in zip(frames, ious):
-                        pm, gm = p[:, 8] == ci, g[:, 7] == ci
-                        pp, gg = p[pm], g[gm]
-                        pr, gr = torch.linalg.norm(pp[:, :2], dim=1), torch.linalg.norm(gg[:, :2], dim=1)
-                        gt_in = (gr >= lo) & (gr < hi)
-                        n_gt += int(gt_in.sum())
-                        s, t = match_frame(pp[:, :7], pp[:, 7], gg[:, :7], iou[pm][:, gm], self.thr[cname],
-                                           (pr >= lo) & (pr < hi), gt_in)
-                        all_s += s
-                        all_t += t
-                    ap = interpolated_ap(torch.tensor(all_s), torch.tensor(all_t), n_gt, self.recall_points)
-                    out[f"ap_{mode}/{cname}/{bin_name(lo, hi)}"] = torch.tensor(ap)
-                    if not math.isnan(ap):  # a bin without ground truth does not enter the mean
-                        aps.append(ap)
-            out[f"map_{mode}"] = torch.tensor(sum(aps) / len(aps) if aps else float("nan"))
+            for thr, key_fmt, map_suffix in levels:
+                aps = []
+                for ci, cname in enumerate(self.class_names):
+                    key = f"ap_{mode}{key_fmt.format(t=thr[cname])}/{cname}"
+                    for lo, hi in self.range_bins:
+                        all_s, all_t, n_gt = [], [], 0
+                        for (p, g), iou in zip(frames, ious):
+                            pm, gm = p[:, 8] == ci, g[:, 7] == ci
+                            pp, gg = p[pm], g[gm]
+                            pr, gr = torch.linalg.norm(pp[:, :2], dim=1), torch.linalg.norm(gg[:, :2], dim=1)
+                            gt_in = (gr >= lo) & (gr < hi)
+                            n_gt += int(gt_in.sum())
+                            s, t = match_frame(pp[:, :7], pp[:, 7], gg[:, :7], iou[pm][:, gm], thr[cname],
+                                               (pr >= lo) & (pr < hi), gt_in)
+                            all_s += s
+                            all_t += t
+                        ap = interpolated_ap(torch.tensor(all_s), torch.tensor(all_t), n_gt, self.recall_points)
+                        out[f"{key}/{bin_name(lo, hi)}"] = torch.tensor(ap)
+                        if not math.isnan(ap):  # a bin without ground truth does not enter the mean
+                            aps.append(ap)
+                out[f"map_{mode}{map_suffix}"] = torch.tensor(sum(aps) / len(aps) if aps else float("nan"))
         return out

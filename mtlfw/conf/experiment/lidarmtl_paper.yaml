@@ -1,5 +1,5 @@
 # @package _global_
-# The LidarMTL paper's schedule, for a GPU: Adam lr 0.01, step decay x0.1, batch 4, 80 epochs,
+# The LidarMTL paper's schedule, for a GPU (with +task=lidarmtl, the paper's heads): Adam lr 0.01, step decay x0.1, batch 4, 80 epochs,
 # 0.1 m voxels on the front view. optim.scheduler.name=onecycle gives OpenPCDet's one-cycle.
 defaults:
   - override /trainer: gpu

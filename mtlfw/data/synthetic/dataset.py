@@ -42,6 +42,11 @@ class SyntheticDataset:
             cache_dir = default_cache_dir()
         self.cache_dir = Path(cache_dir) / self.tag if cache_dir is not None else None
 
+    @property
+    def identity(self) -> str:
+        """Names these frames (the ground-truth database's cache key): world, beams, seed, split, count."""
+        return f"synthetic:{self.tag}:seed={self.seed}:{self.split}:{self.num_frames}"
+
     def frame_seed(self, i: int) -> int:
         return self.seed * 10_000_000 + _SPLIT_OFFSET[self.split] + i
 

@@ -1,0 +1,21 @@
+# @package _global_
+# 3D object detection with a centre-heatmap head (CenterPoint) on the same BEV map as the anchor
+# head: per-class Gaussian peaks at box centres, box regressed at the peak
+heads:
+  od:
+    name: od_center
+    point_cloud_range: ${data.point_cloud_range}
+    class_names: [VEHICLE, PEDESTRIAN]
+    anchors: ${anchors.classes}  # the class size priors: sizes are regressed relative to them
+    bev_backbone: ${od_head}
+    head_channels: 64
+    min_overlap: 0.1  # CenterNet's Gaussian radius, at least min_radius cells
+    min_radius: 2
+    max_peaks: 500
+    reg_radius: 1  # the box is regressed at the centre cell and its 8 neighbours (0: the centre alone)
+    loss_weights: [1.0, 1.0, 0.2]  # heatmap, box regression, direction
+    score_threshold: {VEHICLE: 0.1, PEDESTRIAN: 0.1}
+    nms_iou: 0.1
+    max_boxes: 500
+    center_margin: [10.0, 10.0, 5.0]
+    size_factor: 3.0

@@ -1,0 +1,212 @@
+"""A centre-heatmap detection head on the BEV map (CenterPoint's CenterHead, one task group).
+
+Each object is a Gaussian peak at its centre's BEV cell in a per-class heatmap; at the peak
+cell the head regresses the box: the centre's sub-cell offset, its height, its size relative
+to the class's prior size (the anchor size) and the heading as (sin, cos). No anchors, no IoU
+target assignment: the targets are drawn straight from the boxes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mtlfw.backbones.base import BackboneSpec, Features
+from mtlfw.backbones.bev2d import BEVBackbone2D
+from mtlfw.data.batch import Batch
+from mtlfw.heads.anchors import apply_direction, direction_target
+from mtlfw.heads.base import feat_channels
+from mtlfw.heads.detection import DEFAULT_SIZES, DetectionHead
+from mtlfw.registry import HEADS
+
+
+def gaussian_radius(length: Tensor, width: Tensor, min_overlap: float = 0.1) -> Tensor:
+    """CenterNet's radius (in cells) of the Gaussian around an object of ``length`` x ``width``
+    cells: the smallest of the three corner-shift cases that keep IoU >= ``min_overlap``."""
+    h, w = length, width
+    b1 = h + w
+    c1 = w * h * (1 - min_overlap) / (1 + min_overlap)
+    r1 = (b1 + torch.sqrt(b1**2 - 4 * c1)) / 2
+    b2 = 2 * (h + w)
+    c2 = (1 - min_overlap) * w * h
+    r2 = (b2 + torch.sqrt(b2**2 - 16 * c2)) / 2
+    a3 = 4 * min_overlap
+    b3 = -2 * min_overlap * (h + w)
+    c3 = (min_overlap - 1) * w * h
+    r3 = (b3 + torch.sqrt(b3**2 - 4 * a3 * c3)) / 2
+    return torch.minimum(torch.minimum(r1, r2), r3)
+
+
+def _branch(cin: int, cout: int, hidden: int, bias: float | None = None) -> nn.Sequential:
+    seq = nn.Sequential(nn.Conv2d(cin, hidden, 3, padding=1, bias=False), nn.BatchNorm2d(hidden, eps=1e-3), nn.ReLU(),
+                        nn.Conv2d(hidden, cout, 1))
+    if bias is not None:
+        nn.init.constant_(seq[-1].bias, bias)
+    else:
+        nn.init.normal_(seq[-1].weight, std=0.001)
+        nn.init.zeros_(seq[-1].bias)
+    return seq
+
+
+@HEADS.register("od_center")
+class CenterDetectionHead(DetectionHead):
+    """3D boxes from per-class centre heatmaps (CenterPoint).
+
+    Layers: the BEV 2D backbone (as the anchor head's), a shared 3x3 conv, then a heatmap
+    branch (one channel per class) and a regression branch (10 channels: x, y offset in cells,
+    z - prior z in metres, log(size / prior size) x 3, sin 2yaw, cos 2yaw, and two direction
+    logits). The box's axis is regressed as the doubled angle, which a box that looks the same
+    both ways round has one value of (CenterPoint's sin/cos of the heading itself has two,
+    whose mean is no angle); which way it faces is a separate two-way classification, as the
+    anchor head's direction bins.
+
+    Targets: for each box, a Gaussian of CenterNet's radius (``min_overlap``, at least
+    ``min_radius`` cells) at its centre cell of its class's heatmap, element-wise max where
+    objects overlap; the box at its centre cell (and, with ``reg_radius`` r > 0, at every cell
+    within r cells of it, its offset taken from that cell). Losses: CenterNet's focal loss on the
+    heatmap normalised by the number of objects; L1 on the regression and cross entropy on the
+    direction, averaged over the regression cells; weighted 1 / 1 / 0.2 (``loss_weights``;
+    CenterPoint weighs its regression 0.25 for schedules a hundred times longer than a CPU's).
+
+    Decoding: peaks (3x3 max-pooling), the ``max_peaks`` best per frame, then
+    :meth:`DetectionHead.postprocess` (score thresholds, centre range, size limits, rotated NMS).
+
+    BEV cell (row i, column j) sits at ``(x0 + j * cell_x, y0 + i * cell_y)``, the anchor
+    head's convention.
+    """
+
+    task = "od"
+    requires = "bev"
+
+    def __init__(self, in_channels: int, point_cloud_range: Sequence[float], class_names: Sequence[str] = ("VEHICLE", "PEDESTRIAN"),
+                 anchors: Mapping[str, Mapping] | None = None, bev_backbone: Mapping | bool | None = None,
+                 head_channels: int = 64, min_overlap: float = 0.1, min_radius: int = 2, max_peaks: int = 500,
+                 score_threshold: float | Mapping[str, float] = 0.1, nms_iou: float = 0.1, max_boxes: int = 500,
+                 center_margin: Sequence[float] = (10.0, 10.0, 5.0), size_factor: float = 3.0,
+                 loss_weights: Sequence[float] = (1.0, 1.0, 0.2), reg_radius: int = 0) -> None:
+        super().__init__()
+        self.class_names = tuple(class_names)
+        anchors = anchors or {}
+        prior = {c: {"size": list(anchors.get(c, {}).get("size", DEFAULT_SIZES.get(c, (4.6, 1.95, 1.75)))),
+                     "z": float(anchors.get(c, {}).get("z", 0.9))} for c in self.class_names}
+        self.register_buffer("prior_size", torch.tensor([prior[c]["size"] for c in self.class_names]), persistent=False)
+        self.register_buffer("prior_z", torch.tensor([prior[c]["z"] for c in self.class_names]), persistent=False)
+        self.point_cloud_range = tuple(float(v) for v in point_cloud_range)
+        self.bev = nn.Identity() if bev_backbone is False else BEVBackbone2D(in_channels, **(bev_backbone or {}))
+        c = in_channels if bev_backbone is False else self.bev.out_channels
+        self.shared = nn.Sequential(nn.Conv2d(c, head_channels, 3, padding=1, bias=False),
+                                    nn.BatchNorm2d(head_channels, eps=1e-3), nn.ReLU())
+        self.heatmap = _branch(head_channels, len(self.class_names), head_channels, bias=-2.19)
+        self.regression = _branch(head_channels, 10, head_channels)
+        self.min_overlap, self.min_radius, self.max_peaks = float(min_overlap), int(min_radius), int(max_peaks)
+        self.loss_weights = tuple(float(v) for v in loss_weights)
+        self.reg_radius = int(reg_radius)
+        self.setup_postprocess(self.point_cloud_range, score_threshold, nms_iou, max_peaks, max_boxes, center_margin,
+                               {c: prior[c]["size"] for c in self.class_names}, size_factor)
+
+    @classmethod
+    def from_spec(cls, spec: BackboneSpec, **cfg) -> CenterDetectionHead:
+        if "in_channels" not in cfg:
+            cfg["in_channels"] = feat_channels(spec.bev)
+        if spec.bev_is_final:
+            cfg["bev_backbone"] = False
+        return cls(**cfg)
+
+    def forward(self, features: Features) -> dict[str, Tensor]:
+        x = self.shared(self.bev(features.bev))
+        return {"heatmap": self.heatmap(x), "reg": self.regression(x)}
+
+    def _cells(self, h: int, w: int) -> tuple[float, float]:
+        x0, y0, _, x1, y1, _ = self.point_cloud_range
+        return (x1 - x0) / w, (y1 - y0) / h
+
+    def targets(self, boxes: Tensor, labels: Tensor, h: int, w: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """For one frame: the heatmap (K, H, W), and per regression cell (the cells within
+        ``reg_radius`` of each object's centre cell, object after object; its centre cell alone
+        for 0) the flat cell index, regression target (8,), direction bin and class. Objects
+        whose centre cell lies off the map are left out."""
+        k = len(self.class_names)
+        dev = boxes.device
+        heat = torch.zeros(k, h, w, device=dev)
+        cx, cy = self._cells(h, w)
+        x0, y0 = self.point_cloud_range[0], self.point_cloud_range[1]
+        u = (boxes[:, 0] - x0) / cx
+        v = (boxes[:, 1] - y0) / cy
+        ju, iv = torch.round(u).long(), torch.round(v).long()
+        inside = (ju >= 0) & (ju < w) & (iv >= 0) & (iv < h) & (labels >= 0) & (labels < k)
+        b, lab, u, v, ju, iv = boxes[inside], labels[inside], u[inside], v[inside], ju[inside], iv[inside]
+        radius = gaussian_radius(b[:, 3] / cx, b[:, 4] / cy, self.min_overlap).floor().long().clamp(min=self.min_radius)
+        for n in range(b.shape[0]):
+            r = int(radius[n])
+            sigma = (2 * r + 1) / 6
+            ys = torch.arange(-r, r + 1, device=dev, dtype=torch.float32)
+            g = torch.exp(-(ys[:, None] ** 2 + ys[None, :] ** 2) / (2 * sigma * sigma))
+            i, j = int(iv[n]), int(ju[n])
+            top, bottom, left, right = min(i, r), min(h - i, r + 1), min(j, r), min(w - j, r + 1)
+            region = heat[int(lab[n]), i - top : i + bottom, j - left : j + right]
+            torch.maximum(region, g[r - top : r + bottom, r - left : r + right], out=region)
+        # the box is regressed at every cell within ``reg_radius`` of its centre cell, relative to
+        # that cell: (2r+1)^2 samples per object instead of one
+        r = self.reg_radius
+        d = torch.arange(-r, r + 1, device=dev)
+        di, dj = torch.meshgrid(d, d, indexing="ij")
+        ci = (iv[:, None] + di.reshape(1, -1))
+        cj = (ju[:, None] + dj.reshape(1, -1))
+        on = (ci >= 0) & (ci < h) & (cj >= 0) & (cj < w)
+        obj = torch.arange(b.shape[0], device=dev)[:, None].expand_as(ci)[on]
+        ci, cj = ci[on], cj[on]
+        bb, lb = b[obj], lab[obj]
+        reg = torch.stack([u[obj] - cj, v[obj] - ci, bb[:, 2] - self.prior_z[lb], *torch.log(bb[:, 3:6] / self.prior_size[lb]).unbind(1),
+                           torch.sin(2 * bb[:, 6]), torch.cos(2 * bb[:, 6])], dim=1)
+        return heat, ci * w + cj, reg, direction_target(bb[:, 6]), lb
+
+    def loss(self, outputs: dict[str, Tensor], batch: Batch) -> dict[str, Tensor]:
+        hm, reg = outputs["heatmap"].float(), outputs["reg"].float()
+        bsz, _k, h, w = hm.shape
+        heat_l, reg_l, dir_l = [], [], []
+        for i in range(bsz):
+            heat, cells, target, dirs, _lab = self.targets(batch.boxes[i].float(), batch.box_labels[i], h, w)
+            p = torch.sigmoid(hm[i]).clamp(1e-4, 1 - 1e-4)
+            pos = heat.eq(1).float()
+            pos_l = -(torch.log(p) * (1 - p) ** 2 * pos).sum()
+            neg_l = -(torch.log(1 - p) * p**2 * (1 - heat) ** 4 * (1 - pos)).sum()
+            n = max(int(pos.sum()), 1)
+            heat_l.append((pos_l + neg_l) / n)
+            if cells.numel():
+                pred = reg[i].reshape(10, h * w)[:, cells].T
+                reg_l.append(F.l1_loss(pred[:, :8], target, reduction="sum") / cells.numel())
+                dir_l.append(F.cross_entropy(pred[:, 8:], dirs, reduction="sum") / cells.numel())
+        zero = reg.sum() * 0.0
+        return {"heatmap": sum(heat_l) / bsz, "reg": (sum(reg_l) if reg_l else zero) / bsz,
+                "dir": (sum(dir_l) if dir_l else zero) / bsz}
+
+    def total_loss(self, parts) -> Tensor:
+        wh, wr, wd = self.loss_weights
+        return wh * parts["heatmap"] + wr * parts["reg"] + wd * parts["dir"]
+
+    @torch.no_grad()
+    def decode(self, outputs: dict[str, Tensor], batch: Batch) -> list[dict[str, Tensor]]:
+        """Per frame: ``boxes`` (M, 7), ``scores`` (M,), ``labels`` (M,), ranked by score."""
+        hm = torch.sigmoid(outputs["heatmap"].float())
+        reg = outputs["reg"].float()
+        bsz, _k, h, w = hm.shape
+        peaks = hm * (F.max_pool2d(hm, 3, stride=1, padding=1) == hm)
+        cx, cy = self._cells(h, w)
+        x0, y0 = self.point_cloud_range[0], self.point_cloud_range[1]
+        out = []
+        for i in range(bsz):
+            flat = peaks[i].reshape(-1)
+            scores, idx = torch.topk(flat, min(self.max_peaks, flat.numel()))
+            labels = torch.div(idx, h * w, rounding_mode="floor")
+            cell = idx % (h * w)
+            r = reg[i].reshape(10, h * w)[:, cell].T
+            row, col = torch.div(cell, w, rounding_mode="floor"), cell % w
+            size = torch.exp(r[:, 3:6].clamp(-self.max_log_size, self.max_log_size)) * self.prior_size[labels]
+            boxes = torch.stack([x0 + (col + r[:, 0]) * cx, y0 + (row + r[:, 1]) * cy, r[:, 2] + self.prior_z[labels],
+                                 *size.unbind(1), apply_direction(torch.atan2(r[:, 6], r[:, 7]) / 2, r[:, 8:].argmax(dim=1))],
+                                dim=1)
+            out.append(self.postprocess(boxes, scores, labels))
+        return out
