@@ -19,6 +19,17 @@ from mtlfw.registry.builtins import register_builtin
 CHECKPOINT_FORMAT = 2
 
 
+class ResumableOneCycleLR(torch.optim.lr_scheduler.OneCycleLR):
+    """One-cycle whose length is the run's: restored from a checkpoint of a run with another
+    number of steps (``resume=last trainer.max_epochs=<more>``), it keeps this run's total and
+    phases and continues from the step reached, instead of failing past the old total."""
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        own = {"total_steps": self.total_steps, "_schedule_phases": self._schedule_phases}
+        super().load_state_dict(state_dict)
+        self.__dict__.update(own)
+
+
 class MultiTaskLitModule(L.LightningModule):
     """Trains ``MultiTaskModel`` with a balancer. Logs per-task losses (and their parts) and
     effective weights every step, per-task validation metrics every epoch, and ``val/score``
@@ -174,7 +185,7 @@ class MultiTaskLitModule(L.LightningModule):
             return {"optimizer": opt, "lr_scheduler": {"scheduler": s, "interval": "epoch"}}
         if kind == "onecycle":
             total = int(self.trainer.estimated_stepping_batches)
-            s = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=total, pct_start=float(sched.get("pct_start", 0.4)),
+            s = ResumableOneCycleLR(opt, max_lr=lr, total_steps=total, pct_start=float(sched.get("pct_start", 0.4)),
                                                     div_factor=float(sched.get("div_factor", 10.0)),
                                                     base_momentum=0.85, max_momentum=0.95)
             return {"optimizer": opt, "lr_scheduler": {"scheduler": s, "interval": "step"}}

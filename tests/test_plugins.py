@@ -58,7 +58,8 @@ def test_new_task_and_backbone_from_an_entry_point_train_evaluate_predict(tmp_pa
     env = {"pythonpath": [site]}
     out = tmp_path / "run"
     res = run_app(["+task=[fg,sem]", "model=tiny_sparse", "heads.fg.name=mlp_fg", *SMALL, "trainer.max_epochs=5", "optim.lr=0.01",
-                f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"], **env)
+                   "optim.scheduler.name=none",  # ten steps: a constant rate, not a one-cycle warm-up
+                   f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"], **env)
     assert "tiny_sparse backbone" in res.stderr + res.stdout
     m = json.loads((out / "metrics.json").read_text())
     assert m["headline"]["sem"]["val/sem/miou"] == m["metrics"]["val/sem/miou"]

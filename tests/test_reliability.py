@@ -272,3 +272,32 @@ def test_frames_with_no_point_in_range_give_empty_outputs():
         assert pred["fg"].shape == (50,) and torch.isnan(pred["fg"]).all() and pred["ip"].shape == (50, 3)
         assert pred["od"][0]["boxes"].shape == (0, 7)
         assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_one_cycle_restored_into_a_longer_run_continues_on_the_longer_schedule():
+    """`resume=last trainer.max_epochs=<more>`: the one-cycle of the new length goes on from the
+    step reached (OneCycleLR itself would keep the old total and fail past it)."""
+    import torch
+
+    from mtlfw.lit import ResumableOneCycleLR
+
+    def sched(total):
+        opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=0.01)
+        return opt, ResumableOneCycleLR(opt, max_lr=0.01, total_steps=total, pct_start=0.4, div_factor=10.0)
+
+    opt, short = sched(10)
+    for _ in range(4):
+        opt.step()
+        short.step()
+    opt_long, longer = sched(20)
+    longer.load_state_dict(short.state_dict())
+    ref_opt, ref = sched(20)
+    for _ in range(4):
+        ref_opt.step()
+        ref.step()
+    for _ in range(12):  # past the old total of 10
+        opt_long.step()
+        longer.step()
+        ref_opt.step()
+        ref.step()
+        assert longer.get_last_lr() == pytest.approx(ref.get_last_lr())
