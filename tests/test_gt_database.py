@@ -112,17 +112,16 @@ def test_database_is_cached_and_a_torn_file_is_rebuilt(frames, tmp_path):
                           GTSampling(db, {"VEHICLE": 5})(f, np.random.default_rng(1)).points)
 
 
-def test_training_frames_get_pasted_objects_and_validation_frames_do_not(cache_dir, tmp_path, monkeypatch):
+def test_training_frames_get_pasted_objects_and_validation_frames_do_not(cache_dir, tmp_path):
     from mtlfw.data.datamodule import synthetic_datamodule
 
-    monkeypatch.setenv("MTLFW_CACHE_DIR", str(tmp_path))
-    dm = synthetic_datamodule(3, 1, seed=5, beams=32, cache_dir=cache_dir, voxel_size=(0.2, 0.2, 0.2),
+    dm = synthetic_datamodule(3, 1, seed=5, beams=32, cache_dir=str(tmp_path), voxel_size=(0.2, 0.2, 0.2),
                               gt_sampling={"sample": {"VEHICLE": 10, "PEDESTRIAN": 5}})
     raw = dm.train_set[0]
     train = dm.dataset("train")[0, 0]
     plain = synthetic_datamodule(3, 1, seed=5, beams=32, cache_dir=cache_dir, voxel_size=(0.2, 0.2, 0.2)).dataset("train")[0, 0]
     assert train.boxes.shape[0] > plain.boxes.shape[0] and raw.boxes.shape[0] >= plain.boxes.shape[0]
-    assert list((tmp_path / "gt_database").glob("*.npz"))  # built once, under the cache root
+    assert list((dm.train_set.cache_dir / "gt_database").glob("*.npz"))  # built once, beside the frames' cache
     val = dm.dataset("val")[0]
     assert val.boxes.shape[0] == synthetic_datamodule(3, 1, seed=5, beams=32, cache_dir=cache_dir).dataset("val")[0].boxes.shape[0]
 

@@ -52,12 +52,26 @@ def dataset_identity(ds) -> str:
     return str(ident)
 
 
+def _dataset_cache_dir(ds) -> Path | None:
+    from torch.utils.data import Subset
+
+    while isinstance(ds, Subset):
+        ds = ds.dataset
+    d = getattr(ds, "cache_dir", None)
+    return Path(d) if d is not None else None
+
+
 def database_path(ds, min_points: int, cache_dir: str | Path | None = "default") -> Path:
     """Where the database of data set ``ds`` lives: one file per data set, per ``min_points``
-    and per set of registered labels (a plugin's new label makes a new database)."""
+    and per set of registered labels (a plugin's new label makes a new database), under
+    ``cache_dir``/gt_database; by default beside the data set's own cache (its ``cache_dir``),
+    or under the cache root (``$MTLFW_CACHE_DIR`` or ``~/.cache/mtlfw``) when it has none."""
     key = json.dumps({"v": DATABASE_VERSION, "data": dataset_identity(ds), "min_points": int(min_points),
                       "labels": sorted(LABELS.names())}, sort_keys=True)
-    root = cache_root() if cache_dir in (None, "default") else Path(cache_dir)
+    if cache_dir in (None, "default"):
+        root = _dataset_cache_dir(ds) or cache_root()
+    else:
+        root = Path(cache_dir)
     return root / "gt_database" / f"{hashlib.sha1(key.encode()).hexdigest()[:16]}.npz"
 
 
