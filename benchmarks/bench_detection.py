@@ -33,7 +33,8 @@ RUNS = {
     "pointpillars": ("PointPillars", ["+task={od}", "model=pointpillars"]),
 }
 KEYS = {"VEHICLE AP_BEV@0.7 0-30m": "val/od/ap_bev/VEHICLE/0-30m", "VEHICLE AP_BEV@0.5 0-30m": "val/od/ap_bev@0.5/VEHICLE/0-30m",
-        "PEDESTRIAN AP_BEV@0.5 0-30m": "val/od/ap_bev/PEDESTRIAN/0-30m", "mAP_BEV": "val/od/map_bev"}
+        "PEDESTRIAN AP_BEV@0.5 0-30m": "val/od/ap_bev/PEDESTRIAN/0-30m", "mAP_BEV": "val/od/map_bev",
+        "IP RMSE x100": "val/ip/rmse_all"}  # IP only where the run has it (LidarMTL)
 
 
 def curve(run_dir: Path) -> list[dict]:
@@ -90,7 +91,7 @@ def main(argv=None):
             continue
         b = max(r["curve"], key=lambda p: p["mAP_BEV"])
         lines.append(f"| {r['label']} | `{r['command']}` | {r['curve'][-1]['train_minutes']:.1f} | {b['epoch']} | "
-                     + " | ".join(f"{b[k]:.3f}" for k in KEYS) + " |")
+                     + " | ".join("-" if b[k] != b[k] else f"{b[k]:.3f}" for k in KEYS) + " |")
     (args.out / "detection.md").write_text("\n".join(lines) + "\n")
     import matplotlib
 
