@@ -14,11 +14,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mtlfw.backbones.base import BackboneSpec, Features
+from mtlfw.backbones.base import Features
 from mtlfw.backbones.bev2d import BEVBackbone2D
 from mtlfw.data.batch import Batch
 from mtlfw.heads.anchors import apply_direction, direction_target
-from mtlfw.heads.base import feat_channels
 from mtlfw.heads.detection import DEFAULT_SIZES, DetectionHead
 from mtlfw.registry import HEADS
 
@@ -106,14 +105,6 @@ class CenterDetectionHead(DetectionHead):
         self.reg_radius = int(reg_radius)
         self.setup_postprocess(self.point_cloud_range, score_threshold, nms_iou, max_peaks, max_boxes, center_margin,
                                {c: prior[c]["size"] for c in self.class_names}, size_factor)
-
-    @classmethod
-    def from_spec(cls, spec: BackboneSpec, **cfg) -> CenterDetectionHead:
-        if "in_channels" not in cfg:
-            cfg["in_channels"] = feat_channels(spec.bev)
-        if spec.bev_is_final:
-            cfg["bev_backbone"] = False
-        return cls(**cfg)
 
     def forward(self, features: Features) -> dict[str, Tensor]:
         x = self.shared(self.bev(features.bev))

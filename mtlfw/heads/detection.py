@@ -26,7 +26,6 @@ from mtlfw.heads.base import (
     Head,
     Headline,
     ReportTable,
-    feat_channels,
     fmt,
     sigmoid_focal_loss,
 )
@@ -47,6 +46,13 @@ class DetectionHead(Head):
     primary = "map_bev"
     headline = (Headline("map_bev", "mAP_BEV"), Headline("map_3d", "mAP_3D"), Headline("map_bev_loose", "mAP_BEV (loose IoU)"))
     class_names: tuple[str, ...] = ()
+
+    @classmethod
+    def from_spec(cls, spec: BackboneSpec, **cfg) -> DetectionHead:
+        """A BEV head on a backbone whose BEV map is final (PointPillars) gets no 2D BEV backbone."""
+        if cls.requires == "bev" and spec.bev_is_final:
+            cfg["bev_backbone"] = False  # the backbone already ends in its own 2D backbone
+        return super().from_spec(spec, **cfg)
 
     def setup_postprocess(self, point_cloud_range: Sequence[float] | None, score_threshold: float | Mapping[str, float],
                           nms_iou: float, pre_nms: int, max_boxes: int, center_margin: Sequence[float],
@@ -184,14 +190,6 @@ class AnchorDetectionHead(DetectionHead):
                                {c: anchors[c]["size"] for c in self.class_names}, size_factor)
         self.loss_weights = tuple(loss_weights)
         self._anchor_cache: dict = {}
-
-    @classmethod
-    def from_spec(cls, spec: BackboneSpec, **cfg) -> AnchorDetectionHead:
-        if "in_channels" not in cfg:
-            cfg["in_channels"] = feat_channels(spec.bev)
-        if spec.bev_is_final:
-            cfg["bev_backbone"] = False  # the backbone already ends in its own 2D backbone
-        return cls(**cfg)
 
     def anchors_for(self, bev_shape: tuple[int, int], device) -> tuple[Tensor, Tensor]:
         key = (bev_shape, str(device))
