@@ -16,6 +16,7 @@ import pytest
 import torch
 from conftest import REPO, app_env
 from conftest import run_app as _run
+from torch.utils._python_dispatch import TorchDispatchMode
 
 SMALL = ["data.train_frames=6", "data.val_frames=2", "data.beams=32", "data.voxel_size=[0.4,0.4,0.4]",
          "trainer.enable_progress_bar=false"]
@@ -301,3 +302,78 @@ def test_one_cycle_restored_into_a_longer_run_continues_on_the_longer_schedule()
         ref_opt.step()
         ref.step()
         assert longer.get_last_lr() == pytest.approx(ref.get_last_lr())
+
+
+def test_handing_voxel_predictions_to_points_has_a_bitwise_reproducible_backward():
+    """Many points share a voxel: a gather whose backward accumulates with float atomics
+    (``x[idx]`` on the CPU) gives a different gradient almost every call (measured 300 of 300)."""
+    from mtlfw.data.batch import Batch
+    from mtlfw.heads.base import to_points
+
+    g = torch.Generator().manual_seed(0)
+    n_vox, n_pts = 20000, 60000
+    p2v = torch.randint(-1, n_vox, (n_pts,), generator=g)
+    batch = Batch.__new__(Batch)
+    batch.point2voxel = p2v
+    vox = torch.randn(n_vox, 3, generator=g, requires_grad=True)
+    up = torch.randn(n_pts, 3, generator=g)
+    ref = None
+    for _ in range(30):
+        pts, has = to_points(vox, batch)
+        (grad,) = torch.autograd.grad(pts, vox, up)
+        ref = grad if ref is None else ref
+        assert torch.equal(grad, ref)
+    assert torch.equal(pts[has], vox.detach()[p2v[has]])
+
+
+class _SharedRowAccumulation(TorchDispatchMode):
+    """Records every accumulating index_put (the backward of ``x[idx]``) whose indices repeat:
+    on the CPU those adds race, so the sum's rounding depends on thread timing."""
+
+    def __init__(self):
+        super().__init__()
+        self.found = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func.__name__.startswith("index_put") and kwargs.get("accumulate", len(args) > 3 and args[3]):
+            idx = [i for i in args[1] if i is not None]
+            if idx and idx[0].dtype != torch.bool:
+                flat = torch.stack(torch.broadcast_tensors(*idx)).reshape(len(idx), -1)
+                if torch.unique(flat, dim=1).shape[1] != flat.shape[1]:
+                    self.found.append(tuple(args[0].shape))
+        return func(*args, **kwargs)
+
+
+@pytest.mark.parametrize("overrides", [["+task=all"], ["+task=lidarmtl"], ["+task=od_voxel"], ["+task=od", "model=pointpillars"]],
+                         ids=["all", "lidarmtl", "od_voxel", "pointpillars"])
+def test_no_training_step_accumulates_racily_into_shared_rows(overrides, cache_dir):
+    """Two runs of one config end bitwise equal only if no backward sums into one row from
+    several threads at once; checked op by op over a whole training step of each model."""
+    import lightning as L
+    from hydra import compose, initialize_config_module
+    from omegaconf import OmegaConf
+
+    from mtlfw.apps.common import MODEL_DATA_KEYS, build_datamodule, register_builtin
+    from mtlfw.lit import MultiTaskLitModule
+
+    register_builtin()
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        cfg = compose("train", overrides=[*overrides, "data.beams=32", "data.train_frames=2", "data.val_frames=1",
+                                          f"data.cache_dir={cache_dir}"])
+    L.seed_everything(0)
+    mc = OmegaConf.to_container(cfg.model, resolve=True)
+    mc["heads"] = OmegaConf.to_container(cfg.heads, resolve=True)
+    dc = OmegaConf.to_container(cfg.data, resolve=True)
+    module = MultiTaskLitModule(mc, OmegaConf.to_container(cfg.balancer, resolve=True), OmegaConf.to_container(cfg.optim, resolve=True),
+                                data_spec={k: dc[k] for k in MODEL_DATA_KEYS if k in dc})
+    dm = build_datamodule(cfg, module.model.label_names())
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    mode = _SharedRowAccumulation()
+    with mode:
+        parts = module.model.loss_parts(module.model(batch), batch)
+        total = module.balancer.combine({t: module.model.heads[t].total_loss(p) for t, p in parts.items()})
+        total.backward()
+    assert torch.isfinite(total)
+    assert mode.found == [], f"accumulating index_put with repeated indices into tensors of shapes {mode.found}"

@@ -159,7 +159,9 @@ def to_points(voxel_values: Tensor, batch: Batch) -> tuple[Tensor, Tensor]:
     has = p2v >= 0
     if voxel_values.shape[0] == 0:  # no point of the batch in range (or all NaN): nothing to hand back
         return voxel_values.new_zeros((p2v.shape[0], *voxel_values.shape[1:])), has
-    return voxel_values[p2v.clamp(min=0)], has
+    # index_select, not voxel_values[idx]: many points share a voxel, and the backward of
+    # advanced indexing accumulates with float atomics on the CPU (not reproducible)
+    return voxel_values.index_select(0, p2v.clamp(min=0)), has
 
 
 class PointHead(Head):

@@ -167,7 +167,8 @@ class CenterDetectionHead(DetectionHead):
             n = max(int(pos.sum()), 1)
             heat_l.append((pos_l + neg_l) / n)
             if cells.numel():
-                pred = reg[i].reshape(10, h * w)[:, cells].T
+                # neighbouring boxes may share cells: index_select keeps the backward reproducible
+                pred = reg[i].reshape(10, h * w).index_select(1, cells).T
                 reg_l.append(F.l1_loss(pred[:, :8], target, reduction="sum") / cells.numel())
                 dir_l.append(F.cross_entropy(pred[:, 8:], dirs, reduction="sum") / cells.numel())
         zero = reg.sum() * 0.0
