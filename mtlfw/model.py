@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import torch
 from torch import Tensor, nn
 
 from mtlfw.backbones.base import Backbone, BackboneSpec, Features
@@ -38,6 +39,18 @@ def build_backbone(cfg: Mapping[str, Any], needs: set[str]) -> Backbone:
         return factory.from_config(needs, **cfg)
     except TypeError as e:
         raise TypeError(f"building backbone {name!r} ({factory.__module__}.{factory.__qualname__}): {e}") from e
+
+
+def _to_fp32(out: Any) -> Any:
+    """Low-precision float tensors (bf16, fp16) in a head's output, nested in dicts, lists and
+    tuples, as fp32; everything else as it is."""
+    if isinstance(out, Tensor):
+        return out.float() if out.dtype in (torch.bfloat16, torch.float16) else out
+    if isinstance(out, dict):
+        return {k: _to_fp32(v) for k, v in out.items()}
+    if isinstance(out, (list, tuple)) and not hasattr(out, "_fields"):
+        return type(out)(_to_fp32(v) for v in out)
+    return out
 
 
 class MultiTaskModel(nn.Module):
@@ -83,7 +96,9 @@ class MultiTaskModel(nn.Module):
 
     def forward(self, batch: Batch) -> dict[str, Any]:
         feats: Features = self.backbone(batch)
-        return {t: h(feats) for t, h in self.heads.items()}
+        # under bf16 autocast the heads compute in bf16; what they hand on (to losses, metrics,
+        # decoding) is fp32
+        return {t: _to_fp32(h(feats)) for t, h in self.heads.items()}
 
     def loss_parts(self, outputs: Mapping[str, Any], batch: Batch) -> dict[str, dict[str, Tensor]]:
         """Per task, its loss parts, for the tasks whose labels exist in this batch (others are skipped)."""

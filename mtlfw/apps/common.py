@@ -91,6 +91,27 @@ def build_datamodule(cfg: DictConfig | dict, labels: Sequence[str] = ()):
 MODEL_DATA_KEYS = ("voxel_size", "point_cloud_range", "max_points_per_voxel", "class_map")
 
 
+#: inference precisions of evaluate / predict / the benchmarks, and Lightning's name for each
+PRECISIONS = {"fp32": "32-true", "bf16": "bf16-mixed"}
+
+
+def inference_precision(cfg: DictConfig | dict) -> str:
+    """``cfg.precision`` (fp32 or bf16; default fp32), checked."""
+    p = str(cfg.get("precision") or "fp32")
+    if p not in PRECISIONS:
+        raise SystemExit(f"precision={p!r}: expected one of {', '.join(PRECISIONS)} (bf16: autocast to bfloat16; "
+                         "outputs, losses and metrics stay fp32)")
+    return p
+
+
+def autocast(precision: str, device: Any = "cpu"):
+    """The autocast context of an inference precision (a no-op for fp32)."""
+    import torch
+
+    kind = device.type if hasattr(device, "type") else str(device)
+    return torch.autocast(kind, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
 def hydra_overrides() -> list[str]:
     try:
         from hydra.core.hydra_config import HydraConfig

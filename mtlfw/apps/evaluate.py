@@ -17,7 +17,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from mtlfw.apps.common import load_checkpoint, run_hydra
+from mtlfw.apps.common import PRECISIONS, inference_precision, load_checkpoint, run_hydra
 from mtlfw.heads.base import ReportTable
 
 
@@ -69,19 +69,21 @@ def print_tables(tables: list[ReportTable]) -> None:
 def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
     import lightning as L
 
+    precision = inference_precision(cfg)
     module, dm, ckpt = load_checkpoint(cfg, "evaluate")
     module.use_exact_metrics(bool(cfg.exact))
     print(f"evaluating {ckpt} on {dm.description}, voxel size {list(dm.voxel_size)}"
-          + (" (the checkpoint's)" if module.data_spec.get("voxel_size") is not None else ""))
+          + (" (the checkpoint's)" if module.data_spec.get("voxel_size") is not None else "") + f", {precision}")
     trainer = L.Trainer(accelerator=cfg.get("accelerator", "auto"), devices=1, logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False, inference_mode=False)
+                        enable_progress_bar=False, enable_model_summary=False, inference_mode=False,
+                        precision=PRECISIONS[precision])
     trainer.validate(module, datamodule=dm, verbose=False)
     results = {t: dict(module.task_metrics.get(t, {})) for t in module.model.heads}
     tables = build_tables(module.model.heads, results)
     print_tables(tables)
     out_dir = Path(cfg.out_dir) if cfg.get("out_dir") else ckpt.parent
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / f"{ckpt.stem}.eval.json").write_text(json.dumps({"checkpoint": str(ckpt), "results": results}, indent=2))
+    (out_dir / f"{ckpt.stem}.eval.json").write_text(json.dumps({"checkpoint": str(ckpt), "precision": precision, "results": results}, indent=2))
     (out_dir / f"{ckpt.stem}.eval.md").write_text(f"# Evaluation of {ckpt}\n\n" + to_markdown(tables))
     print(f"wrote {out_dir / (ckpt.stem + '.eval.json')} and .md")
     return results

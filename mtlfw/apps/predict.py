@@ -20,13 +20,14 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from mtlfw.apps.common import load_checkpoint, run_hydra
+from mtlfw.apps.common import autocast, inference_precision, load_checkpoint, run_hydra
 from mtlfw.viz import BoxLayer, render_bev
 
 
 def predict(cfg: DictConfig) -> Path:
     from mtlfw.data.batch import collate_frames
 
+    precision = inference_precision(cfg)
     module, dm, ckpt = load_checkpoint(cfg, "predict")
     out_dir = Path(cfg.out_dir) if cfg.get("out_dir") else ckpt.parent / "predictions"
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -36,7 +37,7 @@ def predict(cfg: DictConfig) -> Path:
     for i in range(n):
         frame = frames[i]
         batch = collate_frames([frame], dm.voxelizer)
-        with torch.no_grad():
+        with torch.no_grad(), autocast(precision):
             preds = module.model.predict(batch)
         arrays: dict[str, np.ndarray] = {"points": frame.points}
         record: dict = {"frame": i, "meta": {k: v for k, v in frame.meta.items() if isinstance(v, (int, float, str))}}

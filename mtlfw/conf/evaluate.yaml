@@ -8,6 +8,8 @@ ckpt: ???
 plugins: []
 # exact AP (every score kept); false bins the scores into 1001 levels
 exact: true
+# fp32, or bf16: autocast to bfloat16 (AMX sparse kernels on CPUs that have them); outputs stay fp32
+precision: fp32
 # where the JSON/markdown tables go; default: next to the checkpoint
 out_dir: null
 hydra:

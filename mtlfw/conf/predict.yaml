@@ -7,6 +7,8 @@ plugins: []
 out_dir: null  # default: <ckpt dir>/predictions
 max_frames: 8
 draw: true
+# fp32, or bf16: autocast to bfloat16 (AMX sparse kernels on CPUs that have them); outputs stay fp32
+precision: fp32
 hydra:
   job:
     chdir: false

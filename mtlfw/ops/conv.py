@@ -6,10 +6,16 @@ rows named by the kernel map (a zero row where there is none), lay them side by 
 so the gathered block stays small. The input gradient is the same primitive over the
 transposed table (a gather, never a scatter-add), so forward and backward are deterministic
 and run in parallel on any device torch supports.
+
+Precision follows the features: fp32 features give fp32 results (the native fp32 kernel on
+the CPU); bf16 features, or fp32 features under ``torch.autocast`` with bf16, compute in
+bf16 with fp32 accumulation (on a CPU with AMX, the native AMX kernel) and give bf16
+features. Weights stay fp32 parameters and their gradients are fp32.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any
 
@@ -19,6 +25,8 @@ from torch import Tensor, nn
 from mtlfw.ops import native
 from mtlfw.ops.kernel_map import KernelMap, _triple, build_conv_map, build_subm_map
 from mtlfw.ops.sparse_tensor import SparseTensor
+
+log = logging.getLogger(__name__)
 
 #: rows of the gathered (rows, K*C_in) block per GEMM; bounds memory and keeps it in cache
 CHUNK_ROWS = 4096
@@ -49,22 +57,77 @@ def _weight_grad(x: Tensor, table: Tensor, g: Tensor, chunk: int = CHUNK_ROWS) -
     return gw
 
 
+def _weight_grad_lowp(x: Tensor, table: Tensor, g: Tensor, chunk: int = CHUNK_ROWS) -> Tensor:
+    """:func:`_weight_grad` for bf16/fp16 inputs: low-precision products per chunk, summed in fp32."""
+    n_out, k = table.shape
+    xp = torch.cat([x, x.new_zeros(1, x.shape[1])], dim=0)
+    kc = k * x.shape[1]
+    gw = torch.zeros(kc, g.shape[1], dtype=torch.float32, device=x.device)
+    for s in range(0, n_out, chunk):
+        cols = xp.index_select(0, table[s : s + chunk].reshape(-1)).view(-1, kc)
+        gw += torch.mm(cols.t(), g[s : s + chunk]).float()
+    return gw
+
+
 def _use_native(x: Tensor) -> bool:
     return x.dtype == torch.float32 and native.usable(x)
 
 
+def _use_amx(x: Tensor, table: Tensor) -> bool:
+    return x.dtype == torch.bfloat16 and table.shape[1] <= 64 and native.usable_bf16(x)
+
+
+_said_slow_bf16 = False
+
+
+def _say_slow_bf16(x: Tensor, table: Tensor) -> None:
+    global _said_slow_bf16
+    if _said_slow_bf16 or x.device.type != "cpu" or x.dtype != torch.bfloat16:
+        return
+    _said_slow_bf16 = True
+    if table.shape[1] > 64:
+        why = f"kernels of {table.shape[1]} offsets (the AMX kernels take up to 64)"
+    elif native.get_lib() is None:
+        why = f"no native kernels ({native.build_error() or 'disabled by MTLFW_NATIVE=0'})"
+    else:
+        why = "this CPU has no AMX bf16 units (or the OS refused them)"
+    log.warning("bf16 sparse convolutions on the PyTorch path (index_select + bf16 matmul), slower than the AMX "
+                "kernels: %s", why)
+
+
 def _forward(x: Tensor, table: Tensor, w2: Tensor) -> Tensor:
+    """x @ w2 through the table; w2 in any float dtype, the result in x's dtype."""
+    w3 = w2.view(table.shape[1], x.shape[1], w2.shape[1])
     if _use_native(x):
-        return native.gather_gemm(x, table, w2.view(table.shape[1], x.shape[1], w2.shape[1]))
-    return _gemm_rows(x, table, w2)
+        return native.gather_gemm(x, table, w3.float())
+    if _use_amx(x, table):
+        return native.gather_gemm_bf16(x, table, w3)
+    _say_slow_bf16(x, table)
+    return _gemm_rows(x, table, w2.to(x.dtype))
+
+
+def autocast_dtype(device: torch.device) -> torch.dtype | None:
+    """The autocast dtype in force for ``device``'s type (None when autocast is off)."""
+    kind = device.type
+    try:
+        if torch.is_autocast_enabled(kind):
+            return torch.get_autocast_dtype(kind)
+    except TypeError:  # torch < 2.4: no per-device queries
+        if kind == "cpu" and torch.is_autocast_cpu_enabled():
+            return torch.get_autocast_cpu_dtype()
+        if kind == "cuda" and torch.is_autocast_enabled():
+            return torch.get_autocast_gpu_dtype()
+    return None
 
 
 class _GatherGemm(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, x: Tensor, w2: Tensor, kmap: KernelMap, transpose: bool) -> Tensor:
+        # the products run in x's precision; w2 keeps its own (fp32 parameters, fp32 gradients)
         ctx.save_for_backward(x, w2)
         ctx.kmap, ctx.transpose = kmap, transpose
-        return _forward(x, kmap.table_t if transpose else kmap.table, w2)
+        with torch.autocast(x.device.type, enabled=False):
+            return _forward(x, kmap.table_t if transpose else kmap.table, w2)
 
     @staticmethod
     def backward(ctx: Any, g: Tensor):  # type: ignore[override]
@@ -75,6 +138,7 @@ class _GatherGemm(torch.autograd.Function):
         gx = gw = None
         k = table.shape[1]
         cin, cout = x.shape[1], g.shape[1]
+        g = g.to(x.dtype)
         if ctx.needs_input_grad[0]:
             # dx[i] = sum_k g[table_t[i, k]] @ W_k^T
             w2t = w2.view(k, cin, cout).transpose(1, 2).reshape(k * cout, cin)
@@ -82,8 +146,13 @@ class _GatherGemm(torch.autograd.Function):
         if ctx.needs_input_grad[1]:
             if _use_native(x):
                 gw = native.gather_wgrad(x, table, g).view(k * cin, cout)
+            elif _use_amx(x, table):
+                gw = native.gather_wgrad_bf16(x, table, g).view(k * cin, cout)
+            elif x.dtype in (torch.bfloat16, torch.float16):
+                gw = _weight_grad_lowp(x, table, g)
             else:
                 gw = _weight_grad(x, table, g)
+            gw = gw.to(w2.dtype)
         return gx, gw, None, None
 
 
@@ -172,8 +241,14 @@ class _SparseConvBase(SparseModule):
 
     def _conv(self, x: SparseTensor, kmap: KernelMap, transpose: bool) -> SparseTensor:
         out_idx, out_shape = (kmap.in_indices, kmap.in_spatial_shape) if transpose else (kmap.out_indices, kmap.out_spatial_shape)
-        w2 = self.weight2d().to(x.features.dtype)
-        f = gather_gemm(x.features, w2, kmap, transpose=transpose)
+        feats = x.features
+        low = autocast_dtype(feats.device)
+        if low is not None and feats.dtype == torch.float32:
+            feats = feats.to(low)
+        w2 = self.weight2d()
+        if feats.dtype in (torch.float32, torch.float64):  # bf16/fp16 features keep fp32 weights (and gradients)
+            w2 = w2.to(feats.dtype)
+        f = gather_gemm(feats, w2, kmap, transpose=transpose)
         if self.bias is not None:
             f = f + self.bias.to(f.dtype)
         return SparseTensor(f, out_idx, out_shape, x.batch_size, x.indice_dict, validate=False)

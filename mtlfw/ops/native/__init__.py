@@ -25,7 +25,7 @@ import torch
 
 log = logging.getLogger(__name__)
 
-_SRCS = [Path(__file__).with_name(n) for n in ("gather_gemm.c", "kernel_map.c")]
+_SRCS = [Path(__file__).with_name(n) for n in ("gather_gemm.c", "kernel_map.c", "amx_bf16.c")]
 _FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-pthread"]
 if platform.machine().lower() in ("x86_64", "amd64"):
     # GCC defaults to 256-bit vectors on AVX-512 parts; the kernels are FMA-bound, so ask for 512
@@ -74,6 +74,14 @@ def _build() -> ctypes.CDLL:
     lib.mtlfw_gather_wgrad.restype = None
     lib.mtlfw_threads_used.argtypes = [ctypes.c_int, i64]
     lib.mtlfw_threads_used.restype = ctypes.c_int
+    lib.mtlfw_amx_available.argtypes = []
+    lib.mtlfw_amx_available.restype = ctypes.c_int
+    lib.mtlfw_amx_threads_used.argtypes = [ctypes.c_int, i64]
+    lib.mtlfw_amx_threads_used.restype = ctypes.c_int
+    lib.mtlfw_gather_gemm_bf16.argtypes = [p, i64, i64, p, i64, i64, p, i64, i64, i64, p, ctypes.c_int, ctypes.c_int]
+    lib.mtlfw_gather_gemm_bf16.restype = ctypes.c_int
+    lib.mtlfw_gather_wgrad_bf16.argtypes = [p, i64, i64, p, i64, i64, p, i64, i64, i64, p, ctypes.c_int]
+    lib.mtlfw_gather_wgrad_bf16.restype = ctypes.c_int
     lib.mtlfw_subm_table.argtypes = [p, i64, p, p, p, p, ctypes.c_int]
     lib.mtlfw_subm_table.restype = ctypes.c_int
     lib.mtlfw_conv_table.argtypes = [p, i64, p, p, p, p, p, p, p]
@@ -148,6 +156,71 @@ def gather_wgrad(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor) -> torch
     lib.mtlfw_gather_wgrad(_ptr(x), x.shape[0], x.shape[1], _ptr(table), n_out, k, _ptr(g), g.shape[1], _ptr(bufs),
                            torch.get_num_threads())
     return bufs.sum(0) if nt > 1 else bufs[0]
+
+
+def amx_available() -> bool:
+    """True when the library was built with AMX and the kernel grants this process the tile state."""
+    lib = get_lib()
+    return lib is not None and bool(lib.mtlfw_amx_available())
+
+
+def usable_bf16(*tensors: torch.Tensor) -> bool:
+    """True when the AMX bf16 kernels can serve these (CPU) tensors."""
+    return all(t.device.type == "cpu" for t in tensors) and amx_available()
+
+
+def _round_up(v: int, m: int) -> int:
+    return (v + m - 1) // m * m
+
+
+def pack_weight_bf16(w3: torch.Tensor) -> tuple[torch.Tensor, int, int]:
+    """(K, C_in, C_out) -> the AMX B-tile layout of the (K*C_in, C_out) matrix, zero-padded to
+    (KCp, COp) (multiples of 32 and 16): [KCp/32][COp/16][16][16][2] bf16; returns it, KCp, COp."""
+    k, cin, cout = w3.shape
+    kcp, cop = _round_up(k * cin, 32), _round_up(cout, 16)
+    w2 = w3.detach().reshape(k * cin, cout).to(torch.bfloat16)
+    if (kcp, cop) != (k * cin, cout):
+        w2 = torch.nn.functional.pad(w2, (0, cop - cout, 0, kcp - k * cin))
+    packed = w2.view(kcp // 32, 16, 2, cop // 16, 16).permute(0, 3, 1, 4, 2).contiguous()
+    return packed, kcp, cop
+
+
+def gather_gemm_bf16(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, out_dtype=torch.bfloat16) -> torch.Tensor:
+    """bf16 ``gather_gemm`` on AMX with fp32 accumulation: x (N_in, C_in) bf16, table (N_out, K)
+    i64, w3 (K, C_in, C_out) any float dtype (rounded to bf16); out bf16 or fp32."""
+    lib = get_lib()
+    assert lib is not None
+    x = x.to(torch.bfloat16).contiguous()
+    table = table.contiguous()
+    packed, kcp, cop = pack_weight_bf16(w3)
+    n_out, k = table.shape
+    cout = w3.shape[2]
+    out = torch.empty(n_out, cout, dtype=out_dtype)
+    rc = lib.mtlfw_gather_gemm_bf16(_ptr(x), x.shape[0], x.shape[1], _ptr(table), n_out, k, _ptr(packed), cout, kcp, cop,
+                                    _ptr(out), int(out_dtype == torch.float32), torch.get_num_threads())
+    if rc != 0:
+        raise RuntimeError("mtlfw AMX bf16 gather-GEMM failed (tile state refused or out of memory)")
+    return out
+
+
+def gather_wgrad_bf16(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """gw[k] = sum_j x[table[j, k]]^T g[j] on AMX (bf16 products, fp32 sums); returns (K, C_in, C_out) fp32."""
+    lib = get_lib()
+    assert lib is not None
+    x = x.to(torch.bfloat16).contiguous()
+    g = g.to(torch.bfloat16).contiguous()
+    table = table.contiguous()
+    n_out, k = table.shape
+    cin, cout = x.shape[1], g.shape[1]
+    kcp, cop = _round_up(k * cin, 32), _round_up(cout, 16)
+    nt = lib.mtlfw_amx_threads_used(torch.get_num_threads(), n_out)
+    bufs = torch.zeros(nt, cop, kcp)  # transposed: (C_out, K*C_in) per thread
+    rc = lib.mtlfw_gather_wgrad_bf16(_ptr(x), x.shape[0], cin, _ptr(table), n_out, k, _ptr(g), cout, kcp, cop, _ptr(bufs),
+                                     torch.get_num_threads())
+    if rc != 0:
+        raise RuntimeError("mtlfw AMX bf16 weight gradient failed (tile state refused or out of memory)")
+    gw = bufs.sum(0) if nt > 1 else bufs[0]
+    return gw[:cout, : k * cin].t().reshape(k, cin, cout)
 
 
 def _i64(vals) -> torch.Tensor:

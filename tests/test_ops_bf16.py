@@ -1,0 +1,169 @@
+"""bf16 sparse convolutions: against an fp64 reference within a stated bf16 tolerance
+(forward, input and weight gradients), the AMX kernels against the PyTorch bf16 path,
+reproducibility, autocast, and a small network whose bf16 loss curve follows fp32's."""
+
+import contextlib
+
+import pytest
+import torch
+from ops_helpers import random_sites
+
+import mtlfw.ops.conv as conv_mod
+from mtlfw import ops
+from mtlfw.ops import native
+
+#: bf16 keeps 8 significant bits: inputs and weights are rounded by up to 2^-9 relative and
+#: the output once more; products are summed in fp32. Over 27 * C_in terms of random sign
+#: the error of a result stays within 1.5 % of the largest |result| (measured: 0.3-0.6 %,
+#: forward, input and weight gradients).
+BF16_TOL = 0.015
+
+needs_amx = pytest.mark.skipif(not native.amx_available(), reason="no AMX bf16 on this CPU (or no C compiler)")
+
+
+def _rel(a, b):
+    return ((a.double() - b.double()).abs().max() / b.double().abs().max().clamp(min=1e-12)).item()
+
+
+@contextlib.contextmanager
+def _torch_path():
+    """The pure-PyTorch bf16 path (index_select + bf16 matmul), with the AMX kernels off."""
+    orig = conv_mod._use_amx
+    conv_mod._use_amx = lambda x, table: False
+    try:
+        yield
+    finally:
+        conv_mod._use_amx = orig
+
+
+def _net(cin=4):
+    return ops.SparseSequential(
+        ops.SubMConv3d(cin, 16, 3, indice_key="s1"),
+        ops.SparseConv3d(16, 32, 3, 2, 1, indice_key="d1"),
+        ops.SubMConv3d(32, 32, 3, indice_key="s2"),
+        ops.SparseInverseConv3d(32, 16, 3, indice_key="d1"),
+    )
+
+
+def _run(net, feats, idx, shape, dtype, g_out=None):
+    """Forward in ``dtype`` (under autocast for bf16), backward of sum(out * g_out): (out, dx, dW...)."""
+    x = feats.clone().to(torch.float64 if dtype == torch.float64 else torch.float32).requires_grad_(True)
+    net.zero_grad(set_to_none=True)
+    ctx = torch.autocast("cpu", dtype=torch.bfloat16) if dtype == torch.bfloat16 else contextlib.nullcontext()
+    with ctx:
+        y = net(ops.SparseTensor(x, idx, shape, 2))
+    out = y.features
+    g_out = torch.randn(out.shape, generator=torch.Generator().manual_seed(1)) if g_out is None else g_out
+    (out.double() * g_out.double()).sum().backward()
+    return out, x.grad, [p.grad.clone() for p in net.parameters() if p.dim() > 1], g_out
+
+
+@pytest.mark.parametrize("path", ["native", "torch"])
+def test_bf16_sparse_convs_match_fp64_within_the_bf16_tolerance(path):
+    if path == "native" and not native.amx_available():
+        pytest.skip("no AMX bf16 on this CPU")
+    shape = (12, 40, 40)
+    idx = random_sites(3000, shape, 2, torch.Generator().manual_seed(0))
+    feats = torch.randn(idx.shape[0], 4, generator=torch.Generator().manual_seed(2))
+    net = _net()
+    ref_out, ref_dx, ref_dw, g = _run(net.double(), feats, idx, shape, torch.float64)
+    net = net.float()
+    with _torch_path() if path == "torch" else contextlib.nullcontext():
+        out, dx, dw, _ = _run(net, feats, idx, shape, torch.bfloat16, g)
+    assert out.dtype == torch.bfloat16 and dx.dtype == torch.float32
+    assert all(w.dtype == torch.float32 for w in dw)  # fp32 parameters get fp32 gradients
+    assert _rel(out, ref_out) < BF16_TOL
+    assert _rel(dx, ref_dx) < BF16_TOL
+    for a, b in zip(dw, ref_dw):
+        assert _rel(a, b) < BF16_TOL
+    # and bf16 is not secretly fp32: the error is of bf16's size, not fp32's
+    assert _rel(out, ref_out) > 1e-4
+
+
+@needs_amx
+@pytest.mark.parametrize("cin,cout,k", [(4, 16, 3), (16, 16, 3), (32, 64, 3), (64, 64, 3), (64, 128, 3), (16, 24, 1), (8, 8, (3, 1, 1))])
+def test_amx_kernels_equal_the_torch_bf16_path(cin, cout, k):
+    """Same bf16 inputs, fp32 sums in both: the results differ by the order of the fp32 sums only."""
+    shape = (10, 30, 30)
+    idx = random_sites(2500, shape, 2, torch.Generator().manual_seed(3))
+    x = torch.randn(idx.shape[0], cin, generator=torch.Generator().manual_seed(4)).bfloat16()
+    layer = ops.SubMConv3d(cin, cout, k, bias=False)
+    km = ops.build_subm_map(idx, shape, layer.kernel_size)
+    w2 = layer.weight2d().detach()
+    g = torch.randn(idx.shape[0], cout, generator=torch.Generator().manual_seed(5)).bfloat16()
+    amx = native.gather_gemm_bf16(x, km.table, w2.view(-1, cin, cout), torch.float32)
+    ref = conv_mod._gemm_rows(x.float(), km.table, w2.bfloat16().float())
+    assert _rel(amx, ref) < 1e-5
+    gw = native.gather_wgrad_bf16(x, km.table, g).view(-1, cout)
+    gw_ref = conv_mod._weight_grad(x.float(), km.table, g.float())
+    assert _rel(gw, gw_ref) < 1e-5
+    # bf16 output: the same fp32 sums, rounded once to nearest even
+    out = native.gather_gemm_bf16(x, km.table, w2.view(-1, cin, cout))
+    assert torch.equal(out, amx.bfloat16())
+
+
+@needs_amx
+def test_amx_kernels_are_bitwise_reproducible_and_the_forward_independent_of_threads():
+    shape = (10, 60, 60)
+    idx = random_sites(20000, shape, 2, torch.Generator().manual_seed(6))
+    x = torch.randn(idx.shape[0], 32, generator=torch.Generator().manual_seed(7)).bfloat16()
+    w = torch.randn(27, 32, 32)
+    g = torch.randn(idx.shape[0], 32).bfloat16()
+    table = ops.build_subm_map(idx, shape, (3, 3, 3)).table
+    n = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = native.gather_gemm_bf16(x, table, w)
+        torch.set_num_threads(max(2, n))
+        outs = [native.gather_gemm_bf16(x, table, w) for _ in range(3)]
+        gws = [native.gather_wgrad_bf16(x, table, g) for _ in range(3)]
+    finally:
+        torch.set_num_threads(n)
+    assert all(torch.equal(o, one) for o in outs)
+    assert all(torch.equal(gw, gws[0]) for gw in gws)
+
+
+def test_bf16_training_follows_the_fp32_loss_curve():
+    """A small sparse network fitted to a fixed target: 40 Adam steps in fp32 and under bf16
+    autocast from the same start. Band: every step's bf16 loss within 10 % of fp32's, and both
+    fall below a quarter of the start (measured: within 0.7 %, 0.50 -> 0.038)."""
+    shape = (12, 40, 40)
+    idx = random_sites(3000, shape, 2, torch.Generator().manual_seed(8))
+    feats = torch.randn(idx.shape[0], 4, generator=torch.Generator().manual_seed(9))
+    target = torch.sin(idx[:, 1:].float().sum(1, keepdim=True) / 3).expand(-1, 16)
+
+    def curve(bf16):
+        torch.manual_seed(0)
+        net = _net()
+        opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+        losses = []
+        for _ in range(40):
+            opt.zero_grad()
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                y = net(ops.SparseTensor(feats, idx, shape, 2)).features
+            loss = torch.nn.functional.mse_loss(y.float(), target)
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        return losses
+
+    fp32, bf16 = curve(False), curve(True)
+    assert fp32[-1] < 0.25 * fp32[0] and bf16[-1] < 0.25 * bf16[0], (fp32, bf16)
+    for a, b in zip(fp32, bf16):
+        assert abs(a - b) <= 0.10 * a, (fp32, bf16)
+
+
+def test_bf16_without_the_amx_kernels_still_runs_and_says_so_once(monkeypatch, caplog):
+    import logging
+
+    monkeypatch.setattr(native, "usable_bf16", lambda *t: False)
+    monkeypatch.setattr(conv_mod, "_said_slow_bf16", False)
+    shape = (8, 20, 20)
+    idx = random_sites(500, shape, 2, torch.Generator().manual_seed(10))
+    net = _net()
+    with caplog.at_level(logging.WARNING, logger="mtlfw.ops.conv"):
+        for _ in range(2):
+            out, dx, _dw, _ = _run(net, torch.randn(idx.shape[0], 4), idx, shape, torch.bfloat16)
+    said = [r.getMessage() for r in caplog.records if "bf16 sparse convolutions" in r.getMessage()]
+    assert len(said) == 1 and "AMX" in said[0], said
+    assert out.dtype == torch.bfloat16 and torch.isfinite(dx).all()
