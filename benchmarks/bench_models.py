@@ -1,13 +1,23 @@
-"""Model benchmark: parameters, inference and training-step time of every detection model.
+"""Model benchmark: parameters, GFLOP, and fp32 vs bf16 inference and training-step time.
 
     python benchmarks/bench_models.py            # all models, 5 repetitions
-    python benchmarks/bench_models.py --reps 3
+    python benchmarks/bench_models.py --reps 3 --models LidarMTL
 
 Each model is composed from the Hydra configs exactly as ``python -m mtlfw.train`` would build
 it and run on the first held-out synthetic frame (64 beams, front view, batch 1) voxelized at
 the model's voxel size. Inference = eval-mode forward + decoding (NMS included); training step
-= forward, losses, backward and an Adam step. Times are medians after one warm-up run.
-Writes benchmarks/results/models.json and models.md and prints the markdown table.
+= forward, losses, backward and an Adam step; bf16 = the same under ``torch.autocast`` with
+bfloat16 (what ``trainer.precision=bf16-mixed`` and ``precision=bf16`` run). Times are
+medians of interleaved repetitions (fp32, bf16, fp32, ...) after one warm-up run, so machine
+noise hits both alike.
+
+GFLOP per frame counts the useful multiply-adds (x2) of every layer: sparse convolutions by
+their valid (output, input) pairs, dense convolutions and linear layers by their shapes,
+per stage (the backbone, each head). The achieved GFLOP/s of each stage (its FLOPs over its
+own inference time) stands beside the matmul peak measured in the same run (4096^3, fp32
+and bf16), so the distance to the machine's limit is on the page.
+
+Writes benchmarks/results/models.json and models.md and prints the markdown tables.
 """
 
 from __future__ import annotations
@@ -15,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import statistics
 import sys
 import tempfile
 import time
@@ -43,6 +54,108 @@ def warm_median_time(fn, reps: int) -> float:
     return median_time(fn, reps)
 
 
+def interleaved_medians(fns: dict, reps: int) -> dict:
+    """Median seconds of each function, run in turn (a, b, a, b, ...) after one warm-up each."""
+    for f in fns.values():
+        f()
+    times = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def matmul_peak(reps: int = 5) -> dict:
+    """GFLOP/s of a 4096^3 matmul in fp32 and bf16 on this machine, now."""
+    out = {}
+    for name, dt in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        a, b = torch.randn(4096, 4096, dtype=dt), torch.randn(4096, 4096, dtype=dt)
+        t = warm_median_time(lambda a=a, b=b: torch.mm(a, b), reps)
+        out[name] = 2 * 4096**3 / t / 1e9
+    return out
+
+
+def _stage(name: str) -> str:
+    parts = name.split(".")
+    return "backbone" if parts[0] == "backbone" else f"head {parts[1]}" if parts[0] == "heads" and len(parts) > 1 else parts[0]
+
+
+def count_gflop(model, batch) -> dict[str, float]:
+    """Useful GFLOP of one eval forward, per stage: sparse convolutions count 2 * C_in * C_out per
+    valid (output, input) pair of their kernel map; Conv2d / ConvTranspose2d / Linear by shape."""
+    import mtlfw.ops.conv as conv_mod
+    from mtlfw import ops
+
+    flops: dict[str, float] = {}
+    current = [None]
+    hooks = []
+
+    def pre(name):
+        def hook(mod, args):
+            current[0] = name
+        return hook
+
+    def dense(name):
+        def hook(mod, args, out):
+            st = _stage(name)
+            if isinstance(mod, torch.nn.Conv2d):
+                f = 2 * out.numel() * mod.in_channels // mod.groups * mod.kernel_size[0] * mod.kernel_size[1]
+            elif isinstance(mod, torch.nn.ConvTranspose2d):
+                f = 2 * args[0].numel() * mod.out_channels // mod.groups * mod.kernel_size[0] * mod.kernel_size[1]
+            else:  # Linear
+                f = 2 * out.numel() * mod.in_features
+            flops[st] = flops.get(st, 0.0) + f / 1e9
+        return hook
+
+    for name, mod in model.named_modules():
+        if isinstance(mod, (ops.SubMConv3d, ops.SparseConv3d, ops.SparseInverseConv3d)):
+            hooks.append(mod.register_forward_pre_hook(pre(name)))
+        elif isinstance(mod, (torch.nn.Conv2d, torch.nn.ConvTranspose2d, torch.nn.Linear)):
+            hooks.append(mod.register_forward_hook(dense(name)))
+    orig = conv_mod.gather_gemm
+
+    def counting(x, w2, kmap, transpose=False):
+        table = kmap.table_t if transpose else kmap.table
+        n_in = kmap.out_indices.shape[0] if transpose else kmap.in_indices.shape[0]
+        valid = int((table < n_in).sum())
+        st = _stage(current[0] or "backbone")
+        flops[st] = flops.get(st, 0.0) + 2 * valid * x.shape[1] * w2.shape[1] / 1e9
+        return orig(x, w2, kmap, transpose)
+
+    conv_mod.gather_gemm = counting
+    try:
+        model.eval()
+        with torch.enable_grad():  # autograd on: no BN folding, every convolution goes through gather_gemm
+            model(batch)
+    finally:
+        conv_mod.gather_gemm = orig
+        for h in hooks:
+            h.remove()
+    return flops
+
+
+def stage_times(model, batch, bf16: bool, reps: int) -> dict[str, float]:
+    """Median ms of each stage (backbone, each head) in an eval forward."""
+    spans: dict[str, list[float]] = {}
+    t0: dict[str, float] = {}
+    hooks = []
+    stages = [("backbone", model.backbone)] + [(f"head {t}", h) for t, h in model.heads.items()]
+    for st, mod in stages:
+        hooks.append(mod.register_forward_pre_hook(lambda m, a, st=st: t0.__setitem__(st, time.perf_counter())))
+        hooks.append(mod.register_forward_hook(lambda m, a, o, st=st: spans.setdefault(st, []).append(time.perf_counter() - t0[st])))
+    model.eval()
+    try:
+        for _ in range(reps + 1):
+            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                model(batch)
+    finally:
+        for h in hooks:
+            h.remove()
+    return {st: 1e3 * statistics.median(v[1:]) for st, v in spans.items()}
+
+
 def bench(name: str, overrides: list[str], reps: int, cache_dir: str) -> dict:
     from hydra import compose, initialize_config_module
     from omegaconf import OmegaConf
@@ -61,30 +174,53 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str) -> dict:
     model = MultiTaskModel(OmegaConf.to_container(cfg.model.backbone, resolve=True), OmegaConf.to_container(cfg.heads, resolve=True))
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
 
-    def infer():
+    def infer(bf16):
         model.eval()
-        with torch.no_grad():
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             model.predict(batch)
 
-    def train_step():
+    def train_step(bf16):
         model.train()
-        loss = sum(model.losses(model(batch), batch).values())
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss = sum(model.losses(model(batch), batch).values())
         opt.zero_grad()
         loss.backward()
         opt.step()
 
+    inf = interleaved_medians({"fp32": lambda: infer(False), "bf16": lambda: infer(True)}, reps)
+    trn = interleaved_medians({"fp32": lambda: train_step(False), "bf16": lambda: train_step(True)}, reps)
+    gflop = count_gflop(model, batch)
     return {
         "model": name, "overrides": overrides, "parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
         "voxels": int(batch.voxels.features.shape[0]), "points": int(batch.points.shape[0]),
-        "inference_ms": 1e3 * warm_median_time(infer, reps), "train_step_ms": 1e3 * warm_median_time(train_step, reps),
+        "inference_ms": 1e3 * inf["fp32"], "inference_bf16_ms": 1e3 * inf["bf16"],
+        "train_step_ms": 1e3 * trn["fp32"], "train_step_bf16_ms": 1e3 * trn["bf16"],
+        "gflop": gflop, "stage_ms": {"fp32": stage_times(model, batch, False, reps), "bf16": stage_times(model, batch, True, reps)},
     }
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| model | parameters | voxels | inference | training step |", "|---|---|---|---|---|"]
+    lines = [("| model | parameters | voxels | GFLOP/frame | inference fp32 | inference bf16 | fp32/bf16 | "
+              "training step fp32 | training step bf16 | fp32/bf16 |"), "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['model']} | {r['parameters']:,} | {r['voxels']:,} | {r['inference_ms']:.0f} ms | "
-                     f"{r['train_step_ms']:.0f} ms |")
+        lines.append(f"| {r['model']} | {r['parameters']:,} | {r['voxels']:,} | {sum(r['gflop'].values()):.1f} | "
+                     f"{r['inference_ms']:.0f} ms | {r['inference_bf16_ms']:.0f} ms | "
+                     f"{r['inference_ms'] / r['inference_bf16_ms']:.2f}x | {r['train_step_ms']:.0f} ms | "
+                     f"{r['train_step_bf16_ms']:.0f} ms | {r['train_step_ms'] / r['train_step_bf16_ms']:.2f}x |")
+    return "\n".join(lines)
+
+
+def stage_table(rows: list[dict], peak: dict) -> str:
+    lines = [f"Matmul peak measured in this run (4096^3): fp32 {peak['fp32']:.0f} GFLOP/s, bf16 {peak['bf16']:.0f} GFLOP/s.",
+             "", "| model | stage | GFLOP | fp32 ms | fp32 GFLOP/s (% of peak) | bf16 ms | bf16 GFLOP/s (% of peak) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        for st, ms32 in r["stage_ms"]["fp32"].items():
+            g = r["gflop"].get(st, 0.0)
+            ms16 = r["stage_ms"]["bf16"].get(st, float("nan"))
+            a32, a16 = g / (ms32 / 1e3), g / (ms16 / 1e3)
+            lines.append(f"| {r['model']} | {st} | {g:.2f} | {ms32:.1f} | {a32:.0f} ({100 * a32 / peak['fp32']:.0f} %) | "
+                         f"{ms16:.1f} | {a16:.0f} ({100 * a16 / peak['bf16']:.0f} %) |")
     return "\n".join(lines)
 
 
@@ -93,18 +229,25 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--cache-dir", default=None, help="synthetic frame cache (default: a temporary folder)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
+    ap.add_argument("--models", nargs="*", default=None, help="only the models whose name contains one of these")
     args = ap.parse_args(argv)
+    from mtlfw.ops import native
+
+    models = {k: v for k, v in MODELS.items() if not args.models or any(m in k for m in args.models)}
+    peak = matmul_peak()
     with tempfile.TemporaryDirectory() as tmp:
         rows = []
-        for name, ov in MODELS.items():
+        for name, ov in models.items():
             rows.append(bench(name, ov, args.reps, args.cache_dir or tmp))
             print(f"done: {name}", flush=True)
     meta = {"torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.machine(),
-            "reps": args.reps, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            "amx_bf16_kernels": native.amx_available(), "reps": args.reps, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "matmul_peak_gflops": peak}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "models.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
-    md = table(rows)
-    (args.out / "models.md").write_text(f"# Detection models: parameters and CPU speed\n\n{json.dumps(meta)}\n\n{md}\n")
+    md = table(rows) + "\n\n## GFLOP and achieved GFLOP/s per stage (inference forward)\n\n" + stage_table(rows, peak)
+    (args.out / "models.md").write_text(f"# Detection models: parameters, GFLOP and CPU speed, fp32 and bf16\n\n"
+                                        f"{json.dumps(meta)}\n\n{md}\n")
     print(md)
 
 

@@ -9,6 +9,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from mtlfw.ops.conv import autocast_dtype
+
 
 def _conv_bn(cin: int, cout: int, stride: int = 1, momentum: float = 0.1) -> list[nn.Module]:
     return [nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False), nn.BatchNorm2d(cout, eps=1e-3, momentum=momentum),
@@ -48,6 +50,9 @@ class BEVBackbone2D(nn.Module):
                 f"BEV map of size {h}x{w} is not divisible by the 2D backbone's stride {self.total_stride}; choose a "
                 "point-cloud range and voxel size whose BEV grid (after the 3D encoder's stride) is a multiple of it"
             )
+        if x.device.type == "cpu" and autocast_dtype(x.device) == torch.bfloat16:
+            # oneDNN's bf16 convolutions run fastest on NHWC (channels_last) maps
+            x = x.contiguous(memory_format=torch.channels_last)
         ups = []
         for block, deblock in zip(self.blocks, self.deblocks):
             x = block(x)

@@ -9,6 +9,7 @@ from torch import nn
 
 from mtlfw import ops
 from mtlfw.backbones.base import Backbone, BackboneSpec, Features, FeatureSpec
+from mtlfw.ops.conv import foldable_bn
 from mtlfw.registry import BACKBONES
 
 BN_EPS = 1e-3
@@ -56,6 +57,9 @@ class SparseBasicBlock(nn.Module):
         self.bn2 = nn.BatchNorm1d(channels, eps=BN_EPS, momentum=bn_momentum)
 
     def forward(self, x):
+        if foldable_bn(self.bn1) is not None and hasattr(self.conv1, "forward_fused"):  # inference: BN folded, ReLU fused
+            out = self.conv2.forward_fused(self.conv1.forward_fused(x, self.bn1, True), self.bn2, False)
+            return out.replace_feature(torch.relu_(out.features + x.features))
         out = self.conv1(x)
         out = out.replace_feature(torch.relu(self.bn1(out.features)))
         out = self.conv2(out)
@@ -77,8 +81,7 @@ class _UpBlock(nn.Module):
         x_trans = self.lateral(lateral)
         cat = torch.cat([bottom.features, x_trans.features], dim=1)
         x_m = self.merge(x_trans.replace_feature(cat))
-        n, c = cat.shape
-        reduced = cat.view(n, c // 2, 2).sum(dim=2)  # channel reduction: pairs of channels summed
+        reduced = cat[:, 0::2] + cat[:, 1::2]  # channel reduction: pairs of channels summed
         return self.up(x_m.replace_feature(x_m.features + reduced))
 
 

@@ -168,6 +168,44 @@ def gather_gemm(x: Tensor, weight2d: Tensor, kmap: KernelMap, transpose: bool = 
     return _GatherGemm.apply(x, weight2d, kmap, transpose)
 
 
+def foldable_bn(m: Any) -> nn.BatchNorm1d | None:
+    """``m``'s BatchNorm1d when it can be folded into the convolution before it: eval mode with
+    running statistics, and no autograd recording (inference); else None."""
+    bn = m.bn if isinstance(m, SparseBatchNorm) else m
+    if type(bn) is not nn.BatchNorm1d or bn.training or torch.is_grad_enabled() or bn.running_var is None:
+        return None
+    return bn
+
+
+def _fold(w2: Tensor, bias: Tensor | None, bn: nn.BatchNorm1d | None, dt: torch.dtype) -> tuple[Tensor, Tensor | None]:
+    """(w2 * scale, shift) of ``bn(x @ w2 + bias)`` with eval-mode ``bn``, in ``dt``."""
+    w2 = w2.detach().to(dt)
+    shift = bias.detach().to(dt) if bias is not None else None
+    if bn is not None:
+        scale = torch.rsqrt(bn.running_var.to(dt) + bn.eps)
+        beta = -bn.running_mean.to(dt) * scale
+        if bn.affine:
+            g, b = bn.weight.detach().to(dt), bn.bias.detach().to(dt)
+            scale, beta = scale * g, beta * g + b
+        shift = beta if shift is None else shift * scale + beta
+        w2 = w2 * scale
+    return w2, shift
+
+
+def _fused_forward(x: Tensor, table: Tensor, w2: Tensor, shift: Tensor | None, relu: bool, packed=None) -> Tensor:
+    """relu?(x @ w2 + shift) through the table (w2, shift: a convolution with its BN folded in)."""
+    w3 = w2.view(table.shape[1], x.shape[1], w2.shape[1])
+    if _use_native(x):
+        return native.gather_gemm(x, table, w3, bias=shift, relu=relu)
+    if _use_amx(x, table):
+        return native.gather_gemm_bf16(x, table, w3, bias=shift, relu=relu, packed=packed)
+    _say_slow_bf16(x, table)
+    f = _gemm_rows(x, table, w2.to(x.dtype))
+    if shift is not None:
+        f = f + shift.to(f.dtype)
+    return torch.relu_(f) if relu else f
+
+
 class SparseModule(nn.Module):
     """Marker base class: modules that take and return a :class:`SparseTensor`."""
 
@@ -239,12 +277,17 @@ class _SparseConvBase(SparseModule):
                 f"got features of shape {tuple(x.features.shape)}"
             )
 
-    def _conv(self, x: SparseTensor, kmap: KernelMap, transpose: bool) -> SparseTensor:
+    def _conv(self, x: SparseTensor, kmap: KernelMap, transpose: bool, bn: nn.BatchNorm1d | None = None,
+              relu: bool = False) -> SparseTensor:
         out_idx, out_shape = (kmap.in_indices, kmap.in_spatial_shape) if transpose else (kmap.out_indices, kmap.out_spatial_shape)
         feats = x.features
         low = autocast_dtype(feats.device)
         if low is not None and feats.dtype == torch.float32:
             feats = feats.to(low)
+        if bn is not None or relu:
+            w2, shift, packed = self._folded(bn, feats.dtype)
+            f = _fused_forward(feats, kmap.table_t if transpose else kmap.table, w2, shift, relu, packed)
+            return SparseTensor(f, out_idx, out_shape, x.batch_size, x.indice_dict, validate=False)
         w2 = self.weight2d()
         if feats.dtype in (torch.float32, torch.float64):  # bf16/fp16 features keep fp32 weights (and gradients)
             w2 = w2.to(feats.dtype)
@@ -252,6 +295,36 @@ class _SparseConvBase(SparseModule):
         if self.bias is not None:
             f = f + self.bias.to(f.dtype)
         return SparseTensor(f, out_idx, out_shape, x.batch_size, x.indice_dict, validate=False)
+
+    def _folded(self, bn: nn.BatchNorm1d | None, dtype: torch.dtype):
+        """The weight with ``bn`` folded in, its shift, and (for bf16) the AMX-packed weight;
+        kept until a parameter or a running statistic changes (tensor version counters)."""
+        dt = torch.float64 if dtype == torch.float64 else torch.float32
+        tensors = [self.weight, self.bias] + ([bn.weight, bn.bias, bn.running_mean, bn.running_var] if bn is not None else [])
+        key = (dt, dtype == torch.bfloat16, id(bn), *((id(t), t._version) for t in tensors if t is not None))
+        cache = getattr(self, "_fold_cache", None)
+        if cache is None or cache[0] != key:
+            w2, shift = _fold(self.weight2d(), self.bias, bn, dt)
+            packed = None
+            if dtype == torch.bfloat16 and native.usable_bf16(w2):
+                packed = native.pack_weight_bf16(w2.view(self.num_offsets, self.in_channels, self.out_channels))
+            cache = self._fold_cache = (key, w2, shift, packed)
+        return cache[1], cache[2], cache[3]
+
+    def _map(self, x: SparseTensor) -> tuple[KernelMap, bool]:
+        """The kernel map this layer applies to ``x`` (built or taken from ``x.indice_dict``) and
+        whether it is applied transposed."""
+        raise NotImplementedError
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        self._check_input(x)
+        return self._conv(x, *self._map(x))
+
+    def forward_fused(self, x: SparseTensor, bn: nn.BatchNorm1d | None, relu: bool) -> SparseTensor:
+        """This convolution followed by ``bn`` (eval mode: folded into the weights and a bias) and
+        a ReLU, in one pass over the output (the ReLU in the kernels' epilogue). Inference only."""
+        self._check_input(x)
+        return self._conv(x, *self._map(x), bn=bn, relu=relu)
 
     def extra_repr(self) -> str:
         s = f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}"
@@ -282,8 +355,7 @@ class SubMConv3d(_SparseConvBase):
         if any(k % 2 == 0 for k in self.kernel_size):
             raise ValueError(f"SubMConv3d needs odd kernel sizes, got {self.kernel_size}")
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        self._check_input(x)
+    def _map(self, x: SparseTensor) -> tuple[KernelMap, bool]:
         key = self.indice_key if self.indice_key is not None else ("subm", self.kernel_size, x.spatial_shape)
         kmap = x.indice_dict.get(key)
         if kmap is not None and not kmap.subm:
@@ -295,7 +367,7 @@ class SubMConv3d(_SparseConvBase):
         if kmap is None or kmap.in_indices is not x.indices or kmap.kernel_size != self.kernel_size:
             kmap = build_subm_map(x.indices, x.spatial_shape, self.kernel_size)
             x.indice_dict[key] = kmap
-        return self._conv(x, kmap, transpose=False)
+        return kmap, False
 
 
 class SparseConv3d(_SparseConvBase):
@@ -304,12 +376,11 @@ class SparseConv3d(_SparseConvBase):
     the ``floor((D + 2p - k) / s) + 1`` grid. With ``indice_key`` the map is stored so that a
     :class:`SparseInverseConv3d` with the same key can invert it."""
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        self._check_input(x)
+    def _map(self, x: SparseTensor) -> tuple[KernelMap, bool]:
         kmap = build_conv_map(x.indices, x.spatial_shape, self.kernel_size, self.stride, self.padding)
         if self.indice_key is not None:
             x.indice_dict[self.indice_key] = kmap
-        return self._conv(x, kmap, transpose=False)
+        return kmap, False
 
 
 class SparseInverseConv3d(_SparseConvBase):
@@ -325,8 +396,7 @@ class SparseInverseConv3d(_SparseConvBase):
             raise ValueError("SparseInverseConv3d needs the indice_key of the SparseConv3d it inverts")
         super().__init__(in_channels, out_channels, kernel_size, 1, 0, 1, 1, bias, indice_key, algo, name)
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        self._check_input(x)
+    def _map(self, x: SparseTensor) -> tuple[KernelMap, bool]:
         kmap = x.indice_dict.get(self.indice_key)
         if kmap is None or kmap.subm:
             have = sorted(str(k) for k in x.indice_dict if isinstance(k, str))
@@ -345,19 +415,32 @@ class SparseInverseConv3d(_SparseConvBase):
                 f"SparseInverseConv3d(indice_key={self.indice_key!r}): input has {x.indices.shape[0]} sites but the "
                 f"forward convolution produced {kmap.out_indices.shape[0]}"
             )
-        return self._conv(x, kmap, transpose=True)
+        return kmap, True
 
 
 class SparseSequential(nn.Sequential, SparseModule):
     """Like spconv's: sparse modules get the SparseTensor, any other module (BatchNorm1d, ReLU,
-    Dropout, ...) is applied to its ``.features``."""
+    Dropout, ...) is applied to its ``.features``. In inference (eval-mode BatchNorm, no
+    autograd) a convolution followed by BatchNorm1d (and ReLU) runs as one fused convolution
+    (:meth:`forward_fused`): the same result up to float rounding, without the two extra
+    passes over the features."""
 
     def forward(self, x: Any) -> Any:  # type: ignore[override]
-        for m in self:
+        mods = list(self)
+        i = 0
+        while i < len(mods):
+            m = mods[i]
+            nxt = mods[i + 1] if i + 1 < len(mods) else None
+            if isinstance(m, _SparseConvBase) and isinstance(x, SparseTensor) and foldable_bn(nxt) is not None:
+                relu = i + 2 < len(mods) and type(mods[i + 2]) in (nn.ReLU, SparseReLU)
+                x = m.forward_fused(x, foldable_bn(nxt), relu)
+                i += 3 if relu else 2
+                continue
             if isinstance(m, SparseModule) or not isinstance(x, SparseTensor):
                 x = m(x)
             else:
                 x = x.replace_feature(m(x.features))
+            i += 1
         return x
 
 

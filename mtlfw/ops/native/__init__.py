@@ -68,7 +68,7 @@ def _build() -> ctypes.CDLL:
             os.replace(tmp_so, out)  # atomic: concurrent builders agree
     lib = ctypes.CDLL(str(out))
     i64, p = ctypes.c_int64, ctypes.c_void_p
-    lib.mtlfw_gather_gemm.argtypes = [p, i64, i64, p, i64, i64, p, i64, p, ctypes.c_int]
+    lib.mtlfw_gather_gemm.argtypes = [p, i64, i64, p, i64, i64, p, i64, p, p, ctypes.c_int, ctypes.c_int]
     lib.mtlfw_gather_gemm.restype = None
     lib.mtlfw_gather_wgrad.argtypes = [p, i64, i64, p, i64, i64, p, i64, p, ctypes.c_int]
     lib.mtlfw_gather_wgrad.restype = None
@@ -78,10 +78,14 @@ def _build() -> ctypes.CDLL:
     lib.mtlfw_amx_available.restype = ctypes.c_int
     lib.mtlfw_amx_threads_used.argtypes = [ctypes.c_int, i64]
     lib.mtlfw_amx_threads_used.restype = ctypes.c_int
-    lib.mtlfw_gather_gemm_bf16.argtypes = [p, i64, i64, p, i64, i64, p, i64, i64, i64, p, ctypes.c_int, ctypes.c_int]
+    lib.mtlfw_gather_gemm_bf16.argtypes = [p, i64, i64, p, i64, i64, p, i64, i64, i64, p, ctypes.c_int, p, ctypes.c_int, ctypes.c_int]
     lib.mtlfw_gather_gemm_bf16.restype = ctypes.c_int
     lib.mtlfw_gather_wgrad_bf16.argtypes = [p, i64, i64, p, i64, i64, p, i64, i64, i64, p, ctypes.c_int]
     lib.mtlfw_gather_wgrad_bf16.restype = ctypes.c_int
+    lib.mtlfw_conv_table_bitmap.argtypes = [p, i64, i64, p, p, p, p, p, p]
+    lib.mtlfw_conv_table_bitmap.restype = i64
+    lib.mtlfw_conv_fill.argtypes = [p, i64, i64, i64, p]
+    lib.mtlfw_conv_fill.restype = None
     lib.mtlfw_subm_table.argtypes = [p, i64, p, p, p, p, ctypes.c_int]
     lib.mtlfw_subm_table.restype = ctypes.c_int
     lib.mtlfw_conv_table.argtypes = [p, i64, p, p, p, p, p, p, p]
@@ -129,8 +133,19 @@ def _ptr(t: torch.Tensor) -> int:
     return t.data_ptr()
 
 
-def gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor) -> torch.Tensor:
-    """out[j] = sum_k x[table[j, k]] @ w3[k]; x (N_in, C_in) f32, table (N_out, K) i64, w3 (K, C_in, C_out)."""
+def _bias_arg(bias: torch.Tensor | None, cout: int):
+    if bias is None:
+        return None, None
+    b = bias.detach().float().contiguous()
+    if b.shape != (cout,):
+        raise ValueError(f"bias of shape {tuple(b.shape)} for {cout} output channels")
+    return b, _ptr(b)
+
+
+def gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, bias: torch.Tensor | None = None,
+                relu: bool = False) -> torch.Tensor:
+    """out[j] = sum_k x[table[j, k]] @ w3[k] (+ bias, then ReLU when asked: the epilogue of a folded
+    eval-mode BatchNorm + ReLU); x (N_in, C_in) f32, table (N_out, K) i64, w3 (K, C_in, C_out)."""
     lib = get_lib()
     assert lib is not None
     x = x.contiguous()
@@ -138,8 +153,9 @@ def gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor) -> torch
     w3 = w3.contiguous()
     n_out, k = table.shape
     out = x.new_empty(n_out, w3.shape[2])
-    lib.mtlfw_gather_gemm(_ptr(x), x.shape[0], x.shape[1], _ptr(table), n_out, k, _ptr(w3), w3.shape[2], _ptr(out),
-                          torch.get_num_threads())
+    _keep, bp = _bias_arg(bias, w3.shape[2])  # _keep holds the buffer bp points into
+    lib.mtlfw_gather_gemm(_ptr(x), x.shape[0], x.shape[1], _ptr(table), n_out, k, _ptr(w3), w3.shape[2], _ptr(out), bp,
+                          int(relu), torch.get_num_threads())
     return out
 
 
@@ -185,19 +201,21 @@ def pack_weight_bf16(w3: torch.Tensor) -> tuple[torch.Tensor, int, int]:
     return packed, kcp, cop
 
 
-def gather_gemm_bf16(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, out_dtype=torch.bfloat16) -> torch.Tensor:
+def gather_gemm_bf16(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, out_dtype=torch.bfloat16,
+                     bias: torch.Tensor | None = None, relu: bool = False, packed=None) -> torch.Tensor:
     """bf16 ``gather_gemm`` on AMX with fp32 accumulation: x (N_in, C_in) bf16, table (N_out, K)
     i64, w3 (K, C_in, C_out) any float dtype (rounded to bf16); out bf16 or fp32."""
     lib = get_lib()
     assert lib is not None
     x = x.to(torch.bfloat16).contiguous()
     table = table.contiguous()
-    packed, kcp, cop = pack_weight_bf16(w3)
+    packed, kcp, cop = packed if packed is not None else pack_weight_bf16(w3)  # packed: pack_weight_bf16(w3), reused
     n_out, k = table.shape
     cout = w3.shape[2]
     out = torch.empty(n_out, cout, dtype=out_dtype)
+    _keep, bp = _bias_arg(bias, cout)  # _keep holds the buffer bp points into
     rc = lib.mtlfw_gather_gemm_bf16(_ptr(x), x.shape[0], x.shape[1], _ptr(table), n_out, k, _ptr(packed), cout, kcp, cop,
-                                    _ptr(out), int(out_dtype == torch.float32), torch.get_num_threads())
+                                    _ptr(out), int(out_dtype == torch.float32), bp, int(relu), torch.get_num_threads())
     if rc != 0:
         raise RuntimeError("mtlfw AMX bf16 gather-GEMM failed (tile state refused or out of memory)")
     return out
@@ -244,9 +262,15 @@ def subm_table(indices: torch.Tensor, spatial_shape, kernel_size) -> torch.Tenso
     return table
 
 
+#: largest output grid (cells, all frames) for the bitmap strided-map builder: 2^33 bits = 1 GiB
+BITMAP_MAX_CELLS = 1 << 33
+
+
 def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, stride, padding):
     """Strided-conv tables: (table (M, K), table_t (N, K), sorted output keys (M,)), with
-    outputs numbered in key order."""
+    outputs numbered in key order. Built with a bitmap over the output grid (outputs ranked
+    by popcount, no sort) where the grid fits :data:`BITMAP_MAX_CELLS`, else with a hash table
+    and a sort."""
     lib = get_lib()
     assert lib is not None
     coords = indices.to(torch.int32).contiguous()
@@ -254,6 +278,15 @@ def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, str
     k = kernel_size[0] * kernel_size[1] * kernel_size[2]
     table_t = torch.empty(n, k, dtype=torch.long)
     keys = torch.empty(max(n * k, 1), dtype=torch.long)
+    batch = int(coords[:, 0].max()) + 1 if n else 1
+    cells = batch * out_shape[0] * out_shape[1] * out_shape[2]
+    if cells <= BITMAP_MAX_CELLS:
+        args = [_i64(out_shape), _i64(kernel_size), _i64(stride), _i64(padding)]
+        m = lib.mtlfw_conv_table_bitmap(_ptr(coords), n, batch, *(_ptr(a) for a in args), _ptr(table_t), _ptr(keys))
+        if m >= 0:
+            table = torch.empty(m, k, dtype=torch.long)
+            lib.mtlfw_conv_fill(_ptr(table_t), n, k, m, _ptr(table))
+            return table, table_t, keys[:m].clone()
     args = [_i64(spatial_shape), _i64(out_shape), _i64(kernel_size), _i64(stride), _i64(padding)]
     m = lib.mtlfw_conv_table(_ptr(coords), n, *(_ptr(a) for a in args), _ptr(table_t), _ptr(keys))
     if m < 0:

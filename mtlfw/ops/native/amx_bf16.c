@@ -71,6 +71,7 @@ typedef struct {
     const uint16_t *wp; int64_t cout, kcp, cop;
     void *out; int out_f32;
     int64_t *next;
+    const float *bias; int relu;  /* epilogue: out = relu?(acc + bias), bias may be NULL */
 } fwd_job_t;
 
 /* copy n bf16 values (or zeros when src is NULL) with 512-bit masked moves */
@@ -145,8 +146,10 @@ static void write_tile(const fwd_job_t *J, const float *s, int64_t r0, int64_t n
     if (w > 16) w = 16;
     if (w <= 0) return;
     const __mmask16 m = w == 16 ? 0xffff : (__mmask16)((1u << w) - 1u);
+    const __m512 bias = J->bias ? _mm512_maskz_loadu_ps(m, J->bias + c0) : _mm512_setzero_ps();
     for (int64_t r = 0; r < nr; ++r) {
-        const __m512 v = _mm512_loadu_ps(s + r * 16);
+        __m512 v = _mm512_add_ps(_mm512_loadu_ps(s + r * 16), bias);
+        if (J->relu) v = _mm512_max_ps(v, _mm512_setzero_ps());
         if (J->out_f32) {
             _mm512_mask_storeu_ps((float *)J->out + (r0 + r) * J->cout + c0, m, v);
         } else {
@@ -257,13 +260,13 @@ static void *fwd_thread(void *p) {
 /* Returns 0, or -1 when AMX is unusable / memory ran out (the caller falls back). */
 int mtlfw_gather_gemm_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out, int64_t k,
                            const uint16_t *wp, int64_t cout, int64_t kcp, int64_t cop, void *out, int out_f32,
-                           int nthreads) {
+                           const float *bias, int relu, int nthreads) {
     if (!mtlfw_amx_available()) return -1;
     if (nthreads < 1) nthreads = 1;
     if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
     if (n_out < 256 * nthreads) nthreads = 1;
     int64_t next = 0;
-    fwd_job_t J = {x, n_in, cin, table, n_out, k, wp, cout, kcp, cop, out, out_f32, &next};
+    fwd_job_t J = {x, n_in, cin, table, n_out, k, wp, cout, kcp, cop, out, out_f32, &next, bias, relu};
     pthread_t th[MAX_THREADS];
     int ok[MAX_THREADS] = {0};
     for (int t = 1; t < nthreads; ++t) ok[t] = pthread_create(&th[t], NULL, fwd_thread, &J) == 0;
@@ -428,8 +431,8 @@ int mtlfw_amx_available(void) { return 0; }
 int mtlfw_amx_threads_used(int nthreads, int64_t n_rows) { (void)n_rows; return nthreads < 1 ? 1 : nthreads; }
 int mtlfw_gather_gemm_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out, int64_t k,
                            const uint16_t *wp, int64_t cout, int64_t kcp, int64_t cop, void *out, int out_f32,
-                           int nthreads) {
-    (void)x; (void)n_in; (void)cin; (void)table; (void)n_out; (void)k; (void)wp; (void)cout; (void)kcp; (void)cop;
+                           const float *bias, int relu, int nthreads) {
+    (void)bias; (void)relu; (void)x; (void)n_in; (void)cin; (void)table; (void)n_out; (void)k; (void)wp; (void)cout; (void)kcp; (void)cop;
     (void)out; (void)out_f32; (void)nthreads;
     return -1;
 }

@@ -24,7 +24,17 @@ typedef struct {
     const float *g; float *gw;
     /* tiles of TILE rows are handed out dynamically: rows differ in neighbour count */
     int64_t *next_tile;
+    /* forward epilogue: out = relu?(acc + bias) (bias may be NULL) */
+    const float *bias; int relu;
 } job_t;
+
+static inline void epilogue(const job_t *J, float *dst, const float *src, int64_t ob, int64_t n) {
+    if (!J->bias && !J->relu) { memcpy(dst, src, sizeof(float) * n); return; }
+    for (int64_t o = 0; o < n; ++o) {
+        float v = src[o] + (J->bias ? J->bias[ob + o] : 0.f);
+        dst[o] = J->relu && v < 0.f ? 0.f : v;
+    }
+}
 
 #define TILE 128
 static inline int64_t take_tile(const job_t *J) {
@@ -83,7 +93,7 @@ static void fwd_tile_##R##_##OB(const job_t *J, int64_t ob, int64_t t0, int64_t 
         }                                                                              \
     }                                                                                  \
     for (int64_t j = 0; j < nt; ++j)                                                   \
-        memcpy(J->out + (t0 + j) * cout + ob, buf + j * OB, sizeof(float) * OB);       \
+        epilogue(J, J->out + (t0 + j) * cout + ob, buf + j * OB, ob, OB);              \
 }
 DEFINE_BLOCK(R64, 64)
 DEFINE_BLOCK(R32, 32)
@@ -202,14 +212,15 @@ int mtlfw_threads_used(int nthreads, int64_t n_rows) {
 }
 
 void mtlfw_gather_gemm(const float *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out,
-                       int64_t k, const float *w, int64_t cout, float *out, int nthreads) {
-    job_t J = {x, n_in, cin, table, k, w, cout, out, 0, n_out, NULL, NULL, NULL};
+                       int64_t k, const float *w, int64_t cout, float *out, const float *bias, int relu,
+                       int nthreads) {
+    job_t J = {x, n_in, cin, table, k, w, cout, out, 0, n_out, NULL, NULL, NULL, bias, relu};
     run(&J, nthreads, n_out, fwd_thread, NULL);
 }
 
 /* gw_bufs: nthreads_used * k * cin * cout floats, zeroed by the caller; the caller sums them */
 void mtlfw_gather_wgrad(const float *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out,
                         int64_t k, const float *g, int64_t cout, float *gw_bufs, int nthreads) {
-    job_t J = {x, n_in, cin, table, k, NULL, cout, NULL, 0, n_out, g, NULL, NULL};
+    job_t J = {x, n_in, cin, table, k, NULL, cout, NULL, 0, n_out, g, NULL, NULL, NULL, 0};
     run(&J, nthreads, n_out, wgrad_thread, gw_bufs);
 }

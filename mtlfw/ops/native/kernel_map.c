@@ -219,3 +219,64 @@ void mtlfw_conv_finish(int64_t *table_t, int64_t n, int64_t K, const int64_t *ra
             table[r * K + k] = i;
         }
 }
+
+/* Strided conv map without a hash table or a sort: a bitmap over the output grid
+ * (batch_size x OD x OH x OW bits) marks the outputs any input reaches; each output's id is
+ * its rank among the marked bits (prefix popcounts per 64-bit word), so outputs come out
+ * numbered in key order directly. Fills table_t (n, K) with output ranks, m = none;
+ * out_keys (capacity n*K) with the sorted output keys; returns m, or -1 when the bitmap
+ * cannot be allocated (the caller falls back to the hash-table builder). */
+int64_t mtlfw_conv_table_bitmap(const int32_t *coords, int64_t n, int64_t batch_size, const int64_t *out_shape,
+                                const int64_t *ksize, const int64_t *stride, const int64_t *pad, int64_t *table_t,
+                                int64_t *out_keys) {
+    const int64_t OD = out_shape[0], OH = out_shape[1], OW = out_shape[2];
+    const int64_t kz = ksize[0], ky = ksize[1], kx = ksize[2], K = kz * ky * kx;
+    const int64_t cells = batch_size * OD * OH * OW, words = (cells + 63) / 64;
+    uint64_t *bits = (uint64_t *)calloc((size_t)(words > 0 ? words : 1), sizeof(uint64_t));
+    int64_t *base = (int64_t *)malloc((size_t)(words + 1) * sizeof(int64_t));
+    if (!bits || !base) { free(bits); free(base); return -1; }
+    for (int64_t i = 0; i < n; ++i) {
+        const int32_t *c = coords + 4 * i;
+        int64_t *t = table_t + i * K;
+        int64_t k = 0;
+        for (int64_t a = 0; a < kz; ++a) {
+            const int64_t nz = c[1] + pad[0] - a;
+            const int ok_z = nz >= 0 && nz % stride[0] == 0 && nz / stride[0] < OD;
+            for (int64_t b = 0; b < ky; ++b) {
+                const int64_t ny = c[2] + pad[1] - b;
+                const int ok_y = ok_z && ny >= 0 && ny % stride[1] == 0 && ny / stride[1] < OH;
+                for (int64_t d = 0; d < kx; ++d, ++k) {
+                    const int64_t nx = c[3] + pad[2] - d;
+                    if (!(ok_y && nx >= 0 && nx % stride[2] == 0 && nx / stride[2] < OW)) { t[k] = -1; continue; }
+                    const int64_t key = ((c[0] * OD + nz / stride[0]) * OH + ny / stride[1]) * OW + nx / stride[2];
+                    bits[key >> 6] |= 1ull << (key & 63);
+                    t[k] = key;
+                }
+            }
+        }
+    }
+    int64_t m = 0;
+    for (int64_t w = 0; w < words; ++w) {
+        base[w] = m;
+        for (uint64_t v = bits[w]; v; v &= v - 1) out_keys[m++] = w * 64 + __builtin_ctzll(v);
+    }
+    base[words] = m;
+    for (int64_t q = 0; q < n * K; ++q) {
+        const int64_t key = table_t[q];
+        if (key < 0) { table_t[q] = m; continue; }
+        const uint64_t below = bits[key >> 6] & ((1ull << (key & 63)) - 1);
+        table_t[q] = base[key >> 6] + __builtin_popcountll(below);
+    }
+    free(bits); free(base);
+    return m;
+}
+
+/* table (m, K): the input row per (output, offset), n = none, from a ranked table_t. */
+void mtlfw_conv_fill(const int64_t *table_t, int64_t n, int64_t K, int64_t m, int64_t *table) {
+    for (int64_t q = 0; q < m * K; ++q) table[q] = n;
+    for (int64_t i = 0; i < n; ++i)
+        for (int64_t k = 0; k < K; ++k) {
+            const int64_t r = table_t[i * K + k];
+            if (r < m) table[r * K + k] = i;
+        }
+}

@@ -1,0 +1,112 @@
+"""Inference fusion and kernel-map builders: a convolution with its eval-mode BatchNorm folded
+in and the ReLU in the kernel epilogue gives the unfused network's features; the bitmap
+strided-map builder gives the hash-table builder's and the pure-PyTorch builder's maps."""
+
+import contextlib
+
+import pytest
+import torch
+from ops_helpers import random_sites
+
+import mtlfw.ops.conv as conv_mod
+from mtlfw import ops
+from mtlfw.backbones.unet3d import UNet3D
+from mtlfw.ops import kernel_map, native
+
+SHAPE = (41, 80, 80)
+
+
+def _rel(a, b):
+    return ((a.double() - b.double()).abs().max() / b.double().abs().max().clamp(min=1e-12)).item()
+
+
+@pytest.fixture(scope="module")
+def trained_unet():
+    """A UNet3D whose BatchNorms have non-trivial running statistics and affine parameters."""
+    torch.manual_seed(0)
+    idx = random_sites(8000, SHAPE, 2, torch.Generator().manual_seed(0))
+    feats = torch.randn(idx.shape[0], 4, generator=torch.Generator().manual_seed(1))
+    net = UNet3D(4, bev=True, grid_shape=SHAPE)
+    for m in net.modules():
+        if isinstance(m, torch.nn.BatchNorm1d) and m.affine:
+            torch.nn.init.uniform_(m.weight, 0.5, 1.5)
+            torch.nn.init.uniform_(m.bias, -0.2, 0.2)
+    net.train()
+    with torch.no_grad():
+        for _ in range(3):
+            net(ops.SparseTensor(feats, idx, SHAPE, 2))
+    return net.eval(), feats, idx
+
+
+@contextlib.contextmanager
+def _path(name):
+    """'native': the C kernels; 'torch': the pure-PyTorch path."""
+    orig = conv_mod._use_native, conv_mod._use_amx
+    if name == "torch":
+        conv_mod._use_native = lambda x: False
+        conv_mod._use_amx = lambda x, table: False
+    try:
+        yield
+    finally:
+        conv_mod._use_native, conv_mod._use_amx = orig
+
+
+@pytest.mark.parametrize("path", ["native", "torch"])
+@pytest.mark.parametrize("dtype", ["fp32", "bf16"])
+def test_fused_inference_equals_the_unfused_network(trained_unet, path, dtype):
+    if path == "native" and not native.available():
+        pytest.skip("no native kernels")
+    net, feats, idx = trained_unet
+    bf16 = dtype == "bf16"
+    with _path(path), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        ref = net(ops.SparseTensor(feats, idx, SHAPE, 2))  # autograd on: nothing folded
+        calls = []
+        orig = conv_mod._fused_forward
+        conv_mod._fused_forward = lambda *a, **k: calls.append(1) or orig(*a, **k)
+        try:
+            with torch.no_grad():
+                out = net(ops.SparseTensor(feats, idx, SHAPE, 2))
+        finally:
+            conv_mod._fused_forward = orig
+    assert len(calls) == 28  # every conv of the encoder, decoder and BEV branch ran fused
+    # fp32: the same sums in another order; bf16: the same, rounded to bf16 at each layer
+    tol = 2e-2 if bf16 else 1e-5
+    assert _rel(out.voxel.features, ref.voxel.features.detach()) < tol
+    assert _rel(out.bev, ref.bev.detach()) < tol
+
+
+def test_a_changed_weight_or_running_statistic_refolds(trained_unet):
+    net, feats, idx = trained_unet
+    layer = net.conv1[0]
+    with torch.no_grad():
+        a = net(ops.SparseTensor(feats, idx, SHAPE, 2)).voxel.features
+        layer.weight.mul_(1.5)
+        b = net(ops.SparseTensor(feats, idx, SHAPE, 2)).voxel.features
+        net.conv1[1].running_mean.add_(0.3)
+        c = net(ops.SparseTensor(feats, idx, SHAPE, 2)).voxel.features
+        ref = net.eval()(ops.SparseTensor(feats, idx, SHAPE, 2)).voxel.features
+        layer.weight.div_(1.5)
+        net.conv1[1].running_mean.sub_(0.3)
+    assert not torch.equal(a, b) and not torch.equal(b, c)
+    assert torch.equal(c, ref)
+    with torch.enable_grad():
+        unfused = net(ops.SparseTensor(feats, idx, SHAPE, 2)).voxel.features.detach()
+    assert _rel(a, unfused) < 1e-5
+
+
+@pytest.mark.parametrize("ks,stride,pad", [((3, 3, 3), (2, 2, 2), (1, 1, 1)), ((3, 1, 1), (2, 1, 1), (0, 0, 0)),
+                                           ((2, 2, 2), (2, 2, 2), (0, 0, 0)), ((3, 3, 3), (1, 2, 2), (0, 1, 1))])
+def test_bitmap_strided_map_equals_the_hash_and_the_torch_builders(ks, stride, pad, monkeypatch):
+    if not native.available():
+        pytest.skip("no native kernels")
+    shape = (20, 64, 64)
+    idx = random_sites(5000, shape, 3, torch.Generator().manual_seed(2))
+    bitmap = kernel_map.build_conv_map(idx, shape, ks, stride, pad)
+    monkeypatch.setattr(native, "BITMAP_MAX_CELLS", 0)
+    hashed = kernel_map.build_conv_map(idx, shape, ks, stride, pad)
+    monkeypatch.setattr(native, "usable", lambda *t: False)
+    pure = kernel_map.build_conv_map(idx, shape, ks, stride, pad)
+    for other in (hashed, pure):
+        assert torch.equal(bitmap.table, other.table)
+        assert torch.equal(bitmap.table_t, other.table_t)
+        assert torch.equal(bitmap.out_indices.long(), other.out_indices.long())
