@@ -162,7 +162,7 @@ def bench_layers(sp, name, feats, coords, shape, reps, rows):
                 with torch.no_grad():
                     return ours(ops.SparseTensor(x_f, coords, shape, 1, validate=False))
 
-            fns = {"ours": run_ours}
+            fns = {"ours": run_ours, "ours_bf16": lambda run_ours=run_ours: _bf16(run_ours)}
             if ref is not None:
                 fns["spconv"] = lambda ref=ref, x_f=x_f: _no_grad(ref, sp.SparseConvTensor(x_f, coords, list(shape), 1))
             t = interleaved(fns, reps)
@@ -181,7 +181,8 @@ def bench_layers(sp, name, feats, coords, shape, reps, rows):
         up_o = ops.SparseInverseConv3d(c, c, 3, indice_key="d", bias=False)
         with torch.no_grad():
             mid_o = down_o(ops.SparseTensor(x_f, coords, shape, 1, validate=False))
-        fns = {"ours": lambda up_o=up_o, mid_o=mid_o: _no_grad(up_o, mid_o)}
+        fns = {"ours": lambda up_o=up_o, mid_o=mid_o: _no_grad(up_o, mid_o),
+               "ours_bf16": lambda up_o=up_o, mid_o=mid_o: _bf16(lambda: _no_grad(up_o, mid_o))}
         if sp:
             down_r = sp.SparseConv3d(c, c, 3, 2, 1, bias=False, indice_key="d")
             up_r = sp.SparseInverseConv3d(c, c, 3, indice_key="d", bias=False)
@@ -230,11 +231,18 @@ def _no_grad(m, x):
         return m(x)
 
 
+def _bf16(fn):
+    """``fn`` under bf16 autocast (our sparse convs then run the AMX bf16 kernels where the CPU has them)."""
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        return fn()
+
+
 def _row(data, layer, n, t, t_fb, t_map):
-    ours, ref = t["ours"], t.get("spconv")
+    ours, ref, bf = t["ours"], t.get("spconv"), t.get("ours_bf16")
     return {
         "data": data, "op": layer, "voxels": n, "ours_fwd_s": ours, "spconv_fwd_s": ref,
-        "ratio_fwd": (ref / ours) if ref else None, "ours_fwd_bwd_s": t_fb, "ours_map_build_s": t_map,
+        "ratio_fwd": (ref / ours) if ref else None, "ours_bf16_fwd_s": bf,
+        "ratio_fwd_bf16": (ref / bf) if ref and bf else None, "ours_fwd_bwd_s": t_fb, "ours_map_build_s": t_map,
     }
 
 
@@ -243,7 +251,8 @@ def bench_unet(sp, name, feats, coords, shape, reps, rows):
     ours = UNet3D(bev=False, sparse_ops=ops).eval()
     if ref is not None:
         ours.load_state_dict(ref.state_dict())
-    fns = {"ours": lambda: _no_grad(ours, ops.SparseTensor(feats, coords, shape, 1, validate=False))}
+    fns = {"ours": lambda: _no_grad(ours, ops.SparseTensor(feats, coords, shape, 1, validate=False)),
+           "ours_bf16": lambda: _bf16(lambda: _no_grad(ours, ops.SparseTensor(feats, coords, shape, 1, validate=False)))}
     if ref is not None:
         fns["spconv"] = lambda: _no_grad(ref, sp.SparseConvTensor(feats, coords, list(shape), 1))
     t = interleaved(fns, reps)
@@ -275,8 +284,9 @@ def fmt(v, unit="ms"):
 
 
 def table(rows):
-    head = ("| threads | data | op | voxels | ours fwd ms | spconv fwd ms | spconv/ours | ours fwd+bwd ms | "
-            "map build ms | dense conv3d fwd+bwd ms | peak MB fwd ours / spconv / ours fwd+bwd |")
+    head = ("| threads | data | op | voxels | ours fwd ms | spconv fwd ms | spconv/ours | ours bf16 fwd ms | "
+            "spconv/ours bf16 | ours fwd+bwd ms | map build ms | dense conv3d fwd+bwd ms | "
+            "peak MB fwd ours / spconv / ours fwd+bwd |")
     lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
     for r in rows:
         r.setdefault("ours_fwd_s", None)
@@ -288,7 +298,8 @@ def table(rows):
             )
         lines.append(
             f"| {r['threads']} | {r['data']} | {r['op']} | {r['voxels']} | {fmt(r['ours_fwd_s'])} | {fmt(r['spconv_fwd_s'])} | "
-            f"{fmt(r['ratio_fwd'], 'x')} | {fmt(r['ours_fwd_bwd_s'])} | {fmt(r['ours_map_build_s'])} | "
+            f"{fmt(r['ratio_fwd'], 'x')} | {fmt(r.get('ours_bf16_fwd_s'))} | {fmt(r.get('ratio_fwd_bf16'), 'x')} | "
+            f"{fmt(r['ours_fwd_bwd_s'])} | {fmt(r['ours_map_build_s'])} | "
             f"{fmt(r.get('dense_conv3d_fwd_bwd_s'))} | {peak} |"
         )
     return "\n".join(lines)

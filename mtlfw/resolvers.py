@@ -13,5 +13,15 @@ def grid_shape(point_cloud_range, voxel_size) -> list[int]:
     return [z, y, x]
 
 
+def cpu_precision() -> str:
+    """Lightning's precision for a CPU run: ``bf16-mixed`` where the AMX bf16 sparse kernels run
+    (about twice as fast, same accuracy: see the README), else ``32-true``."""
+    from mtlfw.ops import native
+
+    return "bf16-mixed" if native.amx_available() else "32-true"
+
+
 if not OmegaConf.has_resolver("grid_shape"):
     OmegaConf.register_new_resolver("grid_shape", grid_shape)
+if not OmegaConf.has_resolver("cpu_precision"):
+    OmegaConf.register_new_resolver("cpu_precision", cpu_precision)

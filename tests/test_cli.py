@@ -34,7 +34,7 @@ def test_training_improves_fg_ap_gh_and_ip_rmse(tmp_path, cache_dir):
     mc = OmegaConf.to_container(cfg.model)
     mc["heads"] = OmegaConf.to_container(cfg.heads)
     module = MultiTaskLitModule(mc, OmegaConf.to_container(cfg.balancer), OmegaConf.to_container(cfg.optim))
-    trainer = L.Trainer(**OmegaConf.to_container(cfg.trainer), logger=False, enable_checkpointing=False)
+    trainer = L.Trainer(**OmegaConf.to_container(cfg.trainer, resolve=True), logger=False, enable_checkpointing=False)
     trainer.validate(module, datamodule=dm, verbose=False)
     before = dict(module.final_metrics)
     trainer.fit(module, datamodule=dm)

@@ -96,11 +96,16 @@ PRECISIONS = {"fp32": "32-true", "bf16": "bf16-mixed"}
 
 
 def inference_precision(cfg: DictConfig | dict) -> str:
-    """``cfg.precision`` (fp32 or bf16; default fp32), checked."""
-    p = str(cfg.get("precision") or "fp32")
+    """``cfg.precision``: fp32, bf16, or auto (default: bf16 where the AMX bf16 sparse kernels
+    run, as training's ``${cpu_precision:}``, else fp32), checked."""
+    p = str(cfg.get("precision") or "auto")
+    if p == "auto":
+        from mtlfw.resolvers import cpu_precision
+
+        return "bf16" if cpu_precision() == "bf16-mixed" else "fp32"
     if p not in PRECISIONS:
-        raise SystemExit(f"precision={p!r}: expected one of {', '.join(PRECISIONS)} (bf16: autocast to bfloat16; "
-                         "outputs, losses and metrics stay fp32)")
+        raise SystemExit(f"precision={p!r}: expected auto or one of {', '.join(PRECISIONS)} (bf16: autocast to "
+                         "bfloat16; outputs, losses and metrics stay fp32)")
     return p
 
 

@@ -8,8 +8,9 @@ ckpt: ???
 plugins: []
 # exact AP (every score kept); false bins the scores into 1001 levels
 exact: true
-# fp32, or bf16: autocast to bfloat16 (AMX sparse kernels on CPUs that have them); outputs stay fp32
-precision: fp32
+# fp32, bf16 (autocast to bfloat16; outputs stay fp32) or auto: bf16 where the AMX bf16 sparse
+# kernels run (as training's default), else fp32
+precision: auto
 # where the JSON/markdown tables go; default: next to the checkpoint
 out_dir: null
 hydra:

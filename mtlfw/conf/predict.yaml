@@ -7,8 +7,9 @@ plugins: []
 out_dir: null  # default: <ckpt dir>/predictions
 max_frames: 8
 draw: true
-# fp32, or bf16: autocast to bfloat16 (AMX sparse kernels on CPUs that have them); outputs stay fp32
-precision: fp32
+# fp32, bf16 (autocast to bfloat16; outputs stay fp32) or auto: bf16 where the AMX bf16 sparse
+# kernels run (as training's default), else fp32
+precision: auto
 hydra:
   job:
     chdir: false

@@ -1,10 +1,12 @@
 accelerator: cpu
 devices: 1
-max_epochs: 6
+max_epochs: 12
 log_every_n_steps: 1
 num_sanity_val_steps: 0
 deterministic: false
 enable_progress_bar: true
 inference_mode: false  # validation under no_grad: metric states stay normal tensors across validate/fit
 gradient_clip_val: 10.0  # as OpenPCDet: the detection head sees rare gradient spikes early on
-precision: 32-true  # bf16-mixed: autocast to bfloat16 (losses, metrics, checkpoints stay fp32)
+# bf16-mixed (autocast to bfloat16; losses, metrics, checkpoints stay fp32) where the AMX bf16 sparse
+# kernels run, else 32-true; set either explicitly to override
+precision: ${cpu_precision:}
