@@ -82,7 +82,7 @@ def _build() -> ctypes.CDLL:
     lib.mtlfw_gather_gemm_bf16.restype = ctypes.c_int
     lib.mtlfw_gather_wgrad_bf16.argtypes = [p, i64, i64, p, i64, i64, p, i64, i64, i64, p, ctypes.c_int]
     lib.mtlfw_gather_wgrad_bf16.restype = ctypes.c_int
-    lib.mtlfw_conv_table_bitmap.argtypes = [p, i64, i64, p, p, p, p, p, p]
+    lib.mtlfw_conv_table_bitmap.argtypes = [p, i64, i64, p, p, p, p, p, p, ctypes.c_int]
     lib.mtlfw_conv_table_bitmap.restype = i64
     lib.mtlfw_conv_fill.argtypes = [p, i64, i64, i64, p]
     lib.mtlfw_conv_fill.restype = None
@@ -282,7 +282,8 @@ def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, str
     cells = batch * out_shape[0] * out_shape[1] * out_shape[2]
     if cells <= BITMAP_MAX_CELLS:
         args = [_i64(out_shape), _i64(kernel_size), _i64(stride), _i64(padding)]
-        m = lib.mtlfw_conv_table_bitmap(_ptr(coords), n, batch, *(_ptr(a) for a in args), _ptr(table_t), _ptr(keys))
+        m = lib.mtlfw_conv_table_bitmap(_ptr(coords), n, batch, *(_ptr(a) for a in args), _ptr(table_t), _ptr(keys),
+                                         torch.get_num_threads())
         if m >= 0:
             table = torch.empty(m, k, dtype=torch.long)
             lib.mtlfw_conv_fill(_ptr(table_t), n, k, m, _ptr(table))

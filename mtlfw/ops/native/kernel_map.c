@@ -225,48 +225,92 @@ void mtlfw_conv_finish(int64_t *table_t, int64_t n, int64_t K, const int64_t *ra
  * its rank among the marked bits (prefix popcounts per 64-bit word), so outputs come out
  * numbered in key order directly. Fills table_t (n, K) with output ranks, m = none;
  * out_keys (capacity n*K) with the sorted output keys; returns m, or -1 when the bitmap
- * cannot be allocated (the caller falls back to the hash-table builder). */
-int64_t mtlfw_conv_table_bitmap(const int32_t *coords, int64_t n, int64_t batch_size, const int64_t *out_shape,
-                                const int64_t *ksize, const int64_t *stride, const int64_t *pad, int64_t *table_t,
-                                int64_t *out_keys) {
-    const int64_t OD = out_shape[0], OH = out_shape[1], OW = out_shape[2];
-    const int64_t kz = ksize[0], ky = ksize[1], kx = ksize[2], K = kz * ky * kx;
-    const int64_t cells = batch_size * OD * OH * OW, words = (cells + 63) / 64;
-    uint64_t *bits = (uint64_t *)calloc((size_t)(words > 0 ? words : 1), sizeof(uint64_t));
-    int64_t *base = (int64_t *)malloc((size_t)(words + 1) * sizeof(int64_t));
-    if (!bits || !base) { free(bits); free(base); return -1; }
-    for (int64_t i = 0; i < n; ++i) {
-        const int32_t *c = coords + 4 * i;
-        int64_t *t = table_t + i * K;
+ * cannot be allocated (the caller falls back to the hash-table builder). Marking and
+ * ranking are split over threads by input row (a bit is set with an atomic OR; the result
+ * does not depend on the thread count). */
+typedef struct {
+    const int32_t *coords; int64_t i0, i1, K, kz, ky, kx, OD, OH, OW;
+    const int64_t *stride, *pad;
+    int64_t *table_t; uint64_t *bits; const int64_t *base; int64_t m;
+    int phase;
+} bm_job_t;
+
+static void bm_mark(const bm_job_t *J) {
+    for (int64_t i = J->i0; i < J->i1; ++i) {
+        const int32_t *c = J->coords + 4 * i;
+        int64_t *t = J->table_t + i * J->K;
         int64_t k = 0;
-        for (int64_t a = 0; a < kz; ++a) {
-            const int64_t nz = c[1] + pad[0] - a;
-            const int ok_z = nz >= 0 && nz % stride[0] == 0 && nz / stride[0] < OD;
-            for (int64_t b = 0; b < ky; ++b) {
-                const int64_t ny = c[2] + pad[1] - b;
-                const int ok_y = ok_z && ny >= 0 && ny % stride[1] == 0 && ny / stride[1] < OH;
-                for (int64_t d = 0; d < kx; ++d, ++k) {
-                    const int64_t nx = c[3] + pad[2] - d;
-                    if (!(ok_y && nx >= 0 && nx % stride[2] == 0 && nx / stride[2] < OW)) { t[k] = -1; continue; }
-                    const int64_t key = ((c[0] * OD + nz / stride[0]) * OH + ny / stride[1]) * OW + nx / stride[2];
-                    bits[key >> 6] |= 1ull << (key & 63);
+        for (int64_t a = 0; a < J->kz; ++a) {
+            const int64_t nz = c[1] + J->pad[0] - a;
+            const int ok_z = nz >= 0 && nz % J->stride[0] == 0 && nz / J->stride[0] < J->OD;
+            for (int64_t b = 0; b < J->ky; ++b) {
+                const int64_t ny = c[2] + J->pad[1] - b;
+                const int ok_y = ok_z && ny >= 0 && ny % J->stride[1] == 0 && ny / J->stride[1] < J->OH;
+                for (int64_t d = 0; d < J->kx; ++d, ++k) {
+                    const int64_t nx = c[3] + J->pad[2] - d;
+                    if (!(ok_y && nx >= 0 && nx % J->stride[2] == 0 && nx / J->stride[2] < J->OW)) { t[k] = -1; continue; }
+                    const int64_t key = ((c[0] * J->OD + nz / J->stride[0]) * J->OH + ny / J->stride[1]) * J->OW + nx / J->stride[2];
+                    __atomic_fetch_or(&J->bits[key >> 6], 1ull << (key & 63), __ATOMIC_RELAXED);
                     t[k] = key;
                 }
             }
         }
     }
+}
+
+static void bm_rank(const bm_job_t *J) {
+    for (int64_t q = J->i0 * J->K; q < J->i1 * J->K; ++q) {
+        const int64_t key = J->table_t[q];
+        if (key < 0) { J->table_t[q] = J->m; continue; }
+        const uint64_t below = J->bits[key >> 6] & ((1ull << (key & 63)) - 1);
+        J->table_t[q] = J->base[key >> 6] + __builtin_popcountll(below);
+    }
+}
+
+static void *bm_thread(void *p) {
+    const bm_job_t *J = (const bm_job_t *)p;
+    if (J->phase == 0) bm_mark(J); else bm_rank(J);
+    return NULL;
+}
+
+static void bm_run(bm_job_t *jobs, int nthreads) {
+    pthread_t th[64];
+    int ok[64] = {0};
+    for (int t = 1; t < nthreads; ++t) ok[t] = pthread_create(&th[t], NULL, bm_thread, &jobs[t]) == 0;
+    bm_thread(&jobs[0]);
+    for (int t = 1; t < nthreads; ++t) {
+        if (ok[t]) pthread_join(th[t], NULL);
+        else bm_thread(&jobs[t]);
+    }
+}
+
+int64_t mtlfw_conv_table_bitmap(const int32_t *coords, int64_t n, int64_t batch_size, const int64_t *out_shape,
+                                const int64_t *ksize, const int64_t *stride, const int64_t *pad, int64_t *table_t,
+                                int64_t *out_keys, int nthreads) {
+    const int64_t OD = out_shape[0], OH = out_shape[1], OW = out_shape[2];
+    const int64_t K = ksize[0] * ksize[1] * ksize[2];
+    const int64_t cells = batch_size * OD * OH * OW, words = (cells + 63) / 64;
+    uint64_t *bits = (uint64_t *)calloc((size_t)(words > 0 ? words : 1), sizeof(uint64_t));
+    int64_t *base = (int64_t *)malloc((size_t)(words + 1) * sizeof(int64_t));
+    if (!bits || !base) { free(bits); free(base); return -1; }
+    if (nthreads < 1) nthreads = 1;
+    if (nthreads > 64) nthreads = 64;
+    if (n < 4096) nthreads = 1;
+    bm_job_t jobs[64];
+    for (int t = 0; t < nthreads; ++t) {
+        bm_job_t J = {coords, n * t / nthreads, n * (t + 1) / nthreads, K, ksize[0], ksize[1], ksize[2], OD, OH, OW,
+                      stride, pad, table_t, bits, base, 0, 0};
+        jobs[t] = J;
+    }
+    bm_run(jobs, nthreads);
     int64_t m = 0;
     for (int64_t w = 0; w < words; ++w) {
         base[w] = m;
         for (uint64_t v = bits[w]; v; v &= v - 1) out_keys[m++] = w * 64 + __builtin_ctzll(v);
     }
     base[words] = m;
-    for (int64_t q = 0; q < n * K; ++q) {
-        const int64_t key = table_t[q];
-        if (key < 0) { table_t[q] = m; continue; }
-        const uint64_t below = bits[key >> 6] & ((1ull << (key & 63)) - 1);
-        table_t[q] = base[key >> 6] + __builtin_popcountll(below);
-    }
+    for (int t = 0; t < nthreads; ++t) { jobs[t].phase = 1; jobs[t].m = m; }
+    bm_run(jobs, nthreads);
     free(bits); free(base);
     return m;
 }
