@@ -36,7 +36,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_ops import median_time  # the sibling script's timer
+from bench_ops import interleaved, median_time  # the sibling script's timers
 
 PAPER = ["od_head=paper", "data.voxel_size=[0.1,0.1,0.1]"]
 MODELS = {
@@ -52,19 +52,6 @@ MODELS = {
 def warm_median_time(fn, reps: int) -> float:
     fn()  # warm-up: kernel maps, native compilation, allocator
     return median_time(fn, reps)
-
-
-def interleaved_medians(fns: dict, reps: int) -> dict:
-    """Median seconds of each function, run in turn (a, b, a, b, ...) after one warm-up each."""
-    for f in fns.values():
-        f()
-    times = {k: [] for k in fns}
-    for _ in range(reps):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            f()
-            times[k].append(time.perf_counter() - t0)
-    return {k: statistics.median(v) for k, v in times.items()}
 
 
 def matmul_peak(reps: int = 5) -> dict:
@@ -187,8 +174,8 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str) -> dict:
         loss.backward()
         opt.step()
 
-    inf = interleaved_medians({"fp32": lambda: infer(False), "bf16": lambda: infer(True)}, reps)
-    trn = interleaved_medians({"fp32": lambda: train_step(False), "bf16": lambda: train_step(True)}, reps)
+    inf = interleaved({"fp32": lambda: infer(False), "bf16": lambda: infer(True)}, reps)
+    trn = interleaved({"fp32": lambda: train_step(False), "bf16": lambda: train_step(True)}, reps)
     gflop = count_gflop(model, batch)
     return {
         "model": name, "overrides": overrides, "parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
