@@ -54,7 +54,7 @@ def _kill_when(proc: subprocess.Popen, ckpt: Path, epoch: int, timeout: float = 
     proc.wait()
 
 
-@pytest.mark.parametrize("extra", [[], ["data.gt_sampling={sample: {VEHICLE: 15, PEDESTRIAN: 10}}"]],
+@pytest.mark.parametrize("extra", [["data.gt_sampling=null"], ["data.gt_sampling={sample: {VEHICLE: 15, PEDESTRIAN: 10}}"]],
                          ids=["plain", "gt_sampling"])
 def test_resume_after_sigkill_ends_bitwise_equal_to_the_uninterrupted_run(tmp_path, cache_dir, extra):
     args = ["+task=[fg,ip,gh]", *SMALL, "trainer.max_epochs=5", f"data.cache_dir={cache_dir}", *extra]
