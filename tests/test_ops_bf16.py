@@ -6,7 +6,7 @@ import contextlib
 
 import pytest
 import torch
-from ops_helpers import random_sites
+from ops_helpers import pytorch_path, random_sites
 
 import mtlfw.ops.conv as conv_mod
 from mtlfw import ops
@@ -23,17 +23,6 @@ needs_amx = pytest.mark.skipif(not native.amx_available(), reason="no AMX bf16 o
 
 def _rel(a, b):
     return ((a.double() - b.double()).abs().max() / b.double().abs().max().clamp(min=1e-12)).item()
-
-
-@contextlib.contextmanager
-def _torch_path():
-    """The pure-PyTorch bf16 path (index_select + bf16 matmul), with the AMX kernels off."""
-    orig = conv_mod._use_amx
-    conv_mod._use_amx = lambda x, table: False
-    try:
-        yield
-    finally:
-        conv_mod._use_amx = orig
 
 
 def _net(cin=4):
@@ -68,7 +57,7 @@ def test_bf16_sparse_convs_match_fp64_within_the_bf16_tolerance(path):
     net = _net()
     ref_out, ref_dx, ref_dw, g = _run(net.double(), feats, idx, shape, torch.float64)
     net = net.float()
-    with _torch_path() if path == "torch" else contextlib.nullcontext():
+    with pytorch_path() if path == "torch" else contextlib.nullcontext():
         out, dx, dw, _ = _run(net, feats, idx, shape, torch.bfloat16, g)
     assert out.dtype == torch.bfloat16 and dx.dtype == torch.float32
     assert all(w.dtype == torch.float32 for w in dw)  # fp32 parameters get fp32 gradients

@@ -6,7 +6,7 @@ import contextlib
 
 import pytest
 import torch
-from ops_helpers import random_sites
+from ops_helpers import pytorch_path, random_sites
 
 import mtlfw.ops.conv as conv_mod
 from mtlfw import ops
@@ -38,36 +38,21 @@ def trained_unet():
     return net.eval(), feats, idx
 
 
-@contextlib.contextmanager
-def _path(name):
-    """'native': the C kernels; 'torch': the pure-PyTorch path."""
-    orig = conv_mod._use_native, conv_mod._use_amx
-    if name == "torch":
-        conv_mod._use_native = lambda x: False
-        conv_mod._use_amx = lambda x, table: False
-    try:
-        yield
-    finally:
-        conv_mod._use_native, conv_mod._use_amx = orig
-
-
 @pytest.mark.parametrize("path", ["native", "torch"])
 @pytest.mark.parametrize("dtype", ["fp32", "bf16"])
-def test_fused_inference_equals_the_unfused_network(trained_unet, path, dtype):
+def test_fused_inference_equals_the_unfused_network(trained_unet, path, dtype, monkeypatch):
     if path == "native" and not native.available():
         pytest.skip("no native kernels")
     net, feats, idx = trained_unet
     bf16 = dtype == "bf16"
-    with _path(path), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+    with pytorch_path() if path == "torch" else contextlib.nullcontext(), \
+            torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         ref = net(ops.SparseTensor(feats, idx, SHAPE, 2))  # autograd on: nothing folded
         calls = []
-        orig = conv_mod._fused_forward
-        conv_mod._fused_forward = lambda *a, **k: calls.append(1) or orig(*a, **k)
-        try:
-            with torch.no_grad():
-                out = net(ops.SparseTensor(feats, idx, SHAPE, 2))
-        finally:
-            conv_mod._fused_forward = orig
+        orig = conv_mod._SparseConvBase.forward_fused
+        monkeypatch.setattr(conv_mod._SparseConvBase, "forward_fused", lambda *a, **k: calls.append(1) or orig(*a, **k))
+        with torch.no_grad():
+            out = net(ops.SparseTensor(feats, idx, SHAPE, 2))
     assert len(calls) == 28  # every conv of the encoder, decoder and BEV branch ran fused
     # fp32: the same sums in another order; bf16: the same, rounded to bf16 at each layer
     tol = 2e-2 if bf16 else 1e-5

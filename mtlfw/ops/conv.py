@@ -46,26 +46,19 @@ def _gemm_rows(x: Tensor, table: Tensor, w2: Tensor, chunk: int = CHUNK_ROWS) ->
 
 
 def _weight_grad(x: Tensor, table: Tensor, g: Tensor, chunk: int = CHUNK_ROWS) -> Tensor:
-    """sum over rows of cols^T @ g, recomputing the gathered block chunk by chunk."""
+    """sum over rows of cols^T @ g, recomputing the gathered block chunk by chunk. bf16/fp16
+    inputs: low-precision products per chunk, summed in fp32 (the result is fp32)."""
     n_out, k = table.shape
     xp = torch.cat([x, x.new_zeros(1, x.shape[1])], dim=0)
     kc = k * x.shape[1]
-    gw = x.new_zeros(kc, g.shape[1])
+    low = x.dtype in (torch.bfloat16, torch.float16)
+    gw = torch.zeros(kc, g.shape[1], dtype=torch.float32 if low else x.dtype, device=x.device)
     for s in range(0, n_out, chunk):
         cols = xp.index_select(0, table[s : s + chunk].reshape(-1)).view(-1, kc)
-        gw.addmm_(cols.t(), g[s : s + chunk])
-    return gw
-
-
-def _weight_grad_lowp(x: Tensor, table: Tensor, g: Tensor, chunk: int = CHUNK_ROWS) -> Tensor:
-    """:func:`_weight_grad` for bf16/fp16 inputs: low-precision products per chunk, summed in fp32."""
-    n_out, k = table.shape
-    xp = torch.cat([x, x.new_zeros(1, x.shape[1])], dim=0)
-    kc = k * x.shape[1]
-    gw = torch.zeros(kc, g.shape[1], dtype=torch.float32, device=x.device)
-    for s in range(0, n_out, chunk):
-        cols = xp.index_select(0, table[s : s + chunk].reshape(-1)).view(-1, kc)
-        gw += torch.mm(cols.t(), g[s : s + chunk]).float()
+        if low:
+            gw += torch.mm(cols.t(), g[s : s + chunk]).float()
+        else:
+            gw.addmm_(cols.t(), g[s : s + chunk])
     return gw
 
 
@@ -95,15 +88,21 @@ def _say_slow_bf16(x: Tensor, table: Tensor) -> None:
                 "kernels: %s", why)
 
 
-def _forward(x: Tensor, table: Tensor, w2: Tensor) -> Tensor:
-    """x @ w2 through the table; w2 in any float dtype, the result in x's dtype."""
+def _forward(x: Tensor, table: Tensor, w2: Tensor, shift: Tensor | None = None, relu: bool = False,
+             packed=None) -> Tensor:
+    """relu?(x @ w2 + shift) through the table; w2 in any float dtype, the result in x's dtype.
+    ``shift`` and ``relu`` are the epilogue of a folded BatchNorm (+ ReLU); ``packed``: w2 already
+    packed for the AMX kernel (:func:`native.pack_weight_bf16`)."""
     w3 = w2.view(table.shape[1], x.shape[1], w2.shape[1])
     if _use_native(x):
-        return native.gather_gemm(x, table, w3.float())
+        return native.gather_gemm(x, table, w3.float(), bias=shift, relu=relu)
     if _use_amx(x, table):
-        return native.gather_gemm_bf16(x, table, w3)
+        return native.gather_gemm_bf16(x, table, w3, bias=shift, relu=relu, packed=packed)
     _say_slow_bf16(x, table)
-    return _gemm_rows(x, table, w2.to(x.dtype))
+    f = _gemm_rows(x, table, w2.to(x.dtype))
+    if shift is not None:
+        f = f + shift.to(f.dtype)
+    return torch.relu_(f) if relu else f
 
 
 def autocast_dtype(device: torch.device) -> torch.dtype | None:
@@ -148,8 +147,6 @@ class _GatherGemm(torch.autograd.Function):
                 gw = native.gather_wgrad(x, table, g).view(k * cin, cout)
             elif _use_amx(x, table):
                 gw = native.gather_wgrad_bf16(x, table, g).view(k * cin, cout)
-            elif x.dtype in (torch.bfloat16, torch.float16):
-                gw = _weight_grad_lowp(x, table, g)
             else:
                 gw = _weight_grad(x, table, g)
             gw = gw.to(w2.dtype)
@@ -190,20 +187,6 @@ def _fold(w2: Tensor, bias: Tensor | None, bn: nn.BatchNorm1d | None, dt: torch.
         shift = beta if shift is None else shift * scale + beta
         w2 = w2 * scale
     return w2, shift
-
-
-def _fused_forward(x: Tensor, table: Tensor, w2: Tensor, shift: Tensor | None, relu: bool, packed=None) -> Tensor:
-    """relu?(x @ w2 + shift) through the table (w2, shift: a convolution with its BN folded in)."""
-    w3 = w2.view(table.shape[1], x.shape[1], w2.shape[1])
-    if _use_native(x):
-        return native.gather_gemm(x, table, w3, bias=shift, relu=relu)
-    if _use_amx(x, table):
-        return native.gather_gemm_bf16(x, table, w3, bias=shift, relu=relu, packed=packed)
-    _say_slow_bf16(x, table)
-    f = _gemm_rows(x, table, w2.to(x.dtype))
-    if shift is not None:
-        f = f + shift.to(f.dtype)
-    return torch.relu_(f) if relu else f
 
 
 class SparseModule(nn.Module):
@@ -286,7 +269,7 @@ class _SparseConvBase(SparseModule):
             feats = feats.to(low)
         if bn is not None or relu:
             w2, shift, packed = self._folded(bn, feats.dtype)
-            f = _fused_forward(feats, kmap.table_t if transpose else kmap.table, w2, shift, relu, packed)
+            f = _forward(feats, kmap.table_t if transpose else kmap.table, w2, shift, relu, packed)
             return SparseTensor(f, out_idx, out_shape, x.batch_size, x.indice_dict, validate=False)
         w2 = self.weight2d()
         if feats.dtype in (torch.float32, torch.float64):  # bf16/fp16 features keep fp32 weights (and gradients)
@@ -431,9 +414,10 @@ class SparseSequential(nn.Sequential, SparseModule):
         while i < len(mods):
             m = mods[i]
             nxt = mods[i + 1] if i + 1 < len(mods) else None
-            if isinstance(m, _SparseConvBase) and isinstance(x, SparseTensor) and foldable_bn(nxt) is not None:
+            bn = foldable_bn(nxt) if isinstance(m, _SparseConvBase) and isinstance(x, SparseTensor) else None
+            if bn is not None:
                 relu = i + 2 < len(mods) and type(mods[i + 2]) in (nn.ReLU, SparseReLU)
-                x = m.forward_fused(x, foldable_bn(nxt), relu)
+                x = m.forward_fused(x, bn, relu)
                 i += 3 if relu else 2
                 continue
             if isinstance(m, SparseModule) or not isinstance(x, SparseTensor):

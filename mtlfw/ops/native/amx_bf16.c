@@ -83,59 +83,48 @@ static inline void copy_bf16(uint16_t *dst, const uint16_t *src, int64_t n) {
     }
 }
 
-/* Gather the K neighbours of rows [r0, r0 + nr) into buf (16, kcp), zeros where there is
- * none and in rows nr..15; mark in live[c] the 32-element chunks where at least one row
- * has a neighbour. The buffer is all zeros on entry (for K <= 64; cleared here otherwise):
- * each row's valid offsets (a bit mask from vector compares of its table row, kept in
- * rowbits for clear_block) are visited bit by bit, so a missing neighbour costs nothing and
- * no branch depends on the data. */
+/* bit k set where table row t has a neighbour at offset k (K <= 64) */
+static inline uint64_t row_bits(const int64_t *t, int64_t K, int64_t n_in) {
+    const __m512i lim = _mm512_set1_epi64(n_in);
+    uint64_t bits = 0;
+    for (int64_t k = 0; k < K; k += 8) {
+        const __mmask8 lm = K - k >= 8 ? 0xff : (__mmask8)((1u << (K - k)) - 1u);
+        bits |= (uint64_t)_mm512_mask_cmplt_epi64_mask(lm, _mm512_maskz_loadu_epi64(lm, t + k), lim) << k;
+    }
+    return bits;
+}
+
+/* Gather the K (<= 64) neighbours of rows [r0, r0 + nr) into buf (16, kcp), zeros where
+ * there is none and in rows nr..15; mark in live[c] the 32-element chunks where at least one
+ * row has a neighbour. The buffer is all zeros on entry: each row's valid offsets (row_bits,
+ * kept in rowbits for clear_block) are visited bit by bit, so a missing neighbour costs
+ * nothing and no branch depends on the data. */
 static void gather_block(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t K, int64_t kcp,
                          int64_t r0, int64_t nr, uint16_t *buf, uint8_t *live, uint64_t *rowbits) {
-    const int64_t nch = kcp / 32;
-    memset(live, 0, (size_t)nch);
-    if (K > 64) memset(buf, 0, sizeof(uint16_t) * 16 * kcp);
-    const __m512i lim = _mm512_set1_epi64(n_in);
+    memset(live, 0, (size_t)(kcp / 32));
     const __mmask32 m = cin >= 32 ? 0xffffffffu : (__mmask32)((1u << cin) - 1u);
-    if (K <= 64) {
-        uint64_t any = 0;
-        for (int64_t r = 0; r < nr; ++r) {
-            const int64_t *t = table + (r0 + r) * K;
-            uint16_t *dst = buf + r * kcp;
-            uint64_t bits = 0;
-            for (int64_t k = 0; k < K; k += 8) {
-                const __mmask8 lm = K - k >= 8 ? 0xff : (__mmask8)((1u << (K - k)) - 1u);
-                const __m512i v = _mm512_maskz_loadu_epi64(lm, t + k);
-                bits |= (uint64_t)_mm512_mask_cmplt_epi64_mask(lm, v, lim) << k;
-            }
-            any |= bits;
-            rowbits[r] = bits;
-            if (cin <= 32) {
-                for (; bits; bits &= bits - 1) {
-                    const int k = __builtin_ctzll(bits);
-                    _mm512_mask_storeu_epi16(dst + k * cin, m, _mm512_maskz_loadu_epi16(m, x + t[k] * cin));
-                }
-            } else {
-                for (; bits; bits &= bits - 1) {
-                    const int k = __builtin_ctzll(bits);
-                    copy_bf16(dst + k * cin, x + t[k] * cin, cin);
-                }
-            }
-        }
-        for (; any; any &= any - 1) {
-            const int64_t k = __builtin_ctzll(any);
-            for (int64_t c = (k * cin) / 32; c <= (k * cin + cin - 1) / 32; ++c) live[c] = 1;
-        }
-        return;
-    }
+    uint64_t any = 0;
     for (int64_t r = 0; r < nr; ++r) {
         const int64_t *t = table + (r0 + r) * K;
         uint16_t *dst = buf + r * kcp;
-        for (int64_t k = 0; k < K; ++k) {
-            const int64_t i = t[k];
-            if (i >= n_in) continue;
-            copy_bf16(dst + k * cin, x + i * cin, cin);
-            for (int64_t c = (k * cin) / 32; c <= (k * cin + cin - 1) / 32; ++c) live[c] = 1;
+        uint64_t bits = row_bits(t, K, n_in);
+        any |= bits;
+        rowbits[r] = bits;
+        if (cin <= 32) {
+            for (; bits; bits &= bits - 1) {
+                const int k = __builtin_ctzll(bits);
+                _mm512_mask_storeu_epi16(dst + k * cin, m, _mm512_maskz_loadu_epi16(m, x + t[k] * cin));
+            }
+        } else {
+            for (; bits; bits &= bits - 1) {
+                const int k = __builtin_ctzll(bits);
+                copy_bf16(dst + k * cin, x + t[k] * cin, cin);
+            }
         }
+    }
+    for (; any; any &= any - 1) {
+        const int64_t k = __builtin_ctzll(any);
+        for (int64_t c = (k * cin) / 32; c <= (k * cin + cin - 1) / 32; ++c) live[c] = 1;
     }
 }
 
@@ -161,8 +150,7 @@ static void write_tile(const fwd_job_t *J, const float *s, int64_t r0, int64_t n
 
 /* Undo gather_block's writes, leaving the buffer all zeros again (cheaper than clearing it
  * whole: only the valid pairs were written). */
-static void clear_block(int64_t cin, int64_t K, int64_t kcp, int64_t nr, uint16_t *buf, const uint64_t *rowbits) {
-    if (K > 64) return;
+static void clear_block(int64_t cin, int64_t kcp, int64_t nr, uint16_t *buf, const uint64_t *rowbits) {
     for (int64_t r = 0; r < nr; ++r) {
         uint16_t *dst = buf + r * kcp;
         for (uint64_t bits = rowbits[r]; bits; bits &= bits - 1) copy_bf16(dst + __builtin_ctzll(bits) * cin, NULL, cin);
@@ -221,7 +209,7 @@ static void *fwd_thread(void *p) {
             STORE(1, r0 + 16, nr[1], 0);
             STORE(2, r0 + 32, nr[2], 0);
             STORE(3, r0 + 48, nr[3], 0);
-            for (int q = 0; q < rb; ++q) clear_block(J->cin, J->k, kcp, nr[q], buf + q * 16 * kcp, rowbits + 16 * q);
+            for (int q = 0; q < rb; ++q) clear_block(J->cin, kcp, nr[q], buf + q * 16 * kcp, rowbits + 16 * q);
             continue;
         }
         for (int64_t g0 = 0; g0 < ntile; g0 += 2) {
@@ -248,7 +236,7 @@ static void *fwd_thread(void *p) {
                 STORE(3, r0 + 16, nr[1], g0 * 16 + 16);
             }
         }
-        for (int q = 0; q < rb; ++q) clear_block(J->cin, J->k, kcp, nr[q], buf + q * 16 * kcp, rowbits + 16 * q);
+        for (int q = 0; q < rb; ++q) clear_block(J->cin, kcp, nr[q], buf + q * 16 * kcp, rowbits + 16 * q);
     }
     _tile_release();
     free(buf); free(live); free(lv);
@@ -257,11 +245,11 @@ static void *fwd_thread(void *p) {
 
 #define MAX_THREADS 256
 
-/* Returns 0, or -1 when AMX is unusable / memory ran out (the caller falls back). */
+/* Returns 0, or -1 when AMX is unusable, k > 64 or memory ran out (the caller falls back). */
 int mtlfw_gather_gemm_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out, int64_t k,
                            const uint16_t *wp, int64_t cout, int64_t kcp, int64_t cop, void *out, int out_f32,
                            const float *bias, int relu, int nthreads) {
-    if (!mtlfw_amx_available()) return -1;
+    if (!mtlfw_amx_available() || k > 64) return -1;  /* row_bits covers up to 64 offsets */
     if (nthreads < 1) nthreads = 1;
     if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
     if (n_out < 256 * nthreads) nthreads = 1;
@@ -288,17 +276,6 @@ int mtlfw_gather_gemm_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const i
  * interleaved in pairs (16 row pairs by 16 reduction elements x 2). Each B tile is loaded
  * once and serves up to four accumulator tiles (64 output channels) kept in registers over
  * the WSUB sub-blocks. */
-/* bit k set where table row t has a neighbour at offset k (K <= 64) */
-static inline uint64_t row_bits(const int64_t *t, int64_t K, int64_t n_in) {
-    const __m512i lim = _mm512_set1_epi64(n_in);
-    uint64_t bits = 0;
-    for (int64_t k = 0; k < K; k += 8) {
-        const __mmask8 lm = K - k >= 8 ? 0xff : (__mmask8)((1u << (K - k)) - 1u);
-        bits |= (uint64_t)_mm512_mask_cmplt_epi64_mask(lm, _mm512_maskz_loadu_epi64(lm, t + k), lim) << k;
-    }
-    return bits;
-}
-
 typedef struct {
     const uint16_t *x; int64_t n_in, cin;
     const int64_t *table; int64_t n_out, k;

@@ -204,20 +204,15 @@ int64_t mtlfw_conv_table(const int32_t *coords, int64_t n, const int64_t *in_sha
     return m;
 }
 
+void mtlfw_conv_fill(const int64_t *table_t, int64_t n, int64_t K, int64_t m, int64_t *table);
+
 /* After mtlfw_conv_table and sorting its keys: rank[id] = position of output id in key
  * order. Rewrites table_t in place (ids -> ranks, -1 -> m) and fills table (m, K) with the
- * input row per (output, offset), n = none. */
+ * input row per (output, offset), n = none (mtlfw_conv_fill). */
 void mtlfw_conv_finish(int64_t *table_t, int64_t n, int64_t K, const int64_t *rank, int64_t m,
                        int64_t *table) {
-    for (int64_t q = 0; q < m * K; ++q) table[q] = n;
-    for (int64_t i = 0; i < n; ++i)
-        for (int64_t k = 0; k < K; ++k) {
-            const int64_t id = table_t[i * K + k];
-            if (id < 0) { table_t[i * K + k] = m; continue; }
-            const int64_t r = rank[id];
-            table_t[i * K + k] = r;
-            table[r * K + k] = i;
-        }
+    for (int64_t q = 0; q < n * K; ++q) table_t[q] = table_t[q] < 0 ? m : rank[table_t[q]];
+    mtlfw_conv_fill(table_t, n, K, m, table);
 }
 
 /* Strided conv map without a hash table or a sort: a bitmap over the output grid
