@@ -164,3 +164,53 @@ def test_boxes_the_sensor_does_not_see_are_dropped(frame):
     assert DropEmptyBoxes(0)(cropped) is cropped
     with pytest.raises(ValueError, match="min_box_points must be >= 0"):
         DropEmptyBoxes(-1)
+
+
+def test_sparsify_keeps_every_kth_ring_by_elevation_and_drops_points_with_their_labels(frame):
+    from mtlfw.data.transforms import Sparsify, build_transforms
+
+    ring = frame.attributes["ring"]
+    p = frame.points
+    elevation = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
+    rings = np.unique(ring)
+    by_elevation = rings[np.argsort([elevation[ring == r].mean() for r in rings])]
+    out = Sparsify(beams=8)(frame, np.random.default_rng(0))
+    assert set(np.unique(out.attributes["ring"])) == set(by_elevation[:: len(rings) // 8])
+    kept = np.isin(ring, by_elevation[:: len(rings) // 8])
+    assert out.points.shape[0] == kept.sum()
+    for k, v in frame.labels.items():  # every point-wise label travels with its point
+        np.testing.assert_array_equal(out.labels[k], v[kept])
+    assert out.boxes.shape == frame.boxes.shape
+    assert Sparsify(beams=len(rings))(frame, np.random.default_rng(0)) is frame  # all beams: the frame itself
+    dropped = Sparsify(drop=0.7)(frame, np.random.default_rng(1))
+    assert abs(dropped.points.shape[0] / p.shape[0] - 0.3) < 0.01
+    survivors = np.random.default_rng(1).random(p.shape[0]) >= 0.7  # the draw Sparsify made
+    np.testing.assert_array_equal(dropped.points, p[survivors])
+    np.testing.assert_array_equal(dropped.labels["gh"], frame.labels["gh"][survivors])
+    # in an evaluation pipeline, boxes left without a point go
+    thin = build_transforms((0, -40, -1.5, 70.4, 40, 4), False, min_box_points=1, density={"beams": 4, "drop": 0.5})
+    assert thin(frame, np.random.default_rng(0)).boxes.shape[0] < build_transforms(
+        (0, -40, -1.5, 70.4, 40, 4), False, min_box_points=1)(frame, np.random.default_rng(0)).boxes.shape[0]
+    with pytest.raises(ValueError, match=r"density.drop must be in \[0, 1\)"):
+        Sparsify(drop=1.0)
+    with pytest.raises(ValueError, match="unknown key"):
+        build_transforms((0, -40, -1.5, 70.4, 40, 4), False, density={"rings": 4})
+    from dataclasses import replace
+
+    with pytest.raises(ValueError, match="no per-point `ring` attribute"):
+        Sparsify(beams=8)(replace(frame, attributes={}), np.random.default_rng(0))
+
+
+def test_synthetic_test_split_is_held_out_from_train_and_val(tmp_path):
+    from mtlfw.data.datamodule import synthetic_datamodule
+
+    dm = synthetic_datamodule(train_frames=1, val_frames=1, test_frames=1, beams=32, cache_dir=str(tmp_path),
+                              density={"beams": 8})
+    frames = {s: dm.dataset(s).frames[0] for s in ("train", "val", "test")}
+    assert len({f.points.shape[0] for f in frames.values()}) == 3  # three worlds
+    # evaluation frames are thinned, training frames never
+    assert len(np.unique(dm.dataset("test")[0].attributes["ring"])) <= 8
+    assert len(np.unique(dm.dataset("train")[0].attributes["ring"])) > 8
+    assert len(dm.eval_dataloader("test")) == 1
+    with pytest.raises(ValueError, match="has no test split"):
+        synthetic_datamodule(train_frames=1, val_frames=1, beams=32, cache_dir=str(tmp_path)).dataset("test")

@@ -43,8 +43,182 @@ def test_study_command_names_the_known_studies(tmp_path):
     from mtlfw.apps.study import run
 
     with initialize_config_module("mtlfw.conf", version_base="1.3"):
-        for overrides, message in ((["name=nonsense"], "unknown study 'nonsense'; known: efficiency"),
+        for overrides, message in ((["name=nonsense"], "unknown study 'nonsense'; known: density, efficiency, loss_weights, stl_vs_mtl, task_count"),
                                    (["name=efficiency", "efficiency.tasks=[od,xx]"], r"unknown task\(s\) \['xx'\]")):
             cfg = compose("study", overrides=[*overrides, f"study_dir={tmp_path}"])
             with pytest.raises(SystemExit, match=message):
                 run(cfg, overrides=[])
+
+
+# --- the training studies, at a tiny scale: two tasks (FG, GH), one-epoch jobs on two frames ---
+
+TINY = ["tasks=[fg,gh]", "task_count.targets=[fg,gh]", "preset.train=['experiment=quick','trainer.enable_progress_bar=false']",
+        "data.test_frames=1", "data.beams=32"]
+
+
+def _study(args):
+    """A study run in this process, as ``python -m mtlfw.study ARGS`` runs it (its jobs train in a
+    Hydra multirun subprocess either way)."""
+    from hydra import compose, initialize_config_module
+
+    from mtlfw.apps.study import run
+
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        return run(compose("study", overrides=list(args)), overrides=list(args))
+
+
+@pytest.fixture(scope="module")
+def pool(tmp_path_factory, cache_dir):
+    """The jobs of stl_vs_mtl (FG alone, GH alone, FG+GH), trained once for the module's studies:
+    the study is killed (SIGKILL, with its multirun) once its first job has finished, and run again."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from conftest import REPO, app_env
+
+    root = tmp_path_factory.mktemp("study")
+    args = [*TINY, f"data.cache_dir={cache_dir}", f"jobs_dir={root / 'jobs'}"]
+    proc = subprocess.Popen([sys.executable, "-m", "mtlfw.study", "stl_vs_mtl", *args, f"study_dir={root / 'stl'}"], cwd=REPO,
+                            env=app_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + 300
+    while not list((root / "jobs").glob("*/metrics.json")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    finished = sorted(p.parent.name for p in (root / "jobs").glob("*/metrics.json"))
+    assert finished and not (root / "stl" / "report.json").exists()
+    _run(["stl_vs_mtl", *args, f"study_dir={root / 'stl'}"], module="mtlfw.study")
+    return root, args, finished
+
+
+def _report(path):
+    return json.loads((path / "report.json").read_text())
+
+
+def test_stl_vs_mtl_reports_each_task_per_network_with_the_difference(pool):
+    root, _, finished = pool
+    report = _report(root / "stl")
+    # the run after the kill trained what had not finished, and only that
+    jobs = [j for n in report["networks_jobs"].values() for j in n["jobs"]]
+    assert len(jobs) == 3 and sorted(report["launched"]) == sorted(set(jobs) - set(finished)) and report["failed"] == []
+    nets = report["networks"]
+    assert set(nets) == {"STL FG", "STL GH", "MTL (all tasks)"}
+    fg, gh = report["tables"]["fg"], report["tables"]["gh"]
+    assert [r["network"] for r in fg["rows"]] == ["STL FG", "MTL (all tasks)", "MTL - STL"]
+    assert [c["key"] for c in fg["columns"]] == ["ap", "iou", "acc"]
+    assert [c["key"] for c in gh["columns"]][:4] == ["rmse_all", "mae_all", "fg_rmse_all", "fg_mae_all"]
+    for table, single in ((fg, "STL FG"), (gh, "STL GH")):
+        stl, mtl, diff = table["rows"]
+        for key, d in diff["metrics"].items():
+            assert d == pytest.approx(mtl["metrics"][key]["mean"] - stl["metrics"][key]["mean"])
+        # the rows are the networks' results on the test split, as their cached evaluations hold them
+        assert stl["metrics"][table["columns"][0]["key"]]["mean"] == nets[single]["results"][
+            "fg" if table is fg else "gh"][table["columns"][0]["key"]]["mean"]
+        assert stl["parameters"] > 1e6 and stl["ms_per_frame"] > 0
+    md = (root / "stl" / "report.md").read_text()
+    assert "| MTL − STL |" in md and "| learns nothing |" in md and "## GH" in md
+    # every job was a job of one Hydra multirun, in its own folder under the pool
+    summary = (root / "jobs" / "summary.md").read_text()
+    assert summary.count("| ok |") == len(report["launched"])
+    assert all(json.loads((root / "jobs" / j / "metrics.json").read_text())["status"] == "ok" for j in jobs)
+
+
+def test_a_rerun_reuses_finished_jobs_and_a_failed_job_is_reported_by_name(pool):
+    root, args, _ = pool
+    before = _report(root / "stl")
+    # GH alone now fails at its first step; FG alone and FG+GH are the finished jobs of before
+    _study(["name=stl_vs_mtl", *args, "+single.gh=['optim.lr=-1']", f"study_dir={root / 'bad'}"])
+    report = _report(root / "bad")
+    assert len(report["launched"]) == 1 and report["launched"][0].startswith("gh-")
+    assert [f["network"] for f in report["failed"]] == ["STL GH"] and report["failed"][0]["job"] == report["launched"][0]
+    assert "Invalid learning rate" in report["failed"][0]["error"]
+    assert report["failed"][0]["job"] in (root / "bad" / "report.md").read_text()
+    for t in ("fg", "gh"):  # the others still count, with the very metrics of before (the FPS is timed again)
+        rows = {r["network"]: r["metrics"] for r in report["tables"][t]["rows"]}
+        old = {r["network"]: r["metrics"] for r in before["tables"][t]["rows"]}
+        assert rows["MTL (all tasks)"] == old["MTL (all tasks)"]
+    assert report["tables"]["fg"]["rows"][0]["metrics"] == before["tables"]["fg"]["rows"][0]["metrics"]
+    assert report["tables"]["gh"]["rows"][0]["metrics"]["rmse_all"] is None
+
+
+def test_task_count_and_density_reuse_the_jobs_and_report_against_the_single_task_network(pool):
+    root, args, _ = pool
+    _study(["name=task_count", *args, f"study_dir={root / 'tc'}"])
+    tc = _report(root / "tc")
+    assert tc["launched"] == []  # FG, GH and FG+GH were trained by stl_vs_mtl
+    for target in ("fg", "gh"):
+        t = tc["targets"][target]
+        ref, joint = t["points"][0]["value"]["mean"], t["points"][1]["value"]["mean"]
+        sign = 1 if t["higher_is_better"] else -1
+        assert t["points"][0]["relative_percent"] == 0
+        assert t["points"][1]["relative_percent"] == pytest.approx(sign * (joint - ref) / abs(ref) * 100)
+    assert (root / "tc" / "task_count.png").stat().st_size > 10_000
+
+    _study(["name=density", *args, "density.beams=[32,8]", "density.drop=[0.0,0.9]", f"study_dir={root / 'dn'}"])
+    dn = _report(root / "dn")
+    assert dn["launched"] == []
+    beams, drop = dn["axes"]["beams"], dn["axes"]["drop"]
+    assert beams["values"] == [32, 8] and drop["values"] == [0.0, 0.9]
+    stl = _report(root / "stl")["networks"]["MTL (all tasks)"]["results"]
+    # all 32 beams and no drop is the unthinned test split
+    assert beams["results"][0]["gh"]["mean"] == pytest.approx(stl["gh"]["rmse_all"]["mean"])
+    assert drop["results"][0]["fg"]["mean"] == pytest.approx(stl["fg"]["ap"]["mean"])
+    assert beams["results"][1]["gh"]["mean"] != beams["results"][0]["gh"]["mean"]  # 8 beams is another input
+    for png in ("density_beams.png", "density_drop.png"):
+        assert (root / "dn" / png).stat().st_size > 10_000
+
+
+def test_loss_weights_ranks_the_five_methods_and_chooses_grid_points_on_val(pool):
+    root, args, _ = pool
+    _study(["name=loss_weights", *args, "loss_weights.grid={balancer.weights.gh:[1,10]}", "loss_weights.warmup_batches=2",
+            f"study_dir={root / 'lw'}"])
+    lw = _report(root / "lw")
+    # equal weights is stl_vs_mtl's joint network, and the grid point gh=1 is it too
+    assert len(lw["launched"]) == 4 and lw["failed"] == []
+    methods = lw["methods"]
+    assert list(methods) == ["Fixed (equal)", "Fixed (balanced)", "Fixed (grid search)", "Adaptive (Kendall)",
+                             "Adaptive + grid search"]
+    assert lw["balanced_weights"] == pytest.approx({t: 1 / v for t, v in lw["initial_losses"].items()})
+    for m in ("Fixed (grid search)", "Adaptive + grid search"):
+        cands = methods[m]["candidates"]
+        assert set(cands) == {"gh1", "gh10"}
+        assert methods[m]["chosen"] == max(cands, key=lambda p: cands[p]["val_score"])
+    assert methods["Fixed (grid search)"]["candidates"]["gh1"]["jobs"] == lw["networks_jobs"]["Fixed (equal)"]["jobs"]
+    for task, key in lw["metrics"].items():
+        higher = task != "gh"
+        vals = {m: methods[m]["results"][task][key]["mean"] for m in methods}
+        best = (max if higher else min)(vals, key=vals.get)
+        assert methods[best]["ranks"][task] == min(methods[m]["ranks"][task] for m in methods)
+        assert sum(methods[m]["ranks"][task] for m in methods) == pytest.approx(15)  # ranks 1..5, ties shared
+    for m in methods.values():
+        assert m["average_rank"] == pytest.approx(sum(m["ranks"].values()) / len(m["ranks"]))
+    assert "| average rank |" in (root / "lw" / "report.md").read_text()
+
+
+def test_balanced_weights_ranks_and_seed_aggregation_by_hand():
+    from mtlfw.studies.loss_weights import balanced_weights, ranks
+    from mtlfw.studies.training import aggregate, fmt_stat
+
+    assert balanced_weights({"fg": 0.5, "gh": 4.0, "od": 2.0}) == {"fg": 2.0, "gh": 0.25, "od": 0.5}
+    with pytest.raises(ValueError, match="positive finite initial losses"):
+        balanced_weights({"fg": 0.0})
+    assert ranks([0.9, 0.7, None, 0.9], higher=True) == [1.5, 3, None, 1.5]
+    assert ranks([10.0, 5.0, 7.0], higher=False) == [3, 1, 2]
+    agg = aggregate([{"gh": {"rmse": 10.0}}, {"gh": {"rmse": 12.0}}, {"gh": {"rmse": 14.0}}])
+    assert agg["gh"]["rmse"] == {"mean": 12.0, "std": 2.0, "n": 3}
+    assert fmt_stat(agg["gh"]["rmse"]) == "12.000 ± 2.000"
+
+
+def test_job_list_sweeper_rejects_bad_job_files(tmp_path):
+    from hydra_plugins.mtlfw_job_list import read_jobs
+
+    f = tmp_path / "jobs.json"
+    for jobs, message in (([{"name": "a b", "overrides": []}], "not folder names"),
+                          ([{"name": "a", "overrides": []}, {"name": "a", "overrides": []}], "more than once"),
+                          ({"name": "a"}, "expected")):
+        f.write_text(json.dumps(jobs))
+        with pytest.raises(ValueError, match=message):
+            read_jobs(f)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import hydra
 from omegaconf import DictConfig
@@ -66,26 +67,69 @@ def print_tables(tables: list[ReportTable]) -> None:
         console.print(tab)
 
 
-def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
+def validate(module, dm, split: str = "val", precision: str = "fp32", accelerator: str = "auto") -> dict[str, dict[str, float]]:
+    """Each task's metrics of ``module`` over ``dm``'s ``split`` ("val" or "test")."""
     import lightning as L
 
+    loader = dm.eval_dataloader(split)
+    trainer = L.Trainer(accelerator=accelerator, devices=1, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, inference_mode=False,
+                        precision=PRECISIONS[precision])
+    trainer.validate(module, dataloaders=loader, verbose=False)
+    return {t: dict(module.task_metrics.get(t, {})) for t in module.model.heads}
+
+
+def load_run(ckpt: str | Path, data: dict | None = None, exact: bool = True, plugins=()):
+    """(module in eval mode, data module) of a training run's checkpoint, on the run's own data
+    settings (its ``.hydra/config.yaml``) updated with ``data`` (e.g. ``{"density": {"beams":
+    16}}``); the model-defining settings come from the checkpoint."""
+    from omegaconf import OmegaConf
+
+    from mtlfw.apps.common import MODEL_DATA_KEYS, build_datamodule, startup
+    from mtlfw.checkpoint import read_checkpoint
+    from mtlfw.lit import MultiTaskLitModule
+
+    startup(list(plugins))
+    ckpt = Path(ckpt)
+    run_cfg = ckpt.parent.parent / ".hydra" / "config.yaml"
+    if not run_cfg.is_file():
+        raise FileNotFoundError(f"evaluate {ckpt}: its training run's config {run_cfg} is missing (the data to evaluate on)")
+    module = MultiTaskLitModule.from_checkpoint(read_checkpoint(ckpt)).eval()
+    module.use_exact_metrics(exact)
+    settings = dict(OmegaConf.to_container(OmegaConf.load(run_cfg).data, resolve=True))
+    settings.update(data or {})
+    settings.update({k: v for k, v in module.data_spec.items() if k in MODEL_DATA_KEYS})
+    return module, build_datamodule(settings, module.model.label_names())
+
+
+def evaluate_run(ckpt: str | Path, split: str = "test", data: dict | None = None, precision: str = "fp32",
+                 exact: bool = True, plugins=()) -> tuple[dict[str, dict[str, float]], Any]:
+    """A training run's checkpoint (:func:`load_run`) evaluated on ``split``: each task's
+    metrics, and the model's heads."""
+    module, dm = load_run(ckpt, data, exact, plugins)
+    return validate(module, dm, split, precision), module.model.heads
+
+
+def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
     precision = inference_precision(cfg)
     module, dm, ckpt = load_checkpoint(cfg, "evaluate")
     module.use_exact_metrics(bool(cfg.exact))
-    print(f"evaluating {ckpt} on {dm.description}, voxel size {list(dm.voxel_size)}"
+    split = str(cfg.get("split") or "val")
+    print(f"evaluating {ckpt} on {dm.description}, {split} split, voxel size {list(dm.voxel_size)}"
           + (" (the checkpoint's)" if module.data_spec.get("voxel_size") is not None else "") + f", {precision}")
-    trainer = L.Trainer(accelerator=cfg.get("accelerator", "auto"), devices=1, logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False, inference_mode=False,
-                        precision=PRECISIONS[precision])
-    trainer.validate(module, datamodule=dm, verbose=False)
-    results = {t: dict(module.task_metrics.get(t, {})) for t in module.model.heads}
+    try:
+        results = validate(module, dm, split, precision, cfg.get("accelerator", "auto"))
+    except ValueError as e:  # no such split
+        raise SystemExit(f"evaluate split={split}: {e}") from None
     tables = build_tables(module.model.heads, results)
     print_tables(tables)
     out_dir = Path(cfg.out_dir) if cfg.get("out_dir") else ckpt.parent
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / f"{ckpt.stem}.eval.json").write_text(json.dumps({"checkpoint": str(ckpt), "precision": precision, "results": results}, indent=2))
-    (out_dir / f"{ckpt.stem}.eval.md").write_text(f"# Evaluation of {ckpt}\n\n" + to_markdown(tables))
-    print(f"wrote {out_dir / (ckpt.stem + '.eval.json')} and .md")
+    stem = ckpt.stem if split == "val" else f"{ckpt.stem}.{split}"
+    (out_dir / f"{stem}.eval.json").write_text(json.dumps({"checkpoint": str(ckpt), "split": split, "precision": precision,
+                                                           "results": results}, indent=2))
+    (out_dir / f"{stem}.eval.md").write_text(f"# Evaluation of {ckpt} ({split} split)\n\n" + to_markdown(tables))
+    print(f"wrote {out_dir / (stem + '.eval.json')} and .md")
     return results
 
 

@@ -5,6 +5,9 @@ defaults:
   - data: synthetic
   - _self_
 ckpt: ???
+# the frames evaluated: val (those the training run selected its checkpoint on) or test (held out
+# from both; synthetic: data.test_frames, Argoverse 2: data.test_split)
+split: val
 plugins: []
 # exact AP (every score kept); false bins the scores into 1001 levels
 exact: true

@@ -66,21 +66,24 @@ class TransformedFrames(Dataset):
 
 
 class FrameDataModule(L.LightningDataModule):
-    """Train/val loaders of frames, cropped (and augmented for training), voxelized in the collate.
+    """Train/val loaders of frames, cropped (and augmented for training), voxelized in the collate;
+    optionally a test split (``test_set``), held out from both, for reports that select on val.
 
     ``labels``: the labels the model's heads read; those a data set does not provide are
     derived by their :class:`~mtlfw.data.labels.LabelSpec` where it can (set by the train
-    command from the model, or later with :meth:`request_labels`).
+    command from the model, or later with :meth:`request_labels`). ``density``: the evaluation
+    frames (val, test) seen by a sparser sensor (:class:`~mtlfw.data.transforms.Sparsify`'s
+    ``beams`` and ``drop``); training frames are never thinned.
     """
 
     def __init__(self, train_set, val_set, batch_size: int = 2, val_batch_size: int | None = None, num_workers: int = 0,
                  voxel_size: Sequence[float] = (0.1, 0.1, 0.1), point_cloud_range: Sequence[float] = FRONT_VIEW_RANGE,
                  max_voxels: int | None = None, max_points_per_voxel: int | None = None, augment: dict | bool = True,
                  seed: int = 0, labels: Sequence[str] = (), name: str = "data set", gt_sampling: dict | None = None,
-                 min_box_points: int = 1) -> None:
+                 min_box_points: int = 1, test_set=None, density: dict | None = None) -> None:
         super().__init__()
         self.name = name
-        self.train_set, self.val_set = train_set, val_set
+        self.train_set, self.val_set, self.test_set = train_set, val_set, test_set
         self.batch_size = batch_size
         self.val_batch_size = val_batch_size or batch_size
         self.num_workers = num_workers
@@ -93,27 +96,33 @@ class FrameDataModule(L.LightningDataModule):
         if gt_sampling:  # pasted first, before the frame is flipped, turned and scaled (as OpenPCDet)
             self.gt_sampler = make_gt_sampler(train_set, gt_sampling)
             self.train_tf.transforms.insert(0, self.gt_sampler)
-        self.val_tf = build_transforms(point_cloud_range, False, min_box_points=min_box_points)
+        self.val_tf = build_transforms(point_cloud_range, False, min_box_points=min_box_points, density=density)
         self.seed = seed
         self._train = TransformedFrames(train_set, self.train_tf, seed, True, labels)
         self._val = TransformedFrames(val_set, self.val_tf, seed, False, labels)
+        self._test = TransformedFrames(test_set, self.val_tf, seed, False, labels) if test_set is not None else None
         self._train_sampler = EpochSampler(len(self._train), seed, shuffle=True)
 
     def request_labels(self, labels: Sequence[str]) -> None:
         """Derive these labels where a data set lacks them (the labels the model's heads read)."""
-        for ds in (self._train, self._val):
+        for ds in (self._train, self._val, self._test):
+            if ds is None:
+                continue
             ds.labels = tuple(dict.fromkeys((*ds.labels, *labels)))
 
     def dataset(self, split: str) -> TransformedFrames:
-        """The transformed frames of ``split`` ("train": augmented; "val": cropped only)."""
-        if split not in ("train", "val"):
-            raise ValueError(f"FrameDataModule.dataset: split must be 'train' or 'val', got {split!r}")
-        return self._train if split == "train" else self._val
+        """The transformed frames of ``split`` ("train": augmented; "val", "test": cropped only)."""
+        if split not in ("train", "val", "test"):
+            raise ValueError(f"FrameDataModule.dataset: split must be 'train', 'val' or 'test', got {split!r}")
+        if split == "test" and self._test is None:
+            raise ValueError(f"{self.name} has no test split (synthetic: data.test_frames > 0; Argoverse 2: data.test_split)")
+        return {"train": self._train, "val": self._val, "test": self._test}[split]
 
     @property
     def description(self) -> str:
         """What the data is, for messages: the data set, its size and the range."""
-        return (f"{self.name} ({len(self._train)} training / {len(self._val)} validation frames, "
+        test = f" / {len(self._test)} test" if self._test is not None else ""
+        return (f"{self.name} ({len(self._train)} training / {len(self._val)} validation{test} frames, "
                 f"point cloud range {list(self.point_cloud_range)})")
 
     def set_epoch(self, epoch: int) -> None:
@@ -133,6 +142,13 @@ class FrameDataModule(L.LightningDataModule):
 
     def val_dataloader(self):
         return self._loader(self._val, self.val_batch_size, EpochSampler(len(self._val), self.seed, False))
+
+    def eval_dataloader(self, split: str = "val"):
+        """The loader of an evaluation split, "val" or "test" (cropped, never augmented)."""
+        if split not in ("val", "test"):
+            raise ValueError(f"evaluation split must be 'val' or 'test', got {split!r}")
+        ds = self.dataset(split)
+        return self._loader(ds, self.val_batch_size, EpochSampler(len(ds), self.seed, False))
 
 
 def make_gt_sampler(train_set, cfg: dict):
@@ -157,23 +173,28 @@ def make_gt_sampler(train_set, cfg: dict):
 
 @DATASETS.register("synthetic")
 def synthetic_datamodule(train_frames: int = 16, val_frames: int = 4, seed: int = 0, beams: int = 64,
-                         cache_dir: str | None = "default", world: dict | None = None, **kwargs) -> FrameDataModule:
+                         cache_dir: str | None = "default", world: dict | None = None, test_frames: int = 0,
+                         **kwargs) -> FrameDataModule:
+    """Frames of fresh synthetic worlds; train, val and test (``test_frames``, 0: none) never share one."""
     from mtlfw.data.synthetic.dataset import SyntheticDataset
 
     return FrameDataModule(
         SyntheticDataset(train_frames, "train", seed, beams, cache_dir, world),
         SyntheticDataset(val_frames, "val", seed, beams, cache_dir, world),
-        seed=seed, name="the synthetic data set", **kwargs,
+        seed=seed, name="the synthetic data set",
+        test_set=SyntheticDataset(test_frames, "test", seed, beams, cache_dir, world) if test_frames else None, **kwargs,
     )
 
 
 @DATASETS.register("av2")
 def av2_datamodule(root: str, train_split: str | None = "val", val_split: str | None = "val",
                    class_map: dict | None = None, train_frames: int | None = None, val_frames: int | None = None,
-                   cache_dir: str | None = "default", **kwargs) -> FrameDataModule:
+                   cache_dir: str | None = "default", test_split: str | None = None, test_frames: int | None = None,
+                   **kwargs) -> FrameDataModule:
     """Argoverse 2 sensor logs under ``root`` (``sensor/<split>/<log_id>/``, or one log folder);
     ``train_frames`` / ``val_frames`` keep only the first that many sweeps (None: all);
-    ``cache_dir``: where sweeps with their derived labels are cached ("default", a path, or None)."""
+    ``cache_dir``: where sweeps with their derived labels are cached ("default", a path, or None);
+    ``test_split`` / ``test_frames``: a held-out test split (None: none)."""
     from torch.utils.data import Subset
 
     from mtlfw.data.av2 import AV2Dataset
@@ -183,4 +204,5 @@ def av2_datamodule(root: str, train_split: str | None = "val", val_split: str | 
 
     return FrameDataModule(limit(AV2Dataset(root, train_split, class_map, cache_dir), train_frames),
                            limit(AV2Dataset(root, val_split, class_map, cache_dir), val_frames), name=f"Argoverse 2 at {root}",
+                           test_set=limit(AV2Dataset(root, test_split, class_map, cache_dir), test_frames) if test_split else None,
                            **kwargs)

@@ -123,6 +123,42 @@ class DropEmptyBoxes:
         return replace(frame, boxes=frame.boxes[keep], box_labels=frame.box_labels[keep])
 
 
+class Sparsify:
+    """A sparser sensor's view of a frame: ``beams`` of the frame's rings kept, every k-th by
+    elevation (rings ordered by the mean elevation of their points, so a 64-beam scan kept to
+    16 beams is what a 16-beam sensor with the same field of view would see), then each
+    remaining point dropped with probability ``drop``. Point-wise labels travel with their
+    points; the boxes stay (those left without a point go with ``min_box_points``). Needs the
+    frame's ``ring`` attribute for ``beams``."""
+
+    def __init__(self, beams: int | None = None, drop: float = 0.0) -> None:
+        if beams is not None and int(beams) < 1:
+            raise ValueError(f"density.beams must be >= 1 (or null: every beam), got {beams}")
+        if not 0.0 <= float(drop) < 1.0:
+            raise ValueError(f"density.drop must be in [0, 1): the share of points dropped, got {drop}")
+        self.beams, self.drop = (None if beams is None else int(beams)), float(drop)
+
+    def __call__(self, frame: Frame, rng: np.random.Generator) -> Frame:
+        keep = np.ones(frame.points.shape[0], dtype=bool)
+        if self.beams is not None:
+            ring = frame.attributes.get("ring")
+            if ring is None:
+                raise ValueError(f"density.beams={self.beams}: the frame has no per-point `ring` attribute (the laser "
+                                 f"that fired); its attributes: {sorted(frame.attributes)}")
+            rings, inverse = np.unique(ring, return_inverse=True)
+            if self.beams < len(rings):
+                p = frame.points
+                elevation = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
+                mean_el = np.bincount(inverse, weights=elevation) / np.bincount(inverse)
+                step = len(rings) / self.beams
+                kept = np.zeros(len(rings), dtype=bool)
+                kept[np.argsort(mean_el)[(np.arange(self.beams) * step).astype(int)]] = True
+                keep &= kept[inverse]
+        if self.drop > 0:
+            keep &= rng.random(keep.shape[0]) >= self.drop
+        return frame if keep.all() else _select(frame, keep)
+
+
 class Compose:
     def __init__(self, transforms: Sequence) -> None:
         self.transforms = list(transforms)
@@ -135,10 +171,17 @@ class Compose:
 
 def build_transforms(point_cloud_range: Sequence[float], augment: bool, flip: float = 0.5,
                      rotation: float = np.pi / 4, scaling: tuple[float, float] = (0.95, 1.05),
-                     min_box_points: int = 0) -> Compose:
-    """Augmentation (when ``augment``), the range crop, then (``min_box_points`` > 0) the boxes
-    with fewer points dropped: a training or evaluation pipeline."""
+                     min_box_points: int = 0, density: dict | None = None) -> Compose:
+    """A sparser input (``density``: :class:`Sparsify`'s ``beams`` / ``drop``), augmentation
+    (when ``augment``), the range crop, then (``min_box_points`` > 0) the boxes with fewer
+    points dropped: a training or evaluation pipeline."""
     ts: list = []
+    if density:
+        unknown = sorted(set(density) - {"beams", "drop"})
+        if unknown:
+            raise ValueError(f"data.density: unknown key(s) {unknown}; known: beams (rings kept), drop (share of points dropped)")
+        if density.get("beams") is not None or float(density.get("drop") or 0.0) > 0:
+            ts.append(Sparsify(density.get("beams"), float(density.get("drop") or 0.0)))
     if augment:
         if flip > 0:
             ts.append(RandomFlipX(flip))

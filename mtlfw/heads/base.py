@@ -27,12 +27,14 @@ from mtlfw.viz import BoxLayer, PointLayer, point_layer
 class Headline:
     """One row a head adds to the metrics table: metric ``key`` (a key of its metrics'
     ``compute()``), shown as ``label`` times ``scale``, beside the ``baseline`` key's value (a
-    predictor that learns nothing) when there is one."""
+    predictor that learns nothing) when there is one; ``higher``: whether higher is better (the
+    studies rank networks by it)."""
 
     key: str
     label: str | None = None
     scale: float = 1.0
     baseline: str | None = None
+    higher: bool = True
 
 
 @dataclass
@@ -139,6 +141,12 @@ class Head(nn.Module):
             base = fmt(metrics.get(h.baseline), h.scale, 4) if h.baseline else ""
             rows.append((h.label or h.key, fmt(metrics[h.key], h.scale, 4), base))
         return rows
+
+    def columns(self, metrics: Mapping[str, float]) -> list[Headline]:
+        """The columns of this task's table in a study's report (one row per network): the
+        headline, unless the head reports more (by range, by class). The first is the one a
+        study ranks networks by."""
+        return [h for h in self.headline if h.key in metrics]
 
     def report(self, metrics: Mapping[str, float], name: str) -> list[ReportTable]:
         """The evaluate report's tables for this task (``name``: its key in the model)."""

@@ -115,6 +115,13 @@ class DetectionHead(Head):
         metrics.update([d["boxes"] for d in dets], [d["scores"] for d in dets], [d["labels"] for d in dets],
                        batch.boxes, batch.box_labels)
 
+    def columns(self, metrics) -> list[Headline]:
+        """mAP_BEV, mAP_3D, then AP_BEV of each class by range (at the class's IoU)."""
+        classes = sorted({k.split("/")[1] for k in metrics if k.startswith("ap_bev/")})
+        cols = [Headline("map_bev", "mAP_BEV"), Headline("map_3d", "mAP_3D")]
+        cols += [Headline(f"ap_bev/{c}/{bin_name(*b)}", f"AP_BEV {c} {bin_name(*b)}") for c in classes for b in RANGE_BINS]
+        return [c for c in cols if c.key in metrics]
+
     def report(self, metrics, name: str) -> list[ReportTable]:
         """AP by class and range at the class's IoU threshold and at the looser one, and mAP."""
         classes = sorted({k.split("/")[1] for k in metrics if k.startswith("ap_bev/")})

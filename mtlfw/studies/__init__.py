@@ -3,8 +3,17 @@
 
 from mtlfw.registry import STUDIES
 from mtlfw.studies.base import Study
+from mtlfw.studies.density import Density
 from mtlfw.studies.efficiency import Efficiency
+from mtlfw.studies.loss_weights import LossWeights
+from mtlfw.studies.stl_vs_mtl import STLvsMTL
+from mtlfw.studies.task_count import TaskCount
+from mtlfw.studies.training import TrainingStudy
 
 STUDIES.register("efficiency")(Efficiency)
+STUDIES.register("stl_vs_mtl")(STLvsMTL)
+STUDIES.register("task_count")(TaskCount)
+STUDIES.register("loss_weights")(LossWeights)
+STUDIES.register("density")(Density)
 
-__all__ = ["Efficiency", "Study"]
+__all__ = ["Density", "Efficiency", "LossWeights", "STLvsMTL", "Study", "TaskCount", "TrainingStudy"]

@@ -14,15 +14,16 @@ from omegaconf import DictConfig, OmegaConf
 FORWARDED = ("data",)
 
 
-def compose_train(overrides: Sequence[str]) -> DictConfig:
-    """The train config with ``overrides``, as ``python -m mtlfw.train`` would compose it."""
+def compose_train(overrides: Sequence[str], hydra_config: bool = False) -> DictConfig:
+    """The train config with ``overrides``, as ``python -m mtlfw.train`` would compose it
+    (``hydra_config``: with its ``hydra`` node, e.g. a search's sweeper params)."""
     from hydra import compose, initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
 
     if GlobalHydra.instance().is_initialized():
-        return compose("train", overrides=list(overrides))
+        return compose("train", overrides=list(overrides), return_hydra_config=hydra_config)
     with initialize_config_module("mtlfw.conf", version_base="1.3"):
-        return compose("train", overrides=list(overrides))
+        return compose("train", overrides=list(overrides), return_hydra_config=hydra_config)
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
@@ -32,15 +33,19 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
 
 
 def line_plot(path: Path, xs: Sequence[float], series: dict[str, Sequence[float]], xlabel: str, ylabel: str,
-              title: str) -> None:
+              title: str, reference: tuple[str, float] | None = None) -> None:
+    """Lines of ``series`` against ``xs`` (None: a missing point), with an optional horizontal
+    ``reference`` (label, value), e.g. the single-task network."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 4))
-    for (label, ys), marker in zip(series.items(), "os^vDx"):
-        ax.plot(xs, ys, marker=marker, label=label)
+    for (label, ys), marker in zip(series.items(), "os^vDx*"):
+        ax.plot(xs, [float("nan") if y is None else y for y in ys], marker=marker, label=label)
+    if reference is not None:
+        ax.axhline(reference[1], color="grey", linestyle="--", label=reference[0])
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
@@ -49,6 +54,29 @@ def line_plot(path: Path, xs: Sequence[float], series: dict[str, Sequence[float]
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def panel_plot(path: Path, xs: Sequence[float], panels: dict[str, tuple[str, Sequence[float | None]]], xlabel: str,
+               title: str) -> None:
+    """One panel per metric (title -> (y label, values against ``xs``)), side by side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = max(len(panels), 1)
+    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.4), squeeze=False)
+    for ax, (name, (ylabel, ys)) in zip(axes[0], panels.items()):
+        ax.plot(xs, [float("nan") if y is None else y for y in ys], marker="o")
+        ax.set_title(name)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.set_xticks(list(xs))
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
 

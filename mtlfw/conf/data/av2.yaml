@@ -3,6 +3,8 @@ name: av2
 root: ${oc.env:MTLFW_AV2_ROOT,../shared/data/av2}
 train_split: val
 val_split: val
+# a held-out test split (the studies select on val, report on test); null: none
+test_split: null
 # sweeps with their derived labels are cached here (default: ~/.cache/mtlfw/av2; null: off)
 cache_dir: default
 batch_size: 2
@@ -16,3 +18,5 @@ gt_sampling: null
 # boxes with fewer LiDAR points are dropped (not trained on, not scored: AV2, nuScenes and Waymo
 # score only boxes with a point); 0 keeps all
 min_box_points: 1
+# evaluation frames (val, test) as a sparser sensor sees them: {beams: 32, drop: 0.5} (rings from laser_number); null: as recorded
+density: null

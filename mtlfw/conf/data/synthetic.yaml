@@ -2,6 +2,8 @@
 name: synthetic
 train_frames: 48
 val_frames: 4
+# held out from both, for reports that select on val (python -m mtlfw.evaluate split=test, the studies)
+test_frames: 4
 beams: 64
 seed: 0
 cache_dir: default
@@ -18,3 +20,6 @@ gt_sampling: {sample: {VEHICLE: 15, PEDESTRIAN: 10}, min_points: 5, database: de
 # boxes with fewer LiDAR points are dropped (not trained on, not scored: AV2, nuScenes and Waymo
 # score only boxes with a point); 0 keeps all
 min_box_points: 1
+# evaluation frames (val, test) as a sparser sensor sees them: {beams: 16 (rings kept, every k-th by
+# elevation), drop: 0.5 (share of points dropped at random)}; null: as recorded. Training frames are never thinned
+density: null

@@ -1,0 +1,97 @@
+"""The ``stl_vs_mtl`` study (the paper's Tables I-V): every task trained alone against all
+tasks trained jointly, on the same held-out frames.
+
+Single-task networks: UNet3D with one head (``single`` overrides for a task, by default
+LidarBEV for OD); the multi-task network: UNet3D with every head (LidarMTL). Per task one table,
+one row per network (mean ± std over seeds), the multi-task minus single-task difference, and
+a predictor that learns nothing (the heads' baselines); parameters and inference FPS (eval
+mode with decoding, timed in interleaved rounds on held-out frames) for every network.
+"""
+
+from __future__ import annotations
+
+from mtlfw.studies.base import markdown_table
+from mtlfw.studies.training import TrainingStudy, fmt_stat, mean_of, stat_cell
+
+
+def time_networks(study: TrainingStudy, jobs: dict, frames: int, reps: int) -> dict[str, float]:
+    """Milliseconds per frame of each network's inference (its first seed's best checkpoint),
+    all timed in the same interleaved rounds on ``frames`` frames of the report's split."""
+    import torch
+
+    from mtlfw.apps.common import autocast, inference_precision
+    from mtlfw.apps.evaluate import load_run
+    from mtlfw.data.batch import collate_frames
+    from mtlfw.timing import interleaved
+
+    precision = inference_precision(study.cfg)
+    models, batches = {}, {}
+    for name, job in jobs.items():
+        if not study.pool.finished(job):
+            continue
+        module, dm = load_run(study.pool.folder(job) / "checkpoints" / "best.ckpt", plugins=list(study.cfg.get("plugins") or []))
+        ds = dm.dataset(study.split)
+        models[name] = module.model
+        batches[name] = [collate_frames([ds[i]], dm.voxelizer) for i in range(min(frames, len(ds)))]
+    if not models:
+        return {}
+
+    def infer(name):
+        def fn():
+            with torch.no_grad(), autocast(precision):
+                for b in batches[name]:
+                    models[name].predict(b)
+        return fn
+
+    secs = interleaved({n: infer(n) for n in models}, reps)
+    return {n: 1e3 * secs[n] / max(len(batches[n]), 1) for n in models}
+
+
+class STLvsMTL(TrainingStudy):
+    name = "stl_vs_mtl"
+
+    def run(self) -> dict:
+        cfg = self.cfg.stl_vs_mtl
+        networks = {f"STL {t.upper()}": self.network([t]) for t in self.tasks}
+        mtl = "MTL (all tasks)" if len(self.tasks) > 1 else None
+        if mtl:
+            networks[mtl] = self.network(self.tasks)
+        self.train(networks)
+        results = {n: self.results(jobs) for n, jobs in networks.items()}
+        params = {n: (self.pool.record(jobs[0]) or {}).get("parameters") for n, jobs in networks.items()}
+        ms = time_networks(self, {n: jobs[0] for n, jobs in networks.items()}, int(cfg.timing_frames), int(cfg.reps))
+        seeds = f"mean ± std over {self.seeds} seeds" if self.seeds > 1 else "one seed"
+        intro = (f"# Single-task against multi-task networks\n\nEvery task trained alone, and all {len(self.tasks)} "
+                 f"jointly; metrics on the {self.split} split ({seeds}); FPS: eval-mode inference with decoding on this "
+                 f"machine ({self.cfg.precision}).\n")
+        tables, md = {}, [intro]
+        for t in self.tasks:
+            single = f"STL {t.upper()}"
+            cols = self.columns(t)
+            if not cols:
+                continue
+            rows, json_rows = [], []
+            for n in ([single, mtl] if mtl else [single]):
+                fps = f"{1e3 / ms[n]:.2f}" if n in ms else "-"
+                p = f"{params[n] / 1e6:.2f}" if params.get(n) else "-"
+                rows.append([n, p, fps, *(stat_cell(results[n], t, c) for c in cols)])
+                json_rows.append({"network": n, "parameters": params.get(n), "ms_per_frame": ms.get(n),
+                                  "metrics": {c.key: (results[n] or {}).get(t, {}).get(c.key) for c in cols}})
+            if mtl:
+                diff = {}
+                for c in cols:
+                    a, b = mean_of(results[mtl], t, c.key), mean_of(results[single], t, c.key)
+                    diff[c.key] = None if a is None or b is None else a - b
+                rows.append(["MTL − STL", "", "", *("-" if diff[c.key] is None else f"{diff[c.key] * c.scale:+.3f}" for c in cols)])
+                json_rows.append({"network": "MTL - STL", "metrics": diff})
+            base_src = results[mtl] if mtl and results[mtl] else results[single]
+            if any(c.baseline for c in cols):
+                rows.append(["learns nothing", "", "", *(fmt_stat((base_src or {}).get(t, {}).get(c.baseline), c.scale) if c.baseline
+                                                         else "" for c in cols)])
+            tables[t] = {"columns": [vars(c) for c in cols], "rows": json_rows}
+            md.append(f"## {t.upper()}\n\n" + markdown_table(["network", "parameters (M)", "FPS", *(c.label for c in cols)], rows)
+                      + "\n")
+        report = {"tables": tables, "networks": {n: {"parameters": params[n], "ms_per_frame": ms.get(n), "results": results[n]}
+                                                 for n in networks}}
+        self.write_training_report(report, "\n".join(md), networks)
+        return report

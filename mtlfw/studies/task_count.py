@@ -1,0 +1,67 @@
+"""The ``task_count`` study (the paper's Fig. 6): a target task trained with 0, 1, ... 5
+auxiliary tasks, its metric relative to its single-task network against the number of tasks.
+
+Auxiliary tasks join in the paper's order (OD, FG, IP, DA, GC, GH, the target left out); the
+networks are the task sets, so a set reached from two targets (OD+FG for OD and for FG) is
+trained once, as are the single-task and six-task networks ``stl_vs_mtl`` trains.
+"""
+
+from __future__ import annotations
+
+from mtlfw.studies.base import line_plot, markdown_table
+from mtlfw.studies.training import TrainingStudy, fmt_stat, mean_of
+
+
+def relative_change(value: float | None, reference: float | None, higher: bool) -> float | None:
+    """How much better ``value`` is than ``reference``, in % of it (positive: better)."""
+    if value is None or reference is None or reference == 0:
+        return None
+    return (value - reference) / abs(reference) * 100.0 * (1 if higher else -1)
+
+
+class TaskCount(TrainingStudy):
+    name = "task_count"
+
+    def run(self) -> dict:
+        targets = [str(t) for t in self.cfg.task_count.targets]
+        unknown = [t for t in targets if t not in self.tasks]
+        if unknown:
+            raise SystemExit(f"study task_count: targets {unknown} are not among tasks {self.tasks}")
+        networks, sets = {}, {}
+        for target in targets:
+            aux = [t for t in self.tasks if t != target]
+            sets[target] = []
+            for k in range(len(aux) + 1):
+                tasks = [target, *aux[:k]]
+                label = self.label(tasks)
+                networks.setdefault(label, self.network(tasks))
+                sets[target].append(label)
+        self.train(networks)
+        results = {label: self.results(jobs) for label, jobs in networks.items()}
+        xs = list(range(1, len(self.tasks) + 1))
+        series, rows, out = {}, [], {}
+        for target in targets:
+            cols = self.columns(target)
+            if not cols:
+                continue
+            col = cols[0]
+            ref = mean_of(results[sets[target][0]], target, col.key)
+            rel = [relative_change(mean_of(results[label], target, col.key), ref, col.higher) for label in sets[target]]
+            series[f"{target.upper()} ({col.label})"] = rel
+            out[target] = {"metric": col.key, "higher_is_better": col.higher, "single_task": ref,
+                           "points": [{"tasks": n, "network": label, "value": (results[label] or {}).get(target, {}).get(col.key),
+                                       "relative_percent": r} for n, label, r in zip(xs, sets[target], rel)]}
+            rows.append([f"{target.upper()} {col.label}", *(
+                f"{fmt_stat((results[label] or {}).get(target, {}).get(col.key), col.scale)}"
+                + ("" if r is None or i == 0 else f" ({r:+.1f} %)") for i, (label, r) in enumerate(zip(sets[target], rel)))])
+        line_plot(self.out / "task_count.png", xs, series, "number of tasks (target + auxiliary)",
+                  "change against the single-task network (%)", "Target task against the number of tasks",
+                  reference=("single-task network", 0.0))
+        md = (f"# The target task against the number of tasks\n\nEach target trained with 0 .. {len(self.tasks) - 1} "
+              f"auxiliary tasks (added in the order {', '.join(t.upper() for t in self.tasks)}); its metric on the "
+              f"{self.split} split, and in brackets the change against its single-task network (positive: better).\n\n"
+              + markdown_table(["target", *(f"{n} task{'s' if n > 1 else ''}" for n in xs)], rows)
+              + "\n\nPlot: task_count.png.\n")
+        report = {"targets": out, "networks": {label: results[label] for label in networks}}
+        self.write_training_report(report, md, networks)
+        return report

@@ -1,0 +1,275 @@
+"""What the training studies share: their networks trained as one Hydra multirun into a pool of
+jobs that a rerun reuses, evaluated on held-out frames, aggregated over seeds.
+
+A *job* is one training run of ``python -m mtlfw.train``: a label (its task set, e.g.
+``fg-gh``) and its overrides; its folder under the pool is ``<label>-<hash of the overrides>``,
+so the same network asked for by two studies (or twice by one) is trained once, and a network
+whose overrides change is a new job. :meth:`JobPool.run` launches every job that has not
+finished, in one multirun through :mod:`hydra_plugins.mtlfw_job_list` and the configured
+launcher; a job interrupted part-way resumes from its ``last.ckpt``; a failed job is kept
+with its error for the report and the other jobs still count.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import shutil
+import subprocess
+import sys
+import uuid
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mtlfw.studies.base import Study
+
+EVAL_VERSION = 1  # bump when the cached evaluations must be recomputed
+
+
+@dataclass(frozen=True)
+class Job:
+    label: str
+    overrides: tuple[str, ...]
+
+    @property
+    def name(self) -> str:
+        digest = hashlib.sha1(json.dumps(list(self.overrides)).encode()).hexdigest()[:8]
+        return f"{self.label}-{digest}"
+
+
+class JobPool:
+    """Training jobs under ``root`` (one folder each), run as Hydra multiruns with ``launcher``
+    overrides (e.g. ``hydra/launcher=joblib``)."""
+
+    def __init__(self, root: Path, launcher: Sequence[str] = ()) -> None:
+        self.root, self.launcher = Path(root), list(launcher)
+
+    def folder(self, job: Job) -> Path:
+        return self.root / job.name
+
+    def record(self, job: Job) -> dict | None:
+        """The job's ``metrics.json`` (status ok or failed), or None if it never finished."""
+        try:
+            return json.loads((self.folder(job) / "metrics.json").read_text())
+        except (OSError, ValueError):
+            return None
+
+    def finished(self, job: Job) -> bool:
+        rec = self.record(job)
+        return rec is not None and rec.get("status") == "ok" and (self.folder(job) / "checkpoints" / "best.ckpt").is_file()
+
+    def error(self, job: Job) -> str:
+        """Why a job has no result: its recorded error, or that it did not finish."""
+        rec = self.record(job)
+        if rec is not None and rec.get("status") != "ok":
+            return str(rec.get("error", "failed"))
+        return "did not finish (killed, or the multirun stopped before it; see its train.log)"
+
+    def run(self, jobs: Sequence[Job]) -> list[Job]:
+        """Train the jobs that have not finished, as one multirun; return those launched."""
+        todo = [j for j in dict.fromkeys(jobs) if not self.finished(j)]
+        if not todo:
+            return []
+        self.root.mkdir(parents=True, exist_ok=True)
+        entries = []
+        for j in todo:
+            folder = self.folder(j)
+            extra = []
+            if (folder / "checkpoints" / "last.ckpt").is_file():
+                extra = ["resume=last"]  # an interrupted (or failed) run goes on from its last epoch
+            elif folder.exists():
+                shutil.rmtree(folder)  # a run that left no checkpoint starts afresh
+            entries.append({"name": j.name, "overrides": [*j.overrides, *extra]})
+        jobs_file = self.root / f".jobs-{uuid.uuid4().hex[:8]}.json"
+        jobs_file.write_text(json.dumps(entries, indent=1))
+        cmd = [sys.executable, "-m", "mtlfw.train", "-m", "hydra/sweeper=mtlfw_jobs", f"hydra.sweeper.jobs_file={jobs_file}",
+               f"hydra.sweep.dir={self.root}", *self.launcher]
+        print(f"study: training {len(todo)} job(s) in {self.root}: {', '.join(j.name for j in todo)}", flush=True)
+        try:
+            subprocess.run(cmd, check=False)  # failed jobs are recorded per job; the others count
+        finally:
+            jobs_file.unlink(missing_ok=True)
+        return todo
+
+
+def aggregate(per_seed: Sequence[Mapping[str, Mapping[str, float]]]) -> dict[str, dict[str, dict[str, float]]]:
+    """Per task and metric, mean, std (sample, 0 for one seed) and n over the seeds' results."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for res in per_seed:
+        for t, m in res.items():
+            for k, v in m.items():
+                out.setdefault(t, {}).setdefault(k, []).append(float(v))  # type: ignore[arg-type]
+    for t, m in out.items():
+        for k, vals in list(m.items()):
+            vals = [v for v in vals if not math.isnan(v)]  # type: ignore[union-attr]
+            n = len(vals)
+            mean = sum(vals) / n if n else float("nan")
+            std = math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) if n > 1 else 0.0
+            m[k] = {"mean": mean, "std": std, "n": n}
+    return out
+
+
+def fmt_stat(s: Mapping[str, float] | None, scale: float = 1.0, digits: int = 3) -> str:
+    """``mean`` (one seed) or ``mean ± std`` (several)."""
+    if s is None or s.get("n", 0) == 0 or math.isnan(s["mean"]):
+        return "-"
+    if s["n"] > 1:
+        return f"{s['mean'] * scale:.{digits}f} ± {s['std'] * scale:.{digits}f}"
+    return f"{s['mean'] * scale:.{digits}f}"
+
+
+@dataclass
+class Column:
+    """A column of a task's table in a report (from the head's :meth:`~mtlfw.heads.base.Head.columns`)."""
+
+    key: str
+    label: str
+    scale: float
+    baseline: str | None
+    higher: bool
+
+
+class TrainingStudy(Study):
+    """A study whose networks are trained: networks are named sets of jobs (one per seed),
+    trained together by :meth:`train`, evaluated on ``cfg.split`` by :meth:`results`."""
+
+    def __init__(self, cfg, out: Path, overrides: Sequence[str] = ()) -> None:
+        super().__init__(cfg, out, overrides)
+        self.tasks = [str(t) for t in cfg.tasks]
+        known = set(self.task_configs())
+        unknown = [t for t in self.tasks if t not in known]
+        if unknown:
+            raise SystemExit(f"study {self.name}: tasks {unknown} have no task config; known tasks: {sorted(known)} "
+                             "(a plugin's task: add it to task_configs)")
+        root = Path(cfg.jobs_dir) if cfg.get("jobs_dir") else Path.cwd() / "outputs" / "study" / "jobs"
+        self.pool = JobPool(root, [str(o) for o in cfg.launcher])
+        self.seeds = int(cfg.seeds)
+        if self.seeds < 1:
+            raise SystemExit(f"study {self.name}: seeds={self.seeds}; expected 1 or more")
+        self.split = str(cfg.split)
+        self.launched: list[Job] = []
+        self._heads: dict[str, Any] = {}
+
+    # --- networks and their jobs ---
+
+    def task_configs(self) -> dict[str, str]:
+        """Each task's ``+task`` config: ``task_configs`` where given, else the task's own name
+        (the built-in task configs, and any the config search path adds)."""
+        from mtlfw.conf import __path__ as conf_path
+
+        names = {p.stem: p.stem for d in conf_path for p in (Path(d) / "task").glob("*.yaml")}
+        names.update({str(k): str(v) for k, v in self.cfg.task_configs.items()})
+        names.update({t: t for t in self.cfg.tasks if t not in names})  # a plugin's task named as itself
+        return names
+
+    def label(self, tasks: Sequence[str]) -> str:
+        return "-".join(t for t in self.tasks if t in tasks) + "".join(f"-{t}" for t in tasks if t not in self.tasks)
+
+    def task_overrides(self, tasks: Sequence[str]) -> list[str]:
+        """The overrides of the network for ``tasks``: its ``+task`` configs, and for a single
+        task its ``single`` overrides (e.g. LidarBEV for OD)."""
+        conf = self.task_configs()
+        names = [conf[t] for t in self.tasks if t in tasks]
+        if len(names) == 1:
+            return [f"+task={names[0]}", *[str(o) for o in self.cfg.single.get(tasks[0], [])]]
+        return [f"+task=[{','.join(names)}]"]
+
+    def network(self, tasks: Sequence[str], extra: Sequence[str] = (), label: str | None = None) -> list[Job]:
+        """The jobs (one per seed) of the network for ``tasks`` with ``extra`` overrides."""
+        base = [*self.task_overrides(tasks), *map(str, extra), *self.network_overrides(), *map(str, self.cfg.preset.get("train", []))]
+        if self.cfg.get("plugins"):
+            base.append(f"plugins=[{','.join(map(str, self.cfg.plugins))}]")
+        name = label or self.label(tasks)
+        return [Job(name, tuple(base + ([f"seed={s}"] if s else []))) for s in range(self.seeds)]
+
+    def train(self, networks: Mapping[str, Sequence[Job]]) -> None:
+        """Train every job of these networks not finished yet, in one multirun."""
+        self.launched += self.pool.run([j for jobs in networks.values() for j in jobs])
+
+    # --- their results ---
+
+    def evaluate(self, job: Job, data: Mapping[str, Any] | None = None, split: str | None = None) -> dict | None:
+        """The job's best checkpoint evaluated on ``split`` (default ``cfg.split``) with the data
+        updates ``data``; cached in the job's folder, so a rerun reads it. None if the job has
+        no result."""
+        from mtlfw.apps.common import inference_precision
+        from mtlfw.apps.evaluate import evaluate_run
+
+        if not self.pool.finished(job):
+            return None
+        split = split or self.split
+        precision = inference_precision(self.cfg)
+        key = json.dumps({"v": EVAL_VERSION, "split": split, "data": dict(data or {}), "precision": precision}, sort_keys=True)
+        cache = self.pool.folder(job) / "eval" / f"{hashlib.sha1(key.encode()).hexdigest()[:12]}.json"
+        if cache.is_file():
+            rec = json.loads(cache.read_text())
+            if rec.get("key") == key:
+                self._remember_columns(rec)
+                return rec["results"]
+        results, heads = evaluate_run(self.pool.folder(job) / "checkpoints" / "best.ckpt", split, dict(data or {}), precision,
+                                      plugins=list(self.cfg.get("plugins") or []))
+        rec = {"key": key, "results": results,
+               "columns": {t: [vars(Column(c.key, c.label or c.key, c.scale, c.baseline, c.higher)) for c in h.columns(results[t])]
+                           for t, h in heads.items() if t in results}}
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_text(json.dumps(rec, indent=1))
+        self._remember_columns(rec)
+        return results
+
+    def _remember_columns(self, rec: dict) -> None:
+        for t, cols in rec.get("columns", {}).items():
+            if len(cols) >= len(self._heads.get(t, [])):
+                self._heads[t] = [Column(**c) for c in cols]
+
+    def columns(self, task: str) -> list[Column]:
+        """The task's report columns (as its head gives them), known once a network with it is evaluated."""
+        return self._heads.get(task, [])
+
+    def results(self, jobs: Sequence[Job], data: Mapping[str, Any] | None = None) -> dict | None:
+        """The network's results over its seeds (:func:`aggregate`), None if no seed has one."""
+        per_seed = [r for r in (self.evaluate(j, data) for j in jobs) if r is not None]
+        return aggregate(per_seed) if per_seed else None
+
+    def val_score(self, jobs: Sequence[Job]) -> float | None:
+        """The mean ``val/score`` of the network's seeds (what a grid search chooses by)."""
+        vals = [float(r["metrics"]["val/score"]) for r in (self.pool.record(j) for j in jobs)
+                if r and r.get("status") == "ok" and "val/score" in r.get("metrics", {})]
+        return sum(vals) / len(vals) if vals else None
+
+    def failures(self, networks: Mapping[str, Sequence[Job]]) -> list[dict[str, str]]:
+        """Every job of these networks without a result: network, job folder and why."""
+        return [{"network": n, "job": j.name, "error": self.pool.error(j)} for n, jobs in networks.items() for j in jobs
+                if not self.pool.finished(j)]
+
+    def job_info(self, networks: Mapping[str, Sequence[Job]]) -> dict[str, Any]:
+        return {n: {"jobs": [j.name for j in jobs], "overrides": list(jobs[0].overrides)} for n, jobs in networks.items()}
+
+    def write_training_report(self, report: dict, markdown: str, networks: Mapping[str, Sequence[Job]]) -> None:
+        """Add the jobs, the failed ones by name and what this run launched, then write."""
+        failed = list({f["job"]: f for f in self.failures(networks)}.values())
+        report = {**report, "seeds": self.seeds, "split": self.split, "jobs_dir": str(self.pool.root),
+                  "networks_jobs": self.job_info(networks), "failed": failed, "launched": [j.name for j in self.launched]}
+        unique = {j.name for jobs in networks.values() for j in jobs}
+        spread = "" if self.seeds == 1 else ", mean ± std"
+        tail = [(f"\nJobs: {len(unique)} in {self.pool.root} ({self.seeds} seed(s) per network{spread}); trained by this "
+                 f"run: {len(self.launched)}.")]
+        if failed:
+            tail.append(f"\n**{len(failed)} job(s) failed** (their rows are left out; the rest count):\n")
+            tail += [f"- {f['network']}: `{f['job']}`: {f['error']}" for f in failed]
+        self.write(report, markdown + "\n".join(tail) + "\n")
+
+
+def stat_cell(results: Mapping | None, task: str, col: Column) -> str:
+    if results is None:
+        return "-"
+    return fmt_stat(results.get(task, {}).get(col.key), col.scale)
+
+
+def mean_of(results: Mapping | None, task: str, key: str) -> float | None:
+    if results is None:
+        return None
+    s = results.get(task, {}).get(key)
+    return None if s is None or s["n"] == 0 or math.isnan(s["mean"]) else float(s["mean"])
