@@ -44,7 +44,10 @@ def test_study_command_names_the_known_studies(tmp_path):
 
     with initialize_config_module("mtlfw.conf", version_base="1.3"):
         for overrides, message in ((["name=nonsense"], "unknown study 'nonsense'; known: density, efficiency, loss_weights, stl_vs_mtl, task_count"),
-                                   (["name=efficiency", "efficiency.tasks=[od,xx]"], r"unknown task\(s\) \['xx'\]")):
+                                   (["name=efficiency", "efficiency.tasks=[od,xx]"], r"unknown task\(s\) \['xx'\]"),
+                                   (["name=stl_vs_mtl", "tasks=[fg,xx]"], r"tasks \['xx'\] have no task config"),
+                                   (["name=density", "data.test_frames=0"], "has no test split to report on"),
+                                   (["name=task_count", "task_count.targets=[ip]", "tasks=[fg,gh]"], "not among tasks")):
             cfg = compose("study", overrides=[*overrides, f"study_dir={tmp_path}"])
             with pytest.raises(SystemExit, match=message):
                 run(cfg, overrides=[])

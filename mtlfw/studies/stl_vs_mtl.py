@@ -63,7 +63,8 @@ class STLvsMTL(TrainingStudy):
         seeds = f"mean ± std over {self.seeds} seeds" if self.seeds > 1 else "one seed"
         intro = (f"# Single-task against multi-task networks\n\nEvery task trained alone, and all {len(self.tasks)} "
                  f"jointly; metrics on the {self.split} split ({seeds}); FPS: eval-mode inference with decoding on this "
-                 f"machine ({self.cfg.precision}).\n")
+                 f"machine ({self.cfg.precision}). MTL − STL is the difference of the values: positive is better for AP, "
+                 "IoU and accuracy, worse for RMSE and MAE.\n")
         tables, md = {}, [intro]
         for t in self.tasks:
             single = f"STL {t.upper()}"

@@ -54,6 +54,7 @@ class TaskCount(TrainingStudy):
             rows.append([f"{target.upper()} {col.label}", *(
                 f"{fmt_stat((results[label] or {}).get(target, {}).get(col.key), col.scale)}"
                 + ("" if r is None or i == 0 else f" ({r:+.1f} %)") for i, (label, r) in enumerate(zip(sets[target], rel)))])
+        undefined = [t.upper() for t, o in out.items() if not o["single_task"]]
         line_plot(self.out / "task_count.png", xs, series, "number of tasks (target + auxiliary)",
                   "change against the single-task network (%)", "Target task against the number of tasks",
                   reference=("single-task network", 0.0))
@@ -61,7 +62,9 @@ class TaskCount(TrainingStudy):
               f"auxiliary tasks (added in the order {', '.join(t.upper() for t in self.tasks)}); its metric on the "
               f"{self.split} split, and in brackets the change against its single-task network (positive: better).\n\n"
               + markdown_table(["target", *(f"{n} task{'s' if n > 1 else ''}" for n in xs)], rows)
-              + "\n\nPlot: task_count.png.\n")
+              + "\n\nPlot: task_count.png."
+              + (f" No change in % for {', '.join(undefined)}: its single-task network scores 0 (or has no result)."
+                 if undefined else "") + "\n")
         report = {"targets": out, "networks": {label: results[label] for label in networks}}
         self.write_training_report(report, md, networks)
         return report

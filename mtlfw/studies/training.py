@@ -150,19 +150,23 @@ class TrainingStudy(Study):
         if self.seeds < 1:
             raise SystemExit(f"study {self.name}: seeds={self.seeds}; expected 1 or more")
         self.split = str(cfg.split)
+        if self.split not in ("val", "test"):
+            raise SystemExit(f"study {self.name}: split={self.split!r}; expected test (held out) or val")
+        if self.split == "test" and not (cfg.data.get("test_frames") or cfg.data.get("test_split")):
+            raise SystemExit(f"study {self.name}: the data ({cfg.data.get('name')}) has no test split to report on: set "
+                             "data.test_frames (synthetic) or data.test_split (Argoverse 2), or report on split=val")
         self.launched: list[Job] = []
         self._heads: dict[str, Any] = {}
 
     # --- networks and their jobs ---
 
     def task_configs(self) -> dict[str, str]:
-        """Each task's ``+task`` config: ``task_configs`` where given, else the task's own name
-        (the built-in task configs, and any the config search path adds)."""
+        """Each task's ``+task`` config: ``task_configs`` where given (a plugin's task, whose config
+        lives on its own search path, is named there), else the built-in task config of its name."""
         from mtlfw.conf import __path__ as conf_path
 
         names = {p.stem: p.stem for d in conf_path for p in (Path(d) / "task").glob("*.yaml")}
         names.update({str(k): str(v) for k, v in self.cfg.task_configs.items()})
-        names.update({t: t for t in self.cfg.tasks if t not in names})  # a plugin's task named as itself
         return names
 
     def label(self, tasks: Sequence[str]) -> str:
