@@ -68,9 +68,12 @@ def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
     assert "| FG |" in md and "| DA |" in md
     # the model's voxel size comes from the checkpoint, the data source may change, a conflicting override is named
     assert "voxel size [0.3, 0.3, 0.3] (the checkpoint's)" in ev.stdout
-    ev2 = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", "data.val_frames=1", f"hydra.run.dir={tmp_path / 'eval2'}",
-                f"out_dir={tmp_path / 'eval2'}"], module="mtlfw.evaluate")
-    assert "1 validation frames" in ev2.stdout and "voxel size [0.3, 0.3, 0.3] (the checkpoint's)" in ev2.stdout
+    # ... and the held-out test split is evaluated on request, into its own file
+    ev2 = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", "data.val_frames=1", "data.test_frames=1", "split=test",
+                f"hydra.run.dir={tmp_path / 'eval2'}", f"out_dir={tmp_path / 'eval2'}"], module="mtlfw.evaluate")
+    assert "1 validation / 1 test frames" in ev2.stdout and "test split" in ev2.stdout
+    assert "voxel size [0.3, 0.3, 0.3] (the checkpoint's)" in ev2.stdout
+    assert json.loads((tmp_path / "eval2" / "last.test.eval.json").read_text())["split"] == "test"
     bad = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", "data.voxel_size=[0.2,0.2,0.2]",
                 f"hydra.run.dir={tmp_path / 'eval3'}"], module="mtlfw.evaluate", ok=False)
     assert bad.returncode != 0 and "data.voxel_size=[0.2,0.2,0.2] contradicts the checkpoint" in bad.stderr

@@ -138,7 +138,7 @@ def test_no_point_in_range_stops_with_an_error_and_writes_no_best_checkpoint(tmp
     res = _run(["+task=[fg]", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}", "logger.name=none",
                 "data.point_cloud_range=[500.0,500.0,-1.5,570.4,580.0,4.0]", f"hydra.run.dir={out}"], ok=False)
     assert res.returncode != 0
-    assert ("no frame of the synthetic data set (6 training / 2 validation frames, point cloud range "
+    assert ("no frame of the synthetic data set (6 training / 2 validation / 4 test frames, point cloud range "
             "[500.0, 500.0, -1.5, 570.4, 580.0, 4.0]) has a point inside the point cloud range") in res.stderr
     assert not (out / "checkpoints" / "best.ckpt").exists()
 

@@ -160,16 +160,20 @@ def test_task_count_and_density_reuse_the_jobs_and_report_against_the_single_tas
         assert t["points"][1]["relative_percent"] == pytest.approx(sign * (joint - ref) / abs(ref) * 100)
     assert (root / "tc" / "task_count.png").stat().st_size > 10_000
 
-    _study(["name=density", *args, "density.beams=[32,8]", "density.drop=[0.0,0.9]", f"study_dir={root / 'dn'}"])
+    # two seeds: the joint network of seed 0 is stl_vs_mtl's, seed 1 is trained now
+    _study(["name=density", *args, "seeds=2", "density.beams=[32,8]", "density.drop=[0.0,0.9]", f"study_dir={root / 'dn'}"])
     dn = _report(root / "dn")
-    assert dn["launched"] == []
+    assert len(dn["launched"]) == 1 and dn["launched"][0] == dn["networks_jobs"]["MTL (all tasks)"]["jobs"][1]
     beams, drop = dn["axes"]["beams"], dn["axes"]["drop"]
     assert beams["values"] == [32, 8] and drop["values"] == [0.0, 0.9]
-    stl = _report(root / "stl")["networks"]["MTL (all tasks)"]["results"]
-    # all 32 beams and no drop is the unthinned test split
-    assert beams["results"][0]["gh"]["mean"] == pytest.approx(stl["gh"]["rmse_all"]["mean"])
-    assert drop["results"][0]["fg"]["mean"] == pytest.approx(stl["fg"]["ap"]["mean"])
-    assert beams["results"][1]["gh"]["mean"] != beams["results"][0]["gh"]["mean"]  # 8 beams is another input
+    seed0 = _report(root / "stl")["networks"]["MTL (all tasks)"]["results"]
+    # all 32 beams and no drop is the unthinned test split; each value is the mean ± std of the two seeds
+    gh = beams["results"][0]["gh"]
+    assert gh["n"] == 2 and gh["std"] > 0 and "±" in (root / "dn" / "report.md").read_text()
+    seed1 = 2 * gh["mean"] - seed0["gh"]["rmse_all"]["mean"]
+    assert gh["std"] == pytest.approx(abs(seed1 - seed0["gh"]["rmse_all"]["mean"]) / 2**0.5)
+    assert drop["results"][0]["gh"] == gh
+    assert beams["results"][1]["gh"]["mean"] != gh["mean"]  # 8 beams is another input
     for png in ("density_beams.png", "density_drop.png"):
         assert (root / "dn" / png).stat().st_size > 10_000
 
