@@ -15,8 +15,8 @@ precision: fp32  # inference precision of timed and evaluated networks: fp32, bf
 # the jobs that finished, resumes interrupted ones from their last.ckpt, and studies share jobs
 # (the six-task network of stl_vs_mtl is the equal-weights row of loss_weights and the model of density).
 jobs_dir: null  # default: outputs/study/jobs
-# overrides of that multirun, e.g. [hydra/launcher=joblib, hydra.launcher.n_jobs=2] or
-# [hydra/launcher=submitit_slurm, hydra.launcher.partition=gpu] (with the launcher plugin installed)
+# overrides of that multirun, e.g. "launcher=['hydra/launcher=joblib','hydra.launcher.n_jobs=2']" or
+# "launcher=['hydra/launcher=submitit_slurm','hydra.launcher.partition=gpu']" (with the launcher plugin installed)
 launcher: []
 seeds: 1  # every network trained with seed 0 .. seeds-1; the reports give mean ± std
 split: test  # the frames reported (checkpoints are selected, and grid points chosen, on val)
