@@ -21,7 +21,7 @@ from mtlfw.apps.common import (
 
 log = logging.getLogger("mtlfw.train")
 
-__all__ = ["build_datamodule", "headline_metrics", "main", "metrics_table", "register_builtin", "train"]
+__all__ = ["build_datamodule", "build_module", "headline_metrics", "main", "metrics_table", "register_builtin", "train"]
 
 
 def _csv_logger(out: Path, resume_step: int | None):
@@ -85,13 +85,26 @@ def metrics_table(heads, task_metrics: dict[str, dict[str, float]], score: float
     return "\n".join(lines)
 
 
+def build_module(cfg: DictConfig):
+    """The LightningModule (model, balancer, optimiser settings, the data settings that define
+    the model) and the data module of a train config, as the train command builds them."""
+    from mtlfw.lit import MultiTaskLitModule
+
+    model_cfg = OmegaConf.to_container(cfg.model, resolve=True)
+    model_cfg["heads"] = OmegaConf.to_container(cfg.heads, resolve=True)
+    data_cfg = OmegaConf.to_container(cfg.data, resolve=True)
+    module = MultiTaskLitModule(model_cfg, OmegaConf.to_container(cfg.balancer, resolve=True),
+                                OmegaConf.to_container(cfg.optim, resolve=True),
+                                data_spec={k: data_cfg[k] for k in MODEL_DATA_KEYS if k in data_cfg})
+    return module, build_datamodule(cfg, module.model.label_names())
+
+
 def train(cfg: DictConfig) -> float | None:
     """Fit, validate, write checkpoints + metrics; return ``cfg.objective``'s final value."""
     import lightning as L
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, RichProgressBar
 
     from mtlfw.checkpoint import AtomicCheckpointIO, FiniteModelCheckpoint
-    from mtlfw.lit import MultiTaskLitModule
 
     startup(cfg.get("plugins") or [])
     if not cfg.heads:
@@ -99,13 +112,7 @@ def train(cfg: DictConfig) -> float | None:
     L.seed_everything(cfg.seed, workers=True)
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    model_cfg = OmegaConf.to_container(cfg.model, resolve=True)
-    model_cfg["heads"] = OmegaConf.to_container(cfg.heads, resolve=True)
-    data_cfg = OmegaConf.to_container(cfg.data, resolve=True)
-    module = MultiTaskLitModule(model_cfg, OmegaConf.to_container(cfg.balancer, resolve=True),
-                                OmegaConf.to_container(cfg.optim, resolve=True),
-                                data_spec={k: data_cfg[k] for k in MODEL_DATA_KEYS if k in data_cfg})
-    dm = build_datamodule(cfg, module.model.label_names())
+    module, dm = build_module(cfg)
     n_params = sum(p.numel() for p in module.model.parameters())
     log.info("model: %s backbone, heads %s, %d parameters", cfg.model.backbone.name, list(cfg.heads), n_params)
     ckpt = FiniteModelCheckpoint(dirpath=str(out / "checkpoints"), monitor=cfg.objective, mode=cfg.objective_mode,

@@ -26,6 +26,25 @@ def compose_train(overrides: Sequence[str], hydra_config: bool = False) -> DictC
         return compose("train", overrides=list(overrides), return_hydra_config=hydra_config)
 
 
+def time_inference(models: dict, batches: dict, precision: str, reps: int) -> dict[str, float]:
+    """Seconds per frame of each model's eval-mode inference with decoding (``predict``) over its
+    batches of one frame, every model timed in the same interleaved rounds (median of ``reps``)."""
+    import torch
+
+    from mtlfw.apps.common import autocast
+    from mtlfw.timing import interleaved
+
+    def infer(key):
+        def fn():
+            with torch.no_grad(), autocast(precision):
+                for b in batches[key]:
+                    models[key].predict(b)
+        return fn
+
+    secs = interleaved({k: infer(k) for k in models}, reps)
+    return {k: secs[k] / max(len(batches[k]), 1) for k in models}
+
+
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     lines = ["| " + " | ".join(map(str, header)) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(map(str, r)) + " |" for r in rows]

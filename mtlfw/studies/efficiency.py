@@ -17,7 +17,7 @@ from collections.abc import Sequence
 
 import torch
 
-from mtlfw.studies.base import Study, compose_train, line_plot, markdown_table
+from mtlfw.studies.base import Study, compose_train, line_plot, markdown_table, time_inference
 
 PAPER_ORDER = ("od", "fg", "ip", "da", "gc", "gh")
 
@@ -34,11 +34,10 @@ class Efficiency(Study):
     name = "efficiency"
 
     def run(self) -> dict:
-        from mtlfw.apps.common import autocast, build_datamodule, inference_precision
+        from mtlfw.apps.common import build_datamodule, inference_precision
         from mtlfw.apps.params import count
         from mtlfw.data.batch import collate_frames
         from mtlfw.model import MultiTaskModel
-        from mtlfw.timing import interleaved
 
         cfg = self.cfg.efficiency
         tasks = list(cfg.tasks)
@@ -60,15 +59,7 @@ class Efficiency(Study):
                 raise SystemExit(f"study efficiency: {dm.description} has no validation frames to time")
             models[key], batches[key], params[key] = model, [collate_frames([f], dm.voxelizer) for f in frames], count(model)
 
-        def infer(key):
-            def fn():
-                with torch.no_grad(), autocast(precision):
-                    for b in batches[key]:
-                        models[key].predict(b)
-            return fn
-
-        secs = interleaved({k: infer(k) for k in nets}, int(cfg.reps))
-        per_frame = {k: secs[k] / len(batches[k]) for k in nets}
+        per_frame = time_inference(models, batches, precision, int(cfg.reps))
         mb = {k: 4 * params[k] / 2**20 for k in nets}
         rows = []
         for n in range(1, len(tasks) + 1):

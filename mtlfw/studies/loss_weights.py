@@ -37,19 +37,11 @@ def initial_losses(train_cfg, batches: int) -> dict[str, float]:
     the first ``batches`` training batches (no step taken)."""
     import lightning as L
     import torch
-    from omegaconf import OmegaConf
 
-    from mtlfw.apps.common import MODEL_DATA_KEYS, build_datamodule
-    from mtlfw.lit import MultiTaskLitModule
+    from mtlfw.apps.train import build_module
 
     L.seed_everything(int(train_cfg.seed), workers=True, verbose=False)
-    model_cfg = OmegaConf.to_container(train_cfg.model, resolve=True)
-    model_cfg["heads"] = OmegaConf.to_container(train_cfg.heads, resolve=True)
-    data_cfg = OmegaConf.to_container(train_cfg.data, resolve=True)
-    module = MultiTaskLitModule(model_cfg, OmegaConf.to_container(train_cfg.balancer, resolve=True),
-                                OmegaConf.to_container(train_cfg.optim, resolve=True),
-                                data_spec={k: data_cfg[k] for k in MODEL_DATA_KEYS if k in data_cfg})
-    dm = build_datamodule(train_cfg, module.model.label_names())
+    module, dm = build_module(train_cfg)
     module.model.train()
     sums: dict[str, float] = {}
     seen = 0

@@ -10,19 +10,16 @@ mode with decoding, timed in interleaved rounds on held-out frames) for every ne
 
 from __future__ import annotations
 
-from mtlfw.studies.base import markdown_table
+from mtlfw.studies.base import markdown_table, time_inference
 from mtlfw.studies.training import TrainingStudy, fmt_stat, mean_of, stat_cell
 
 
 def time_networks(study: TrainingStudy, jobs: dict, frames: int, reps: int) -> dict[str, float]:
     """Milliseconds per frame of each network's inference (its first seed's best checkpoint),
     all timed in the same interleaved rounds on ``frames`` frames of the report's split."""
-    import torch
-
-    from mtlfw.apps.common import autocast, inference_precision
+    from mtlfw.apps.common import inference_precision
     from mtlfw.apps.evaluate import load_run
     from mtlfw.data.batch import collate_frames
-    from mtlfw.timing import interleaved
 
     precision = inference_precision(study.cfg)
     models, batches = {}, {}
@@ -35,16 +32,7 @@ def time_networks(study: TrainingStudy, jobs: dict, frames: int, reps: int) -> d
         batches[name] = [collate_frames([ds[i]], dm.voxelizer) for i in range(min(frames, len(ds)))]
     if not models:
         return {}
-
-    def infer(name):
-        def fn():
-            with torch.no_grad(), autocast(precision):
-                for b in batches[name]:
-                    models[name].predict(b)
-        return fn
-
-    secs = interleaved({n: infer(n) for n in models}, reps)
-    return {n: 1e3 * secs[n] / max(len(batches[n]), 1) for n in models}
+    return {n: 1e3 * s for n, s in time_inference(models, batches, precision, reps).items()}
 
 
 class STLvsMTL(TrainingStudy):
