@@ -229,3 +229,15 @@ def test_job_list_sweeper_rejects_bad_job_files(tmp_path):
         f.write_text(json.dumps(jobs))
         with pytest.raises(ValueError, match=message):
             read_jobs(f)
+
+
+def test_a_multirun_that_cannot_start_its_jobs_is_reported_with_its_message(tmp_path, cache_dir):
+    # a job whose config does not compose stops the whole multirun before any job runs
+    _study(["name=stl_vs_mtl", *TINY, "tasks=[gh]", "+single.gh=['no_such_key=1']", f"data.cache_dir={cache_dir}",
+            f"jobs_dir={tmp_path / 'jobs'}", f"study_dir={tmp_path / 'out'}"])
+    report = _report(tmp_path / "out")
+    assert [f["network"] for f in report["failed"]] == ["STL GH"]
+    error = report["failed"][0]["error"]
+    assert "the multirun exited with code 1" in error and "no_such_key" in error and "multirun-" in error
+    log = next((tmp_path / "jobs").glob("multirun-*.log")).read_text()
+    assert "no_such_key" in log

@@ -46,6 +46,7 @@ class JobPool:
 
     def __init__(self, root: Path, launcher: Sequence[str] = ()) -> None:
         self.root, self.launcher = Path(root), list(launcher)
+        self.last_failure: str | None = None  # why the last multirun stopped early, if it did
 
     def folder(self, job: Job) -> Path:
         return self.root / job.name
@@ -66,6 +67,8 @@ class JobPool:
         rec = self.record(job)
         if rec is not None and rec.get("status") != "ok":
             return str(rec.get("error", "failed"))
+        if self.last_failure:
+            return f"did not finish: {self.last_failure}"
         return "did not finish (killed, or the multirun stopped before it; see its train.log)"
 
     def run(self, jobs: Sequence[Job]) -> list[Job]:
@@ -87,11 +90,24 @@ class JobPool:
         jobs_file.write_text(json.dumps(entries, indent=1))
         cmd = [sys.executable, "-m", "mtlfw.train", "-m", "hydra/sweeper=mtlfw_jobs", f"hydra.sweeper.jobs_file={jobs_file}",
                f"hydra.sweep.dir={self.root}", *self.launcher]
-        print(f"study: training {len(todo)} job(s) in {self.root}: {', '.join(j.name for j in todo)}", flush=True)
-        try:
-            subprocess.run(cmd, check=False)  # failed jobs are recorded per job; the others count
+        log_path = jobs_file.with_name(f"multirun-{jobs_file.stem.split('-')[-1]}.log")
+        print(f"study: training {len(todo)} job(s) in {self.root}: {', '.join(j.name for j in todo)} (log: {log_path.name})",
+              flush=True)
+        tail: list[str] = []
+        try:  # the multirun's output goes to the console and to its log; failed jobs are recorded per job
+            with log_path.open("w") as log, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                                             text=True, bufsize=1) as proc:
+                for line in proc.stdout:
+                    sys.stdout.write(line)
+                    log.write(line)
+                    tail = [*tail[-40:], line.rstrip()]
+            rc = proc.returncode
         finally:
             jobs_file.unlink(missing_ok=True)
+        self.last_failure = None
+        if rc != 0 and not all(self.record(j) for j in todo):  # the multirun itself stopped (not a job's own failure)
+            said = [t for t in tail if t and not t.startswith(("Set the environment variable", "[", " "))]
+            self.last_failure = f"the multirun exited with code {rc} ({said[-1] if said else 'no message'}; {log_path})"
         return todo
 
 

@@ -3,6 +3,10 @@ name: av2
 root: ${oc.env:MTLFW_AV2_ROOT,../shared/data/av2}
 train_split: val
 val_split: val
+# the first that many sweeps of each split (null: all)
+train_frames: null
+val_frames: null
+test_frames: null
 # a held-out test split (the studies select on val, report on test); null: none
 test_split: null
 # sweeps with their derived labels are cached here (default: ~/.cache/mtlfw/av2; null: off)
