@@ -138,18 +138,24 @@ def hydra_overrides() -> list[str]:
         return []
 
 
+def run_data(ckpt: Path) -> dict[str, Any] | None:
+    """The data settings of the training run a checkpoint belongs to (``<run>/.hydra/config.yaml``
+    beside ``<run>/checkpoints/``), or None when that file is not there."""
+    run_cfg = Path(ckpt).parent.parent / ".hydra" / "config.yaml"
+    return OmegaConf.to_container(OmegaConf.load(run_cfg).data, resolve=True) if run_cfg.exists() else None
+
+
 def _data_config(cfg: DictConfig, ckpt: Path, spec: dict[str, Any], command: str) -> dict[str, Any]:
     """The data config to evaluate ``ckpt`` on: the command line's data when it names one, else
     the training run's (its .hydra/config.yaml); the model-defining settings in either case
     from the checkpoint (``spec``). An explicit override that contradicts them is an error."""
     overrides = hydra_overrides()
     overridden = any(o.split("=")[0].lstrip("+~").startswith("data") for o in overrides)
-    run_cfg = ckpt.parent.parent / ".hydra" / "config.yaml"
-    run_data = OmegaConf.to_container(OmegaConf.load(run_cfg).data, resolve=True) if run_cfg.exists() else None
+    run = run_data(ckpt)
     cli_data = OmegaConf.to_container(cfg.data, resolve=True)
-    data = dict(run_data if run_data is not None and not overridden else cli_data)
-    if not spec and run_data is not None:  # a checkpoint from before format 2: its run's settings
-        spec = {k: run_data[k] for k in MODEL_DATA_KEYS if k in run_data}
+    data = dict(run if run is not None and not overridden else cli_data)
+    if not spec and run is not None:  # a checkpoint from before format 2: its run's settings
+        spec = {k: run[k] for k in MODEL_DATA_KEYS if k in run}
     for key, value in spec.items():
         for o in overrides:
             name = o.lstrip("+~").partition("=")[0]

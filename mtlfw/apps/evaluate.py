@@ -83,20 +83,18 @@ def load_run(ckpt: str | Path, data: dict | None = None, exact: bool = True, plu
     """(module in eval mode, data module) of a training run's checkpoint, on the run's own data
     settings (its ``.hydra/config.yaml``) updated with ``data`` (e.g. ``{"density": {"beams":
     16}}``); the model-defining settings come from the checkpoint."""
-    from omegaconf import OmegaConf
-
-    from mtlfw.apps.common import MODEL_DATA_KEYS, build_datamodule, startup
+    from mtlfw.apps.common import MODEL_DATA_KEYS, build_datamodule, run_data, startup
     from mtlfw.checkpoint import read_checkpoint
     from mtlfw.lit import MultiTaskLitModule
 
     startup(list(plugins))
     ckpt = Path(ckpt)
-    run_cfg = ckpt.parent.parent / ".hydra" / "config.yaml"
-    if not run_cfg.is_file():
-        raise FileNotFoundError(f"evaluate {ckpt}: its training run's config {run_cfg} is missing (the data to evaluate on)")
+    settings = run_data(ckpt)
+    if settings is None:
+        raise FileNotFoundError(f"evaluate {ckpt}: its training run's config {ckpt.parent.parent / '.hydra' / 'config.yaml'} "
+                                "is missing (the data to evaluate on)")
     module = MultiTaskLitModule.from_checkpoint(read_checkpoint(ckpt)).eval()
     module.use_exact_metrics(exact)
-    settings = dict(OmegaConf.to_container(OmegaConf.load(run_cfg).data, resolve=True))
     settings.update(data or {})
     settings.update({k: v for k, v in module.data_spec.items() if k in MODEL_DATA_KEYS})
     return module, build_datamodule(settings, module.model.label_names())

@@ -36,14 +36,14 @@ def _binned_rows(m, rows: list[tuple[str, str]]) -> list[list[str]]:
     return [[label, *(f"{fmt(m.get(f'{p}rmse_{b}'))} / {fmt(m.get(f'{p}mae_{b}'))}" for b in bin_names())] for label, p in rows]
 
 
-def _binned_columns(m, unit: str, scale: float, baseline: str, fg: bool = False) -> list[Headline]:
+def _binned_columns(m, unit: str, baseline: str, fg: bool = False) -> list[Headline]:
     """RMSE and MAE over all points, (``fg``) over foreground points, then RMSE by range."""
-    cols = [Headline("rmse_all", f"RMSE {unit}", scale, f"{baseline}rmse_all", False),
-            Headline("mae_all", f"MAE {unit}", scale, f"{baseline}mae_all", False)]
+    cols = [Headline("rmse_all", f"RMSE {unit}", baseline=f"{baseline}rmse_all", higher=False),
+            Headline("mae_all", f"MAE {unit}", baseline=f"{baseline}mae_all", higher=False)]
     if fg:
-        cols += [Headline("fg_rmse_all", f"RMSE FG {unit}", scale, f"{baseline}fg_rmse_all", False),
-                 Headline("fg_mae_all", f"MAE FG {unit}", scale, f"{baseline}fg_mae_all", False)]
-    cols += [Headline(f"rmse_{b}", f"RMSE {b}", scale, f"{baseline}rmse_{b}", False) for b in bin_names()[1:]]
+        cols += [Headline("fg_rmse_all", f"RMSE FG {unit}", baseline=f"{baseline}fg_rmse_all", higher=False),
+                 Headline("fg_mae_all", f"MAE FG {unit}", baseline=f"{baseline}fg_mae_all", higher=False)]
+    cols += [Headline(f"rmse_{b}", f"RMSE {b}", baseline=f"{baseline}rmse_{b}", higher=False) for b in bin_names()[1:]]
     return [c for c in cols if c.key in m]
 
 
@@ -133,14 +133,14 @@ class PartLocationHead(PointHead):
     task = "ip"
     out_channels = 3
     primary = "rmse"
-    headline = (Headline("rmse_all", "RMSE x100", 1.0, "const_rmse_all", higher=False),
-                Headline("mae_all", "MAE x100", 1.0, "const_mae_all", higher=False))
+    headline = (Headline("rmse_all", "RMSE x100", baseline="const_rmse_all", higher=False),
+                Headline("mae_all", "MAE x100", baseline="const_mae_all", higher=False))
 
     def primary_score(self, metrics) -> float:
         return math.exp(-float(metrics["rmse"]) / 0.1)
 
     def columns(self, metrics) -> list[Headline]:
-        return _binned_columns(metrics, "x100", 1.0, "const_")
+        return _binned_columns(metrics, "x100", "const_")
 
     def loss(self, outputs: Tensor, batch: Batch) -> dict[str, Tensor]:
         logits, y, _ = self.targets(outputs, batch)
@@ -194,14 +194,14 @@ class GroundHeightHead(PointHead):
     extra_labels = ("fg",)  # for the errors on foreground points
     PARAMS = ("local", "absolute")
     primary = "rmse"
-    headline = (Headline("rmse_all", "RMSE (cm)", 1.0, "plane_rmse_all", higher=False),
-                Headline("mae_all", "MAE (cm)", 1.0, "plane_mae_all", higher=False))
+    headline = (Headline("rmse_all", "RMSE (cm)", baseline="plane_rmse_all", higher=False),
+                Headline("mae_all", "MAE (cm)", baseline="plane_mae_all", higher=False))
 
     def primary_score(self, metrics) -> float:
         return math.exp(-float(metrics["rmse"]) / 0.1)
 
     def columns(self, metrics) -> list[Headline]:
-        return _binned_columns(metrics, "(cm)", 1.0, "plane_", fg=True)
+        return _binned_columns(metrics, "(cm)", "plane_", fg=True)
 
     def __init__(self, in_channels: int = 16, param: str = "local", use_height: bool = True, ground_cell: float = 1.6,
                  ground_windows: tuple[int, ...] = (1, 3, 5)) -> None:

@@ -96,8 +96,9 @@ class LossWeights(TrainingStudy):
             raise SystemExit("study loss_weights: the grid is empty (set loss_weights.grid: {balancer.weights.gh: [1, 10]})")
         return grid
 
-    def warmup(self, overrides: Sequence[str]) -> dict[str, float]:
-        """The initial losses of the network composed from ``overrides``, cached beside the jobs."""
+    def warmup(self, overrides: Sequence[str], train_cfg) -> dict[str, float]:
+        """The initial losses of the network ``train_cfg`` (composed from ``overrides``, which key
+        the cache beside the jobs)."""
         n = int(self.cfg.loss_weights.warmup_batches)
         key = json.dumps({"overrides": list(overrides), "batches": n})
         cache = self.pool.root / f"warmup-{hashlib.sha1(key.encode()).hexdigest()[:10]}.json"
@@ -105,7 +106,7 @@ class LossWeights(TrainingStudy):
             rec = json.loads(cache.read_text())
             if rec.get("key") == key:
                 return rec["losses"]
-        losses = initial_losses(compose_train(overrides), n)
+        losses = initial_losses(train_cfg, n)
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.write_text(json.dumps({"key": key, "losses": losses}, indent=1))
         return losses
@@ -114,8 +115,9 @@ class LossWeights(TrainingStudy):
         tasks, base = self.tasks, self.label(self.tasks)
         grid = self.grid()
         equal = self.network(tasks)
-        default_weights = compose_train(list(equal[0].overrides)).balancer.get("weights", {})
-        losses = self.warmup(list(equal[0].overrides))
+        equal_cfg = compose_train(list(equal[0].overrides))
+        default_weights = equal_cfg.balancer.get("weights", {})
+        losses = self.warmup(list(equal[0].overrides), equal_cfg)
         weights = balanced_weights(losses)
 
         def weighted(point: Mapping[str, float], extra: Sequence[str] = (), tag: str = "") -> list:
@@ -137,15 +139,15 @@ class LossWeights(TrainingStudy):
         networks = {f"{m}: {p}" if p else m: jobs for m, cands in candidates.items() for p, jobs in cands.items()}
         self.train(networks)
         chosen, results, val = {}, {}, {}
-        for m, cands in candidates.items():
-            scores = {p: self.val_score(jobs) for p, jobs in cands.items()}
-            ok = {p: s for p, s in scores.items() if s is not None}
+        scores = {m: {p: self.val_score(jobs) for p, jobs in cands.items()} for m, cands in candidates.items()}
+        for m in candidates:
+            ok = {p: s for p, s in scores[m].items() if s is not None}
             if not ok:
                 chosen[m], results[m], val[m] = None, None, None
                 continue
             best = max(ok, key=ok.get)
             chosen[m], val[m] = best, ok[best]
-            results[m] = self.results(cands[best])
+            results[m] = self.results(candidates[m][best])
         cols = {t: self.columns(t)[0] for t in tasks if self.columns(t)}
         rank_of = {t: dict(zip(candidates, ranks([mean_of(results[m], t, c.key) for m in candidates], c.higher)))
                    for t, c in cols.items()}
@@ -170,7 +172,7 @@ class LossWeights(TrainingStudy):
         report = {"initial_losses": losses, "balanced_weights": weights, "grid": grid,
                   "methods": {m: {"chosen": chosen[m], "val_score": val[m], "average_rank": avg[m],
                                   "ranks": {t: rank_of[t][m] for t in cols}, "results": results[m],
-                                  "candidates": {p: {"jobs": [j.name for j in jobs], "val_score": self.val_score(jobs)}
+                                  "candidates": {p: {"jobs": [j.name for j in jobs], "val_score": scores[m][p]}
                                                  for p, jobs in candidates[m].items()}} for m in candidates},
                   "metrics": {t: c.key for t, c in cols.items()}}
         self.write_training_report(report, md, networks)

@@ -20,10 +20,11 @@ import subprocess
 import sys
 import uuid
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from mtlfw.heads.base import Headline
 from mtlfw.studies.base import Study
 
 EVAL_VERSION = 1  # bump when the cached evaluations must be recomputed
@@ -137,17 +138,6 @@ def fmt_stat(s: Mapping[str, float] | None, scale: float = 1.0, digits: int = 3)
     return f"{s['mean'] * scale:.{digits}f}"
 
 
-@dataclass
-class Column:
-    """A column of a task's table in a report (from the head's :meth:`~mtlfw.heads.base.Head.columns`)."""
-
-    key: str
-    label: str
-    scale: float
-    baseline: str | None
-    higher: bool
-
-
 class TrainingStudy(Study):
     """A study whose networks are trained: networks are named sets of jobs (one per seed),
     trained together by :meth:`train`, evaluated on ``cfg.split`` by :meth:`results`."""
@@ -155,10 +145,10 @@ class TrainingStudy(Study):
     def __init__(self, cfg, out: Path, overrides: Sequence[str] = ()) -> None:
         super().__init__(cfg, out, overrides)
         self.tasks = [str(t) for t in cfg.tasks]
-        known = set(self.task_configs())
-        unknown = [t for t in self.tasks if t not in known]
+        self._task_configs = self.task_configs()
+        unknown = [t for t in self.tasks if t not in self._task_configs]
         if unknown:
-            raise SystemExit(f"study {self.name}: tasks {unknown} have no task config; known tasks: {sorted(known)} "
+            raise SystemExit(f"study {self.name}: tasks {unknown} have no task config; known tasks: {sorted(self._task_configs)} "
                              "(a plugin's task: add it to task_configs)")
         root = Path(cfg.jobs_dir) if cfg.get("jobs_dir") else Path.cwd() / "outputs" / "study" / "jobs"
         self.pool = JobPool(root, [str(o) for o in cfg.launcher])
@@ -172,7 +162,7 @@ class TrainingStudy(Study):
             raise SystemExit(f"study {self.name}: the data ({cfg.data.get('name')}) has no test split to report on: set "
                              "data.test_frames (synthetic) or data.test_split (Argoverse 2), or report on split=val")
         self.launched: list[Job] = []
-        self._heads: dict[str, Any] = {}
+        self._columns: dict[str, list[Headline]] = {}  # per task, as its head gives them (from the evaluations)
 
     # --- networks and their jobs ---
 
@@ -186,13 +176,12 @@ class TrainingStudy(Study):
         return names
 
     def label(self, tasks: Sequence[str]) -> str:
-        return "-".join(t for t in self.tasks if t in tasks) + "".join(f"-{t}" for t in tasks if t not in self.tasks)
+        return "-".join(t for t in self.tasks if t in tasks)
 
     def task_overrides(self, tasks: Sequence[str]) -> list[str]:
         """The overrides of the network for ``tasks``: its ``+task`` configs, and for a single
         task its ``single`` overrides (e.g. LidarBEV for OD)."""
-        conf = self.task_configs()
-        names = [conf[t] for t in self.tasks if t in tasks]
+        names = [self._task_configs[t] for t in self.tasks if t in tasks]
         if len(names) == 1:
             return [f"+task={names[0]}", *[str(o) for o in self.cfg.single.get(tasks[0], [])]]
         return [f"+task=[{','.join(names)}]"]
@@ -222,17 +211,18 @@ class TrainingStudy(Study):
             return None
         split = split or self.split
         precision = inference_precision(self.cfg)
-        key = json.dumps({"v": EVAL_VERSION, "split": split, "data": dict(data or {}), "precision": precision}, sort_keys=True)
+        data = dict(data or {})
+        key = json.dumps({"v": EVAL_VERSION, "split": split, "data": data, "precision": precision}, sort_keys=True)
         cache = self.pool.folder(job) / "eval" / f"{hashlib.sha1(key.encode()).hexdigest()[:12]}.json"
         if cache.is_file():
             rec = json.loads(cache.read_text())
             if rec.get("key") == key:
                 self._remember_columns(rec)
                 return rec["results"]
-        results, heads = evaluate_run(self.pool.folder(job) / "checkpoints" / "best.ckpt", split, dict(data or {}), precision,
+        results, heads = evaluate_run(self.pool.folder(job) / "checkpoints" / "best.ckpt", split, data, precision,
                                       plugins=list(self.cfg.get("plugins") or []))
         rec = {"key": key, "results": results,
-               "columns": {t: [vars(Column(c.key, c.label or c.key, c.scale, c.baseline, c.higher)) for c in h.columns(results[t])]
+               "columns": {t: [vars(replace(c, label=c.label or c.key)) for c in h.columns(results[t])]
                            for t, h in heads.items() if t in results}}
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.write_text(json.dumps(rec, indent=1))
@@ -241,12 +231,12 @@ class TrainingStudy(Study):
 
     def _remember_columns(self, rec: dict) -> None:
         for t, cols in rec.get("columns", {}).items():
-            if len(cols) >= len(self._heads.get(t, [])):
-                self._heads[t] = [Column(**c) for c in cols]
+            if len(cols) >= len(self._columns.get(t, [])):
+                self._columns[t] = [Headline(**c) for c in cols]
 
-    def columns(self, task: str) -> list[Column]:
+    def columns(self, task: str) -> list[Headline]:
         """The task's report columns (as its head gives them), known once a network with it is evaluated."""
-        return self._heads.get(task, [])
+        return self._columns.get(task, [])
 
     def results(self, jobs: Sequence[Job], data: Mapping[str, Any] | None = None) -> dict | None:
         """The network's results over its seeds (:func:`aggregate`), None if no seed has one."""
@@ -282,7 +272,7 @@ class TrainingStudy(Study):
         self.write(report, markdown + "\n".join(tail) + "\n")
 
 
-def stat_cell(results: Mapping | None, task: str, col: Column) -> str:
+def stat_cell(results: Mapping | None, task: str, col: Headline) -> str:
     if results is None:
         return "-"
     return fmt_stat(results.get(task, {}).get(col.key), col.scale)
