@@ -57,6 +57,31 @@ def test_labels_consistent_with_geometry(frame):
     assert np.isfinite(lab["gh"]).all()
 
 
+def test_every_object_has_a_front_its_points_show():
+    """Cars, trucks, buses and pedestrians are shaped so that their front and rear differ (the
+    heading, and IP x, can be read from the points): in each object's box frame (IP x: 0 rear,
+    1 front), the highest return over the front quarter sits lower than over the rear quarter,
+    for most objects with points at both ends (a box one would face backwards looks the same
+    only where occlusion hides an end). Measured: 47 of the 51 objects with 2 returns at either
+    end in 4 frames of 64 beams."""
+    lower, total, kinds = 0, 0, set()
+    for seed in range(4):
+        f = generate_frame(seed, beams=64)
+        idx = points_in_boxes(torch.from_numpy(f.points[:, :3]), torch.from_numpy(f.boxes)).numpy()
+        x = f.labels["ip"][:, 0]
+        for b in range(f.boxes.shape[0]):
+            own = idx == b
+            front, rear = own & (x > 0.75), own & (x < 0.25)
+            if front.sum() < 2 or rear.sum() < 2:
+                continue
+            total += 1
+            lower += f.points[front, 2].max() < f.points[rear, 2].max() - 0.05
+            length = f.boxes[b, 3]
+            kinds.add("pedestrian" if f.box_labels[b] == 1 else "car" if length <= 6.5 else "truck" if length <= 10 else "bus")
+    assert kinds == {"car", "truck", "bus", "pedestrian"}, kinds
+    assert total > 40 and lower / total > 0.85, (lower, total)
+
+
 def test_ground_height_matches_the_world_height_function(frame):
     world = World(11)
     pose = frame.pose

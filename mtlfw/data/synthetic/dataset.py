@@ -16,7 +16,8 @@ from mtlfw.data.synthetic import LidarConfig, SpinningLidar, drive_poses, genera
 from mtlfw.data.synthetic.world import World, WorldConfig
 
 _SPLIT_OFFSET = {"train": 0, "val": 1_000_000, "test": 2_000_000}
-CACHE_VERSION = 4  # 2: ring and material per point; 3: cars have a cabin; 4: boxes of objects reaching into range
+CACHE_VERSION = 5  # 2: ring and material per point; 3: cars have a cabin; 4: boxes of objects reaching into range;
+# 5: trucks, buses and pedestrians have a front
 
 
 def default_cache_dir() -> Path:

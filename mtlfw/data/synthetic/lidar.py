@@ -41,28 +41,52 @@ class LidarConfig:
     object_margin: float = 0.05
 
 
-def vehicle_bodies(objects: np.ndarray, labels: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+def _part(box, along: float, length: float, bottom: float, height: float, width: float) -> list[float]:
+    """A body part of the object ``box`` (x, y, z, l, w, h, yaw): centred ``along`` metres ahead
+    of the box centre on its heading, ``length`` x ``width`` x ``height``, its base ``bottom``
+    metres above the box's base."""
+    x, y, z, _, _, h, yaw = box
+    return [x + along * np.cos(yaw), y + along * np.sin(yaw), z - h / 2 + bottom + height / 2, length, width, height, yaw]
+
+
+def object_bodies(objects: np.ndarray, labels: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
     """The solid boxes that reflect each object, inside its labelled box by ``margin``, and the
-    object each belongs to. Cars and vans (up to 6.5 m) are shaped as real ones are, so that
-    their front and rear differ: a lower body over the whole length (55 % of the height) and
-    a cabin on it over the rear 55 % of the length; trucks, buses and pedestrians are one box."""
+    object each belongs to. Every object is shaped so that its front and rear differ, as real
+    ones do (the heading, and the part location of a point, can be told from the points):
+
+    * cars and vans (up to 6.5 m): a lower body over the whole length (55 % of the height) and a
+      cabin on it over the rear 55 % of the length;
+    * trucks (6.5-10 m): a cab at the front (2.2 m, 75 % of the height), a 0.3 m gap, and the
+      cargo box over the rest, full height;
+    * buses (longer): one box with the windshield set back: above 40 % of the height the front
+      0.6 m is open;
+    * pedestrians: legs over the whole footprint (the stride, 50 % of the height, 70 % of the
+      width) and the torso and head above them over the rear 60 % of the length (a walking
+      person's box reaches further ahead of the body than behind it).
+    """
     out, owner = [], []
     for i, b in enumerate(objects):
-        x, y, z, length, width, height, yaw = b
-        inner = np.maximum(np.array([length, width, height]) - 2 * margin, 0.05)
-        if labels[i] != 0 or length > 6.5:
-            out.append([x, y, z, *inner, yaw])
-            owner.append(i)
-            continue
-        l_in, w_in, h_in = inner
-        bottom = z - h_in / 2
-        h_body = 0.55 * h_in
-        out.append([x, y, bottom + h_body / 2, l_in, w_in, h_body, yaw])
-        l_cab = 0.55 * l_in
-        shift = -(l_in - l_cab) / 2  # flush with the rear
-        out.append([x + shift * np.cos(yaw), y + shift * np.sin(yaw), bottom + h_body + (h_in - h_body) / 2, l_cab,
-                    0.92 * w_in, h_in - h_body, yaw])
-        owner += [i, i]
+        length, width, height = np.maximum(np.array(b[3:6]) - 2 * margin, 0.05)
+        box = [*b[:3], length, width, height, b[6]]
+        if labels[i] != 0:  # pedestrian
+            legs, top = 0.5 * height, 0.6 * length
+            parts = [_part(box, 0.0, length, 0.0, legs, 0.7 * width),
+                     _part(box, -(length - top) / 2, top, legs, height - legs, width)]
+        elif length <= 6.5:  # car, van
+            body, cab = 0.55 * height, 0.55 * length
+            parts = [_part(box, 0.0, length, 0.0, body, width),
+                     _part(box, -(length - cab) / 2, cab, body, height - body, 0.92 * width)]
+        elif length <= 10.0:  # truck
+            cab, gap = min(2.2, 0.3 * length), 0.3
+            cargo = length - cab - gap
+            parts = [_part(box, (length - cab) / 2, cab, 0.0, 0.75 * height, width),
+                     _part(box, -(length - cargo) / 2, cargo, 0.0, height, width)]
+        else:  # bus
+            low, shield = 0.4 * height, 0.6
+            parts = [_part(box, 0.0, length, 0.0, low, width),
+                     _part(box, -shield / 2, length - shield, low, height - low, width)]
+        out += parts
+        owner += [i] * len(parts)
     return np.asarray(out, dtype=np.float64).reshape(-1, 7), np.asarray(owner, dtype=np.int64)
 
 
@@ -107,7 +131,7 @@ class SpinningLidar:
 
         self._ground(world, o, d, t_hit, mat, cfg.max_range)
         objects = world.objects_at(t)
-        bodies, owner = vehicle_bodies(objects, world.object_labels, cfg.object_margin)
+        bodies, owner = object_bodies(objects, world.object_labels, cfg.object_margin)
         for i in range(world.structures.shape[0]):
             self._box(o, d, az, world.structures[i], int(world.materials[i]), -1, t_hit, mat, obj, cfg.max_range)
         for body, i in zip(bodies, owner):
