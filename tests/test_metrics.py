@@ -81,6 +81,27 @@ def test_detection_ap_matching_ranges_and_classes():
     assert r["map_bev"] == pytest.approx((1.0 + 0.5 + 0.0 + 1.0) / 4)
 
 
+def test_detection_heading_aos_and_accuracy():
+    """Three cars found at BEV IoU 1: one facing the right way, one turned by 180 degrees (same
+    IoU, so AP is 1), one turned by 90 degrees (a square-ish box: 2 x 2, IoU 1 still). AOS counts
+    each by (1 + cos dyaw) / 2 = 1, 0, 0.5; in score order the precision at recall 1/3, 2/3, 1
+    is 1, 1/2, 1/2 (R40: 13 levels at 1, 27 at 0.5); 1 of the 3 matches faces within 90 deg."""
+    m = DetectionAP(["VEHICLE"])
+    gt = torch.tensor([_box(10, 0), _box(15, 5), _box(20, -5, 2.0, 2.0)])
+    pred = torch.tensor([_box(10, 0), _box(15, 5, yaw=math.pi), _box(20, -5, 2.0, 2.0, yaw=math.pi / 2)])
+    m.update([pred], [torch.tensor([0.9, 0.8, 0.7])], [torch.tensor([0, 0, 0])], [gt], [torch.tensor([0, 0, 0])])
+    r = {k: float(v) for k, v in m.compute().items()}
+    assert r["ap_bev/VEHICLE/0-30m"] == pytest.approx(1.0)
+    assert r["aos_bev/VEHICLE/0-30m"] == pytest.approx((13 * 1.0 + 27 * 0.5) / 40)
+    assert r["maos_bev"] == pytest.approx(r["aos_bev/VEHICLE/0-30m"])  # the other bins have no ground truth
+    assert r["heading_acc/VEHICLE"] == pytest.approx(1 / 3)
+    from mtlfw.heads.detection import DetectionHead
+
+    rows = {row[0]: row[1:] for row in DetectionHead.report(None, r, "val")[0].rows}
+    assert rows["AOS_BEV VEHICLE"][0] == f"{100 * r['aos_bev/VEHICLE/0-30m']:.2f}"
+    assert rows["VEHICLE matches facing the right way (%)"][0] == "33.33"
+
+
 def test_detection_ap_iou_thresholds_bev_vs_3d():
     m = DetectionAP(["VEHICLE"])
     gt = torch.tensor([_box(10, 0)])

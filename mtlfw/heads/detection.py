@@ -44,7 +44,8 @@ class DetectionHead(Head):
     post-processing that makes every decoded box plausible (:meth:`postprocess`)."""
 
     primary = "map_bev"
-    headline = (Headline("map_bev", "mAP_BEV"), Headline("map_3d", "mAP_3D"), Headline("map_bev_loose", "mAP_BEV (loose IoU)"))
+    headline = (Headline("map_bev", "mAP_BEV"), Headline("map_3d", "mAP_3D"), Headline("map_bev_loose", "mAP_BEV (loose IoU)"),
+                Headline("maos_bev", "mAOS_BEV (heading-weighted)"))
     class_names: tuple[str, ...] = ()
 
     @classmethod
@@ -139,6 +140,14 @@ class DetectionHead(Head):
             rows.append([f"mAP_{mode.upper()}", fmt(metrics.get(f"map_{mode}"), 100), "", ""])
             if f"map_{mode}_loose" in metrics:
                 rows.append([f"mAP_{mode.upper()} (loose IoU)", fmt(metrics.get(f"map_{mode}_loose"), 100), "", ""])
+        # the heading, which IoU cannot see: AOS (AP with each match counted by its heading's
+        # similarity, (1 + cos dyaw) / 2) and the share of matches facing the right way
+        for c in classes:
+            if f"aos_bev/{c}/{rbins[0]}" in metrics:
+                rows.append([f"AOS_BEV {c}", *(fmt(metrics.get(f"aos_bev/{c}/{b}"), 100) for b in rbins)])
+        for c in classes:
+            if f"heading_acc/{c}" in metrics:
+                rows.append([f"{c} matches facing the right way (%)", fmt(metrics.get(f"heading_acc/{c}"), 100), "", ""])
         return [ReportTable(f"Object detection ({name}), AP %, R40", ["", *rbins], rows)]
 
     def export(self, prediction, batch: Batch, i: int, name: str) -> Export:

@@ -17,12 +17,16 @@ DEFAULT_IOU = {"VEHICLE": 0.7, "PEDESTRIAN": 0.5, "CYCLIST": 0.5}
 LOOSE_IOU = {"VEHICLE": 0.5, "PEDESTRIAN": 0.25, "CYCLIST": 0.25}
 
 
-def interpolated_ap(scores: Tensor, tp: Tensor, num_gt: int, recall_points: int = 40) -> float:
+def interpolated_ap(scores: Tensor, tp: Tensor, num_gt: int, recall_points: int = 40,
+                    similarity: Tensor | None = None) -> float:
     """AP from scored detections (tp: 1 true, 0 false positive) against ``num_gt`` objects.
 
     KITTI interpolation: the mean over recall levels r of the maximum precision at recall >= r;
     R40 uses r = 1/40, 2/40, ..., 1, R11 uses r = 0, 0.1, ..., 1. Detections with equal
     scores are taken together (a tie cannot be ordered in favour of the true positive).
+    With ``similarity`` (per detection, in [0, 1]; 0 for false positives) the precision counts
+    each true positive by its similarity instead of 1: KITTI's average orientation similarity
+    (AOS) with the heading similarity (1 + cos dyaw) / 2.
     """
     if num_gt == 0:
         return float("nan")
@@ -31,11 +35,12 @@ def interpolated_ap(scores: Tensor, tp: Tensor, num_gt: int, recall_points: int 
     order = torch.argsort(scores, descending=True, stable=True)
     s, t = scores[order].double(), tp[order].double()
     ctp, cfp = torch.cumsum(t, 0), torch.cumsum(1 - t, 0)
+    csim = ctp if similarity is None else torch.cumsum(similarity[order].double(), 0)
     last = torch.ones_like(s, dtype=torch.bool)  # evaluate only after the last of each tie group
     last[:-1] = s[1:] != s[:-1]
-    ctp, cfp = ctp[last], cfp[last]
+    ctp, cfp, csim = ctp[last], cfp[last], csim[last]
     recall = ctp / num_gt
-    precision = ctp / (ctp + cfp)
+    precision = csim / (ctp + cfp)
     # max precision at recall >= r: a suffix maximum
     pmax = torch.flip(torch.cummax(torch.flip(precision, [0]), 0).values, [0])
     levels = (torch.arange(1, recall_points + 1, dtype=torch.float64) / recall_points if recall_points == 40
@@ -47,7 +52,8 @@ def interpolated_ap(scores: Tensor, tp: Tensor, num_gt: int, recall_points: int 
 
 def match_frame(pred: Tensor, scores: Tensor, gt: Tensor, iou: Tensor, thr: float,
                 pred_in: Tensor, gt_in: Tensor):
-    """Greedy matching in decreasing score; returns (scores, tp) of the detections that count.
+    """Greedy matching in decreasing score; returns (scores, tp, pairs) of the detections that
+    count, ``pairs`` their (detection index, ground-truth index; -1 for a false positive).
 
     Each ground truth is matched at most once, to the highest-scored detection with IoU >=
     ``thr``. Counting for one range bin: ground truth outside the bin (``gt_in`` False) is
@@ -56,7 +62,7 @@ def match_frame(pred: Tensor, scores: Tensor, gt: Tensor, iou: Tensor, thr: floa
     """
     order = torch.argsort(scores, descending=True, stable=True)
     taken = torch.zeros(gt.shape[0], dtype=torch.bool)
-    keep_s, keep_t = [], []
+    keep_s, keep_t, pairs = [], [], []
     for i in order.tolist():
         best, best_j = thr, -1
         if gt.shape[0]:
@@ -70,10 +76,12 @@ def match_frame(pred: Tensor, scores: Tensor, gt: Tensor, iou: Tensor, thr: floa
             if gt_in[best_j]:
                 keep_s.append(float(scores[i]))
                 keep_t.append(1.0)
+                pairs.append((i, best_j))
         elif pred_in[i]:
             keep_s.append(float(scores[i]))
             keep_t.append(0.0)
-    return keep_s, keep_t
+            pairs.append((i, -1))
+    return keep_s, keep_t, pairs
 
 
 class DetectionAP(Metric):
@@ -91,6 +99,13 @@ class DetectionAP(Metric):
     (VEHICLE 0.7, PEDESTRIAN 0.5); at the ``loose_iou_thresholds`` (VEHICLE 0.5, PEDESTRIAN
     0.25) the same with the threshold in the key, ``ap_bev@0.5/VEHICLE/0-30m``, and
     ``map_{bev,3d}_loose``. ``loose_iou_thresholds=None`` leaves those out.
+
+    AP cannot see a box turned by 180 degrees (its IoU is the same), so the heading is scored
+    apart, on the BEV matches at the class's IoU threshold: ``aos_bev/<class>/<bin>`` (KITTI's
+    average orientation similarity: AP with each true positive counted by (1 + cos dyaw) / 2;
+    equal to AP when every heading is right, half of it when they are random), ``maos_bev``
+    over classes and bins, and ``heading_acc/<class>``, the share of true positives (over the
+    range bins) whose heading is within 90 degrees of the ground truth's.
     """
 
     full_state_update = False
@@ -146,27 +161,43 @@ class DetectionAP(Metric):
         frames = [(p.cpu(), g.cpu()) for p, g in self._frames()]
         out: dict[str, Tensor] = {}
         levels = [(self.thr, "", "")] + ([(self.loose_thr, "@{t:g}", "_loose")] if self.loose_thr else [])
+        aoss: list[float] = []
         for mode, iou_fn in (("bev", box_iou_bev), ("3d", box_iou_3d)):
             ious = [iou_fn(p[:, :7], g[:, :7]) for p, g in frames]
             for thr, key_fmt, map_suffix in levels:
                 aps = []
+                heading = mode == "bev" and not map_suffix
                 for ci, cname in enumerate(self.class_names):
                     key = f"ap_{mode}{key_fmt.format(t=thr[cname])}/{cname}"
+                    right = matched = 0
                     for lo, hi in self.range_bins:
-                        all_s, all_t, n_gt = [], [], 0
+                        all_s, all_t, all_sim, n_gt = [], [], [], 0
                         for (p, g), iou in zip(frames, ious):
                             pm, gm = p[:, 8] == ci, g[:, 7] == ci
                             pp, gg = p[pm], g[gm]
                             pr, gr = torch.linalg.norm(pp[:, :2], dim=1), torch.linalg.norm(gg[:, :2], dim=1)
                             gt_in = (gr >= lo) & (gr < hi)
                             n_gt += int(gt_in.sum())
-                            s, t = match_frame(pp[:, :7], pp[:, 7], gg[:, :7], iou[pm][:, gm], thr[cname],
-                                               (pr >= lo) & (pr < hi), gt_in)
+                            s, t, pairs = match_frame(pp[:, :7], pp[:, 7], gg[:, :7], iou[pm][:, gm], thr[cname],
+                                                      (pr >= lo) & (pr < hi), gt_in)
                             all_s += s
                             all_t += t
+                            if heading:
+                                all_sim += [0.0 if j < 0 else (1 + math.cos(float(pp[i, 6] - gg[j, 6]))) / 2 for i, j in pairs]
                         ap = interpolated_ap(torch.tensor(all_s), torch.tensor(all_t), n_gt, self.recall_points)
                         out[f"{key}/{bin_name(lo, hi)}"] = torch.tensor(ap)
                         if not math.isnan(ap):  # a bin without ground truth does not enter the mean
                             aps.append(ap)
+                        if heading:
+                            aos = interpolated_ap(torch.tensor(all_s), torch.tensor(all_t), n_gt, self.recall_points,
+                                                  similarity=torch.tensor(all_sim))
+                            out[f"aos_bev/{cname}/{bin_name(lo, hi)}"] = torch.tensor(aos)
+                            if not math.isnan(aos):
+                                aoss.append(aos)
+                            sim = [v for v, tp in zip(all_sim, all_t) if tp]
+                            right, matched = right + sum(v > 0.5 for v in sim), matched + len(sim)
+                    if heading:
+                        out[f"heading_acc/{cname}"] = torch.tensor(right / matched if matched else float("nan"))
                 out[f"map_{mode}{map_suffix}"] = torch.tensor(sum(aps) / len(aps) if aps else float("nan"))
+        out["maos_bev"] = torch.tensor(sum(aoss) / len(aoss) if aoss else float("nan"))
         return out
