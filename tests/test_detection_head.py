@@ -244,19 +244,38 @@ def test_center_head_targets_decode_back_to_their_boxes(batch):
         out = model(batch)["od"]
     k, h, w = out["heatmap"].shape[1:]
     assert (k, h, w) == (2, 100, 88)  # stride 4: 0.8 m cells
-    heat, cells, target, dirs, _labels = head.targets(batch.boxes[0], batch.box_labels[0], h, w)
-    assert cells.numel() == batch.boxes[0].shape[0] > 5  # every box of the cropped frame is on the map
+    heat, cells, target, _labels, objects = head.targets(batch.boxes[0], batch.box_labels[0], h, w)
+    assert cells.numel() == batch.boxes[0].shape[0] == objects.shape[0] > 5  # every box of the cropped frame is on the map
     assert float(heat.max()) == 1.0 and int(heat.eq(1).sum()) == cells.unique().numel()
-    reg = torch.zeros(10, h * w)
-    reg[:8, cells] = target.T
-    reg[8:, cells] = torch.nn.functional.one_hot(dirs, 2).T * 10.0
-    det = head.decode({"heatmap": torch.logit(heat.clamp(1e-6, 1 - 1e-6))[None], "reg": reg.reshape(1, 10, h, w)}, batch)[0]
+    reg = torch.zeros(8, h * w)
+    reg[:, cells] = target.T
+    # the facing MLP reads channel 0 of the shared features, which marks the cell at each
+    # vehicle's front end: the decoder has to turn every box whose regressed axis points
+    # backwards (a pedestrian's ends, 0.3 m apart, share their cells)
+    shared = torch.zeros(1, head.facing[0].in_features // head.facing_samples, h, w)
+    cx, cy = 70.4 / w, 80.0 / h
+    vehicle = batch.box_labels[0] == 0
+    n = head.facing_samples
+    for b in objects[vehicle]:
+        front = b[:2] + (0.5 - 0.5 / n) * b[3] * torch.stack([torch.cos(b[6]), torch.sin(b[6])])
+        shared[0, 0, int(torch.round((front[1] + 40.0) / cy)), int(torch.round(front[0] / cx))] = 1.0
+    with torch.no_grad():
+        for layer in (head.facing[0], head.facing[2]):
+            layer.weight.zero_()
+            layer.bias.zero_()
+        head.facing[0].weight[0, (n - 1) * head.facing[0].in_features // n] = 1.0  # channel 0 of the frontmost sample
+        head.facing[2].weight[0, 0] = 1.0
+    outputs = {"heatmap": torch.logit(heat.clamp(1e-6, 1 - 1e-6))[None], "reg": reg.reshape(1, 8, h, w), "shared": shared}
+    flipped = torch.remainder(objects[vehicle, 6] - torch.atan2(target[vehicle, 6], target[vehicle, 7]) / 2, 2 * math.pi)
+    assert ((flipped - math.pi).abs() < 1e-3).sum() > 2  # some axes do point backwards
+    det = head.decode(outputs, batch)[0]
     assert det["boxes"].shape[0] == cells.numel()
     iou = box_iou_bev(det["boxes"], batch.boxes[0])
     assert torch.allclose(iou.max(dim=0).values, torch.ones(cells.numel()), atol=1e-4)
     assert torch.equal(det["labels"][iou.argmax(dim=0)], batch.box_labels[0])
     dyaw = torch.remainder(det["boxes"][iou.argmax(dim=0), 6] - batch.boxes[0][:, 6] + math.pi, 2 * math.pi) - math.pi
-    assert dyaw.abs().max() < 1e-4  # the heading too, not only the axis
+    assert dyaw[vehicle].abs().max() < 1e-4  # the heading too, not only the axis
+    assert (dyaw[~vehicle].abs() - math.pi / 2).abs().min() > math.pi / 2 - 1e-4  # the pedestrians' axis
 
 
 def test_center_head_overfits_one_frame(batch):

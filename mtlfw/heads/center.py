@@ -2,12 +2,14 @@
 
 Each object is a Gaussian peak at its centre's BEV cell in a per-class heatmap; at the peak
 cell the head regresses the box: the centre's sub-cell offset, its height, its size relative
-to the class's prior size (the anchor size) and the heading as (sin, cos). No anchors, no IoU
-target assignment: the targets are drawn straight from the boxes.
+to the class's prior size (the anchor size) and its axis as the doubled angle. Which way the
+box faces along that axis is told by comparing the BEV features at its two ends. No anchors,
+no IoU target assignment: the targets are drawn straight from the boxes.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -17,7 +19,6 @@ from torch import Tensor, nn
 from mtlfw.backbones.base import Features
 from mtlfw.backbones.bev2d import BEVBackbone2D
 from mtlfw.data.batch import Batch
-from mtlfw.heads.anchors import apply_direction, direction_target
 from mtlfw.heads.detection import DEFAULT_SIZES, DetectionHead
 from mtlfw.registry import HEADS
 
@@ -55,20 +56,28 @@ class CenterDetectionHead(DetectionHead):
     """3D boxes from per-class centre heatmaps (CenterPoint).
 
     Layers: the BEV 2D backbone (as the anchor head's), a shared 3x3 conv, then a heatmap
-    branch (one channel per class) and a regression branch (10 channels: x, y offset in cells,
-    z - prior z in metres, log(size / prior size) x 3, sin 2yaw, cos 2yaw, and two direction
-    logits). The box's axis is regressed as the doubled angle, which a box that looks the same
-    both ways round has one value of (CenterPoint's sin/cos of the heading itself has two,
-    whose mean is no angle); which way it faces is a separate two-way classification, as the
-    anchor head's direction bins.
+    branch (one channel per class), a regression branch (8 channels: x, y offset in cells,
+    z - prior z in metres, log(size / prior size) x 3, sin 2yaw, cos 2yaw) and a facing MLP.
+    The box's axis is regressed as the doubled angle, which a box that looks the same both ways
+    round has one value of (CenterPoint's sin/cos of the heading itself has two, whose mean is
+    no angle). Which way it faces is read along that axis: the shared features are sampled
+    (bilinearly) at ``facing_samples`` points evenly spread over the box's length, the facing
+    MLP scores the profile in one order and in the other, and the box faces the way that
+    scores higher. A classifier at the centre cell (the anchor head's direction bins) has to
+    learn the front of an object once per heading it can have, from a few hundred objects;
+    the profile along the axis asks one question whatever the heading, "which end looks like
+    a front" (on the synthetic world, the cell's direction logits stayed at chance, 48 % of
+    the vehicle boxes facing backwards).
 
     Targets: for each box, a Gaussian of CenterNet's radius (``min_overlap``, at least
     ``min_radius`` cells) at its centre cell of its class's heatmap, element-wise max where
     objects overlap; the box at its centre cell (and, with ``reg_radius`` r > 0, at every cell
     within r cells of it, its offset taken from that cell). Losses: CenterNet's focal loss on the
-    heatmap normalised by the number of objects; L1 on the regression and cross entropy on the
-    direction, averaged over the regression cells; weighted 1 / 1 / 0.2 (``loss_weights``;
-    CenterPoint weighs its regression 0.25 for schedules a hundred times longer than a CPU's).
+    heatmap normalised by the number of objects; L1 on the regression averaged over the
+    regression cells; the facing loss, log(1 + exp(-(s - s_reversed))) at every ground-truth
+    box (s: the facing MLP's score of the profile from rear to front), averaged over the boxes;
+    weighted 1 / 1 / 1 (``loss_weights``; CenterPoint weighs its regression 0.25 for schedules
+    a hundred times longer than a CPU's; at 0.2 the facing loss barely moved in 12 epochs).
 
     Decoding: peaks (3x3 max-pooling), the ``max_peaks`` best per frame, then
     :meth:`DetectionHead.postprocess` (score thresholds, centre range, size limits, rotated NMS).
@@ -85,7 +94,8 @@ class CenterDetectionHead(DetectionHead):
                  head_channels: int = 64, min_overlap: float = 0.1, min_radius: int = 2, max_peaks: int = 500,
                  score_threshold: float | Mapping[str, float] = 0.1, nms_iou: float = 0.1, max_boxes: int = 500,
                  center_margin: Sequence[float] = (10.0, 10.0, 5.0), size_factor: float = 3.0,
-                 loss_weights: Sequence[float] = (1.0, 1.0, 0.2), reg_radius: int = 0) -> None:
+                 loss_weights: Sequence[float] = (1.0, 1.0, 1.0), reg_radius: int = 0, facing_samples: int = 4,
+                 facing_channels: int = 64) -> None:
         super().__init__()
         self.class_names = tuple(class_names)
         anchors = anchors or {}
@@ -99,7 +109,12 @@ class CenterDetectionHead(DetectionHead):
         self.shared = nn.Sequential(nn.Conv2d(c, head_channels, 3, padding=1, bias=False),
                                     nn.BatchNorm2d(head_channels, eps=1e-3), nn.ReLU())
         self.heatmap = _branch(head_channels, len(self.class_names), head_channels, bias=-2.19)
-        self.regression = _branch(head_channels, 10, head_channels)
+        self.regression = _branch(head_channels, 8, head_channels)
+        if facing_samples < 2:
+            raise ValueError(f"od_center: facing_samples must be >= 2 (points along a box to tell its front), got {facing_samples}")
+        self.facing_samples = int(facing_samples)
+        self.facing = nn.Sequential(nn.Linear(head_channels * self.facing_samples, facing_channels), nn.ReLU(),
+                                    nn.Linear(facing_channels, 1))
         self.min_overlap, self.min_radius, self.max_peaks = float(min_overlap), int(min_radius), int(max_peaks)
         self.loss_weights = tuple(float(v) for v in loss_weights)
         self.reg_radius = int(reg_radius)
@@ -108,17 +123,38 @@ class CenterDetectionHead(DetectionHead):
 
     def forward(self, features: Features) -> dict[str, Tensor]:
         x = self.shared(self.bev(features.bev))
-        return {"heatmap": self.heatmap(x), "reg": self.regression(x)}
+        return {"heatmap": self.heatmap(x), "reg": self.regression(x), "shared": x}
 
     def _cells(self, h: int, w: int) -> tuple[float, float]:
         x0, y0, _, x1, y1, _ = self.point_cloud_range
         return (x1 - x0) / w, (y1 - y0) / h
 
+    def facing_score(self, shared: Tensor, boxes: Tensor) -> Tensor:
+        """How much more ``boxes`` (N, 7) of one frame look like facing their heading than the
+        opposite way: the shared features (C, H, W) sampled at ``facing_samples`` points evenly
+        along each box's length, rear to front, scored by the facing MLP in that order minus
+        in the reverse order."""
+        if boxes.shape[0] == 0:
+            return boxes.new_zeros(0)
+        c, h, w = shared.shape
+        n, k = boxes.shape[0], self.facing_samples
+        cx, cy = self._cells(h, w)
+        x0, y0 = self.point_cloud_range[0], self.point_cloud_range[1]
+        t = (torch.arange(k, device=boxes.device, dtype=torch.float32) + 0.5) / k - 0.5  # fractions of the length
+        u = torch.stack([torch.cos(boxes[:, 6]), torch.sin(boxes[:, 6])], dim=1) * boxes[:, 3:4]
+        at = (boxes[:, None, :2] + t[None, :, None] * u[:, None, :]).reshape(-1, 2)
+        # align_corners: -1 and 1 are the centres of the first and last cells, cell j sits at x0 + j * cx
+        grid = torch.stack([(at[:, 0] - x0) / cx / max(w - 1, 1), (at[:, 1] - y0) / cy / max(h - 1, 1)], dim=1) * 2 - 1
+        f = F.grid_sample(shared[None].float(), grid[None, None].to(torch.float32), align_corners=True)[0, :, 0].T
+        f = f.reshape(n, k, c)
+        score = self.facing(torch.cat([f.reshape(n, k * c), f.flip(1).reshape(n, k * c)])).float()[:, 0]
+        return score[:n] - score[n:]
+
     def targets(self, boxes: Tensor, labels: Tensor, h: int, w: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        """For one frame: the heatmap (K, H, W), and per regression cell (the cells within
+        """For one frame: the heatmap (K, H, W), per regression cell (the cells within
         ``reg_radius`` of each object's centre cell, object after object; its centre cell alone
-        for 0) the flat cell index, regression target (8,), direction bin and class. Objects
-        whose centre cell lies off the map are left out."""
+        for 0) the flat cell index, regression target (8,) and class, and the objects' boxes
+        (M, 7). Objects whose centre cell lies off the map are left out."""
         k = len(self.class_names)
         dev = boxes.device
         heat = torch.zeros(k, h, w, device=dev)
@@ -152,14 +188,14 @@ class CenterDetectionHead(DetectionHead):
         bb, lb = b[obj], lab[obj]
         reg = torch.stack([u[obj] - cj, v[obj] - ci, bb[:, 2] - self.prior_z[lb], *torch.log(bb[:, 3:6] / self.prior_size[lb]).unbind(1),
                            torch.sin(2 * bb[:, 6]), torch.cos(2 * bb[:, 6])], dim=1)
-        return heat, ci * w + cj, reg, direction_target(bb[:, 6]), lb
+        return heat, ci * w + cj, reg, lb, b
 
     def loss(self, outputs: dict[str, Tensor], batch: Batch) -> dict[str, Tensor]:
         hm, reg = outputs["heatmap"].float(), outputs["reg"].float()
         bsz, _k, h, w = hm.shape
         heat_l, reg_l, dir_l = [], [], []
         for i in range(bsz):
-            heat, cells, target, dirs, _lab = self.targets(batch.boxes[i].float(), batch.box_labels[i], h, w)
+            heat, cells, target, _lab, objects = self.targets(batch.boxes[i].float(), batch.box_labels[i], h, w)
             p = torch.sigmoid(hm[i]).clamp(1e-4, 1 - 1e-4)
             pos = heat.eq(1).float()
             pos_l = -(torch.log(p) * (1 - p) ** 2 * pos).sum()
@@ -168,16 +204,16 @@ class CenterDetectionHead(DetectionHead):
             heat_l.append((pos_l + neg_l) / n)
             if cells.numel():
                 # neighbouring boxes may share cells: index_select keeps the backward reproducible
-                pred = reg[i].reshape(10, h * w).index_select(1, cells).T
-                reg_l.append(F.l1_loss(pred[:, :8], target, reduction="sum") / cells.numel())
-                dir_l.append(F.cross_entropy(pred[:, 8:], dirs, reduction="sum") / cells.numel())
+                pred = reg[i].reshape(8, h * w).index_select(1, cells).T
+                reg_l.append(F.l1_loss(pred, target, reduction="sum") / cells.numel())
+                dir_l.append(F.softplus(-self.facing_score(outputs["shared"][i], objects)).mean())
         zero = reg.sum() * 0.0
         return {"heatmap": sum(heat_l) / bsz, "reg": (sum(reg_l) if reg_l else zero) / bsz,
-                "dir": (sum(dir_l) if dir_l else zero) / bsz}
+                "facing": (sum(dir_l) if dir_l else zero) / bsz}
 
     def total_loss(self, parts) -> Tensor:
         wh, wr, wd = self.loss_weights
-        return wh * parts["heatmap"] + wr * parts["reg"] + wd * parts["dir"]
+        return wh * parts["heatmap"] + wr * parts["reg"] + wd * parts["facing"]
 
     @torch.no_grad()
     def decode(self, outputs: dict[str, Tensor], batch: Batch) -> list[dict[str, Tensor]]:
@@ -194,11 +230,13 @@ class CenterDetectionHead(DetectionHead):
             scores, idx = torch.topk(flat, min(self.max_peaks, flat.numel()))
             labels = torch.div(idx, h * w, rounding_mode="floor")
             cell = idx % (h * w)
-            r = reg[i].reshape(10, h * w)[:, cell].T
+            r = reg[i].reshape(8, h * w)[:, cell].T
             row, col = torch.div(cell, w, rounding_mode="floor"), cell % w
             size = torch.exp(r[:, 3:6].clamp(-self.max_log_size, self.max_log_size)) * self.prior_size[labels]
             boxes = torch.stack([x0 + (col + r[:, 0]) * cx, y0 + (row + r[:, 1]) * cy, r[:, 2] + self.prior_z[labels],
-                                 *size.unbind(1), apply_direction(torch.atan2(r[:, 6], r[:, 7]) / 2, r[:, 8:].argmax(dim=1))],
-                                dim=1)
+                                 *size.unbind(1), torch.atan2(r[:, 6], r[:, 7]) / 2], dim=1)
+            # the axis, turned by pi where the box's rear end looks more like a front than its front
+            flip = self.facing_score(outputs["shared"][i], boxes) < 0
+            boxes[:, 6] = torch.remainder(boxes[:, 6] + math.pi * flip + math.pi, 2 * math.pi) - math.pi
             out.append(self.postprocess(boxes, scores, labels))
         return out

@@ -13,7 +13,7 @@ heads:
     min_radius: 2
     max_peaks: 500
     reg_radius: 1  # the box is regressed at the centre cell and its 8 neighbours (0: the centre alone)
-    loss_weights: [1.0, 1.0, 0.2]  # heatmap, box regression, direction
+    loss_weights: [1.0, 1.0, 1.0]  # heatmap, box regression, facing
     score_threshold: {VEHICLE: 0.1, PEDESTRIAN: 0.1}
     nms_iou: 0.1
     max_boxes: 500
