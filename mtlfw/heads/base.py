@@ -173,15 +173,20 @@ def to_points(voxel_values: Tensor, batch: Batch) -> tuple[Tensor, Tensor]:
 
 
 class PointHead(Head):
-    """A 1x1x1 (linear) layer on the decoder's voxel features; predictions are made per voxel
-    and handed to every point of that voxel; losses and metrics are computed per point."""
+    """A 1x1x1 (linear) layer on the decoder's voxel features (the paper's heads), or with
+    ``hidden`` > 0 a small MLP (linear, BN, ReLU, linear); predictions are made per voxel and
+    handed to every point of that voxel; losses and metrics are computed per point."""
 
     out_channels = 1
 
-    def __init__(self, in_channels: int = 16) -> None:
+    def __init__(self, in_channels: int = 16, hidden: int = 0) -> None:
         super().__init__()
         self.in_channels = in_channels
-        self.fc = nn.Linear(in_channels, self.out_channels)
+        if hidden > 0:
+            self.fc = nn.Sequential(nn.Linear(in_channels, hidden, bias=False), nn.BatchNorm1d(hidden, eps=1e-3),
+                                    nn.ReLU(), nn.Linear(hidden, self.out_channels))
+        else:
+            self.fc = nn.Linear(in_channels, self.out_channels)
 
     def forward(self, features: Features) -> Tensor:
         return self.fc(features.voxel.features)

@@ -1,7 +1,8 @@
 # @package _global_
 # every task: the five point-wise ones (FG, IP, DA, GC, GH) and 3D detection (OD) on the UNet3D
 # encoder's BEV map, by the centre-heatmap head (od_center), which learns in the few hundred
-# steps a CPU run affords; +task=lidarmtl is the paper's composition, with its anchor head
+# steps a CPU run affords; +task=lidarmtl is the paper's composition, with its anchor head and
+# linear point heads
 defaults:
   - fg
   - ip
@@ -9,3 +10,11 @@ defaults:
   - gc
   - gh
   - od_center
+# Part location on a CPU schedule: a hidden layer on the decoder features and a loss weight of 6
+# (the paper trains IP at 10). Measured on the 12-epoch default run: IP RMSE x100 26.3 with the
+# linear head at weight 1, 22.1 at weight 6, 20.6 with the hidden layer at weight 6 (FG AP 0.994
+# -> 0.986); at weight 10, 20.6 as well, with FG AP 0.953
+heads:
+  ip: {hidden: 64}
+balancer:
+  weights: {ip: 6.0}
