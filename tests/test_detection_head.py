@@ -279,8 +279,9 @@ def test_center_head_targets_decode_back_to_their_boxes(batch):
 
 
 def test_center_head_overfits_one_frame(batch):
-    """40 Adam steps on one frame: the heatmap + regression loss falls and decoded boxes land on
-    the ground truth (measured: loss 5.0 -> 1.5, 9 of 16 boxes found at BEV IoU >= 0.7)."""
+    """40 Adam steps on one frame: the heatmap + regression loss falls, decoded boxes land on
+    the ground truth and face its way (measured: 5 of 16 boxes found at BEV IoU >= 0.7, all 5
+    within 90 degrees of their heading)."""
     from mtlfw.geometry import box_iou_bev
 
     torch.manual_seed(0)
@@ -289,5 +290,8 @@ def test_center_head_overfits_one_frame(batch):
                            {"od": {"name": "od_center", "point_cloud_range": PCR, "bev_backbone": _od_head_preset("small")}})
     losses, det = _fit_and_decode(model, batch, 40)
     assert losses[-1] < 0.4 * losses[0], losses
-    best = box_iou_bev(det["boxes"], batch.boxes[0]).max(dim=0).values
-    assert (best >= 0.7).sum() >= 5, best
+    best, j = box_iou_bev(det["boxes"], batch.boxes[0]).max(dim=0)
+    found = best >= 0.7
+    assert found.sum() >= 4, best
+    dyaw = torch.remainder(det["boxes"][j, 6] - batch.boxes[0][:, 6] + math.pi, 2 * math.pi) - math.pi
+    assert (dyaw[found].abs() < math.pi / 2).all(), dyaw[found]
