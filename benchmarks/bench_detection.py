@@ -1,12 +1,14 @@
 """Detection learning curves: AP_BEV against wall-clock training minutes on this machine.
 
-    python benchmarks/bench_detection.py [--epochs 40] [--runs lidarbev,lidarmtl,pointpillars] [--head od]
+    python benchmarks/bench_detection.py [--epochs 40] [--runs lidarbev,lidarmtl,pointpillars] [--head od] [--parallel 2]
 
 Each run trains with ``experiment=detection_cpu`` (``--epochs`` overrides its 40) through the
-train command, in a subprocess, one after the other on the same machine: LidarBEV
-(``+task=od model=lidarbev``), LidarMTL (the five point-wise tasks with it)
-and PointPillars (``+task=od model=pointpillars``); ``--head od_center`` swaps the anchor head
-for the centre-heatmap one. Every epoch's validation AP (VEHICLE AP_BEV@0.7 and @0.5 at 0-30 m,
+train command, in a subprocess, on the same machine: LidarBEV (``+task=od model=lidarbev``),
+LidarMTL (``+task=lidarmtl``, the paper's composition, or with ``--head od_center``
+``+task=all``, the main command's) and PointPillars (``+task=od model=pointpillars``);
+``--head od_center`` swaps the anchor head for the centre-heatmap one. ``--parallel N`` runs
+N at a time, each on cores / N threads (on 2 cores two one-thread runs each train about as
+fast as one run on both). Every epoch's validation AP (VEHICLE AP_BEV@0.7 and @0.5 at 0-30 m,
 mAP_BEV) is read from the run's CSV log beside its cumulative training seconds
 (``time/train_s``, validation excluded). Writes benchmarks/results/detection.json,
 detection.md and detection_curve.png.
@@ -29,11 +31,14 @@ REPO = Path(__file__).resolve().parents[1]
 
 RUNS = {
     "lidarbev": ("LidarBEV", ["+task={od}", "model=lidarbev"]),
-    "lidarmtl": ("LidarMTL (all six tasks)", ["+task=[fg,ip,da,gc,gh,{od}]"]),
+    "lidarmtl": ("LidarMTL (all six tasks)", ["+task={mtl}"]),
     "pointpillars": ("PointPillars", ["+task={od}", "model=pointpillars"]),
 }
+#: the joint network's composition for each detection head
+MTL = {"od": "lidarmtl", "od_center": "all"}
 KEYS = {"VEHICLE AP_BEV@0.7 0-30m": "val/od/ap_bev/VEHICLE/0-30m", "VEHICLE AP_BEV@0.5 0-30m": "val/od/ap_bev@0.5/VEHICLE/0-30m",
         "PEDESTRIAN AP_BEV@0.5 0-30m": "val/od/ap_bev/PEDESTRIAN/0-30m", "mAP_BEV": "val/od/map_bev",
+        "VEHICLE matches facing the right way": "val/od/heading_acc/VEHICLE",
         "IP RMSE x100": "val/ip/rmse_all"}  # IP only where the run has it (LidarMTL)
 
 
@@ -61,26 +66,50 @@ def main(argv=None):
     ap.add_argument("--head", default="od", help="od (anchor head) or od_center")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     ap.add_argument("--extra", nargs="*", default=[], help="more overrides for every run")
+    ap.add_argument("--parallel", type=int, default=1, help="runs at a time (each on cores / N threads)")
     args = ap.parse_args(argv)
+    if args.head not in MTL:
+        raise SystemExit(f"bench_detection: --head must be one of {sorted(MTL)}, got {args.head!r}")
+    keys = args.runs.split(",")
+    unknown = [k for k in keys if k not in RUNS]
+    if unknown:
+        raise SystemExit(f"bench_detection: unknown run(s) {unknown}; expected some of {sorted(RUNS)}")
+    threads = max((os.cpu_count() or 1) // max(args.parallel, 1), 1)
+    env = dict(os.environ, **({"OMP_NUM_THREADS": str(threads)} if args.parallel > 1 else {}))
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for key in args.runs.split(","):
-            label, overrides = RUNS[key]
-            run_dir = Path(tmp) / key
-            cmd = [sys.executable, "-m", "mtlfw.train", *(o.format(od=args.head) for o in overrides), "experiment=detection_cpu",
-                   f"trainer.max_epochs={args.epochs}", "trainer.enable_progress_bar=false", f"hydra.run.dir={run_dir}",
-                   *args.extra]
-            print("$", " ".join(cmd[2:]), flush=True)
-            t0 = time.perf_counter()
-            subprocess.run(cmd, check=True, cwd=REPO, env=dict(os.environ), stdout=subprocess.DEVNULL)
-            results[key] = {"label": label, "command": " ".join(cmd[2:]), "wall_s": time.perf_counter() - t0,
-                            "curve": curve(run_dir)}
-            best = max((p["VEHICLE AP_BEV@0.7 0-30m"] for p in results[key]["curve"]), default=float("nan"))
-            print(f"  {label}: {results[key]['wall_s'] / 60:.1f} min, best VEHICLE AP_BEV@0.7 0-30m {best:.3f}", flush=True)
+        pending = list(keys)
+        running: dict[str, tuple] = {}
+        while pending or running:
+            while pending and len(running) < max(args.parallel, 1):
+                key = pending.pop(0)
+                label, overrides = RUNS[key]
+                run_dir = Path(tmp) / key
+                cmd = [sys.executable, "-m", "mtlfw.train", *(o.format(od=args.head, mtl=MTL[args.head]) for o in overrides),
+                       "experiment=detection_cpu", f"trainer.max_epochs={args.epochs}", "trainer.enable_progress_bar=false",
+                       f"hydra.run.dir={run_dir}", *args.extra]
+                print("$", " ".join(cmd[2:]), flush=True)
+                running[key] = (subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL), time.perf_counter(), cmd, run_dir)
+            time.sleep(1.0)
+            for key, (proc, t0, cmd, run_dir) in list(running.items()):
+                if proc.poll() is None:
+                    continue
+                del running[key]
+                if proc.returncode != 0:
+                    for other in running.values():
+                        other[0].kill()
+                    raise SystemExit(f"bench_detection: {' '.join(cmd[2:])} failed (exit {proc.returncode})")
+                label = RUNS[key][0]
+                results[key] = {"label": label, "command": " ".join(cmd[2:]), "wall_s": time.perf_counter() - t0,
+                                "curve": curve(run_dir)}
+                best = max((p["VEHICLE AP_BEV@0.7 0-30m"] for p in results[key]["curve"]), default=float("nan"))
+                print(f"  {label}: {results[key]['wall_s'] / 60:.1f} min, best VEHICLE AP_BEV@0.7 0-30m {best:.3f}", flush=True)
+    results = {k: results[k] for k in keys}
     import torch
 
-    meta = {"torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.machine(),
-            "epochs": args.epochs, "head": args.head, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    meta = {"torch": torch.__version__, "threads": threads if args.parallel > 1 else torch.get_num_threads(),
+            "parallel": args.parallel, "machine": platform.machine(), "epochs": args.epochs, "head": args.head,
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "detection.json").write_text(json.dumps({"meta": meta, "runs": results}, indent=1))
     lines = ["# Detection: AP_BEV against training minutes (`experiment=detection_cpu`)", "", json.dumps(meta), "",
