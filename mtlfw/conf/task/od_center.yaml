@@ -14,6 +14,7 @@ heads:
     max_peaks: 500
     reg_radius: 1  # the box is regressed at the centre cell and its 8 neighbours (0: the centre alone)
     loss_weights: [1.0, 1.0, 1.0]  # heatmap, box regression, facing
+    facing_samples: 4  # BEV features read at 4 points along a box's axis tell which way it faces
     score_threshold: {VEHICLE: 0.1, PEDESTRIAN: 0.1}
     nms_iou: 0.1
     max_boxes: 500
