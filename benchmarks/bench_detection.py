@@ -8,7 +8,8 @@ LidarMTL (``+task=lidarmtl``, the paper's composition, or with ``--head od_cente
 ``+task=all``, the main command's) and PointPillars (``+task=od model=pointpillars``);
 ``--head od_center`` swaps the anchor head for the centre-heatmap one. ``--parallel N`` runs
 N at a time, each on cores / N threads (on 2 cores two one-thread runs each train about as
-fast as one run on both). Every epoch's validation AP (VEHICLE AP_BEV@0.7 and @0.5 at 0-30 m,
+fast as one run on both); ``--reuse lidarmtl=DIR`` charts a finished training's output directory
+instead of training that run. Every epoch's validation AP (VEHICLE AP_BEV@0.7 and @0.5 at 0-30 m,
 mAP_BEV) is read from the run's CSV log beside its cumulative training seconds
 (``time/train_s``, validation excluded). Writes benchmarks/results/detection.json,
 detection.md and detection_curve.png.
@@ -67,6 +68,8 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     ap.add_argument("--extra", nargs="*", default=[], help="more overrides for every run")
     ap.add_argument("--parallel", type=int, default=1, help="runs at a time (each on cores / N threads)")
+    ap.add_argument("--reuse", nargs="*", default=[], metavar="RUN=DIR",
+                    help="take a run from a finished training's output directory instead of training it")
     args = ap.parse_args(argv)
     if args.head not in MTL:
         raise SystemExit(f"bench_detection: --head must be one of {sorted(MTL)}, got {args.head!r}")
@@ -77,8 +80,17 @@ def main(argv=None):
     threads = max((os.cpu_count() or 1) // max(args.parallel, 1), 1)
     env = dict(os.environ, **({"OMP_NUM_THREADS": str(threads)} if args.parallel > 1 else {}))
     results = {}
+    for item in args.reuse:
+        key, _, path = item.partition("=")
+        run_dir = Path(path)
+        if key not in RUNS or not (run_dir / "metrics.json").is_file():
+            raise SystemExit(f"bench_detection: --reuse {item!r}: expected RUN=DIR with RUN one of {sorted(RUNS)} and "
+                             f"DIR a finished training's output directory (with metrics.json)")
+        done = json.loads((run_dir / "metrics.json").read_text())
+        results[key] = {"label": RUNS[key][0], "command": "mtlfw.train " + " ".join(done.get("overrides", [])),
+                        "wall_s": float(done.get("fit_seconds", float("nan"))), "curve": curve(run_dir), "reused": str(run_dir)}
     with tempfile.TemporaryDirectory() as tmp:
-        pending = list(keys)
+        pending = [k for k in keys if k not in results]
         running: dict[str, tuple] = {}
         while pending or running:
             while pending and len(running) < max(args.parallel, 1):
@@ -104,7 +116,7 @@ def main(argv=None):
                                 "curve": curve(run_dir)}
                 best = max((p["VEHICLE AP_BEV@0.7 0-30m"] for p in results[key]["curve"]), default=float("nan"))
                 print(f"  {label}: {results[key]['wall_s'] / 60:.1f} min, best VEHICLE AP_BEV@0.7 0-30m {best:.3f}", flush=True)
-    results = {k: results[k] for k in keys}
+    results = {k: results[k] for k in keys if k in results}
     import torch
 
     meta = {"torch": torch.__version__, "threads": threads if args.parallel > 1 else torch.get_num_threads(),
