@@ -193,7 +193,7 @@ class CenterDetectionHead(DetectionHead):
     def loss(self, outputs: dict[str, Tensor], batch: Batch) -> dict[str, Tensor]:
         hm, reg = outputs["heatmap"].float(), outputs["reg"].float()
         bsz, _k, h, w = hm.shape
-        heat_l, reg_l, dir_l = [], [], []
+        heat_l, reg_l, facing_l = [], [], []
         for i in range(bsz):
             heat, cells, target, _lab, objects = self.targets(batch.boxes[i].float(), batch.box_labels[i], h, w)
             p = torch.sigmoid(hm[i]).clamp(1e-4, 1 - 1e-4)
@@ -206,10 +206,10 @@ class CenterDetectionHead(DetectionHead):
                 # neighbouring boxes may share cells: index_select keeps the backward reproducible
                 pred = reg[i].reshape(8, h * w).index_select(1, cells).T
                 reg_l.append(F.l1_loss(pred, target, reduction="sum") / cells.numel())
-                dir_l.append(F.softplus(-self.facing_score(outputs["shared"][i], objects)).mean())
+                facing_l.append(F.softplus(-self.facing_score(outputs["shared"][i], objects)).mean())
         zero = reg.sum() * 0.0
         return {"heatmap": sum(heat_l) / bsz, "reg": (sum(reg_l) if reg_l else zero) / bsz,
-                "facing": (sum(dir_l) if dir_l else zero) / bsz}
+                "facing": (sum(facing_l) if facing_l else zero) / bsz}
 
     def total_loss(self, parts) -> Tensor:
         wh, wr, wd = self.loss_weights
@@ -236,7 +236,7 @@ class CenterDetectionHead(DetectionHead):
             boxes = torch.stack([x0 + (col + r[:, 0]) * cx, y0 + (row + r[:, 1]) * cy, r[:, 2] + self.prior_z[labels],
                                  *size.unbind(1), torch.atan2(r[:, 6], r[:, 7]) / 2], dim=1)
             # the axis, turned by pi where the box's rear end looks more like a front than its front
-            flip = self.facing_score(outputs["shared"][i], boxes) < 0
-            boxes[:, 6] = torch.remainder(boxes[:, 6] + math.pi * flip + math.pi, 2 * math.pi) - math.pi
+            # (postprocess brings every heading into [-pi, pi))
+            boxes[:, 6] += math.pi * (self.facing_score(outputs["shared"][i], boxes) < 0)
             out.append(self.postprocess(boxes, scores, labels))
         return out
