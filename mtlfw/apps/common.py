@@ -138,10 +138,16 @@ def hydra_overrides() -> list[str]:
         return []
 
 
+def run_config_path(ckpt: Path) -> Path:
+    """The config of the training run a checkpoint belongs to: ``<run>/.hydra/config.yaml``
+    beside ``<run>/checkpoints/``."""
+    return Path(ckpt).parent.parent / ".hydra" / "config.yaml"
+
+
 def run_data(ckpt: Path) -> dict[str, Any] | None:
-    """The data settings of the training run a checkpoint belongs to (``<run>/.hydra/config.yaml``
-    beside ``<run>/checkpoints/``), or None when that file is not there."""
-    run_cfg = Path(ckpt).parent.parent / ".hydra" / "config.yaml"
+    """The data settings of the training run a checkpoint belongs to (:func:`run_config_path`),
+    or None when that file is not there."""
+    run_cfg = run_config_path(ckpt)
     return OmegaConf.to_container(OmegaConf.load(run_cfg).data, resolve=True) if run_cfg.exists() else None
 
 

@@ -83,7 +83,13 @@ def load_run(ckpt: str | Path, data: dict | None = None, exact: bool = True, plu
     """(module in eval mode, data module) of a training run's checkpoint, on the run's own data
     settings (its ``.hydra/config.yaml``) updated with ``data`` (e.g. ``{"density": {"beams":
     16}}``); the model-defining settings come from the checkpoint."""
-    from mtlfw.apps.common import MODEL_DATA_KEYS, build_datamodule, run_data, startup
+    from mtlfw.apps.common import (
+        MODEL_DATA_KEYS,
+        build_datamodule,
+        run_config_path,
+        run_data,
+        startup,
+    )
     from mtlfw.checkpoint import read_checkpoint
     from mtlfw.lit import MultiTaskLitModule
 
@@ -91,8 +97,8 @@ def load_run(ckpt: str | Path, data: dict | None = None, exact: bool = True, plu
     ckpt = Path(ckpt)
     settings = run_data(ckpt)
     if settings is None:
-        raise FileNotFoundError(f"evaluate {ckpt}: its training run's config {ckpt.parent.parent / '.hydra' / 'config.yaml'} "
-                                "is missing (the data to evaluate on)")
+        raise FileNotFoundError(f"evaluate {ckpt}: its training run's config {run_config_path(ckpt)} is missing "
+                                "(the data to evaluate on)")
     module = MultiTaskLitModule.from_checkpoint(read_checkpoint(ckpt)).eval()
     module.use_exact_metrics(exact)
     settings.update(data or {})
