@@ -26,7 +26,11 @@ import torch
 log = logging.getLogger(__name__)
 
 _SRCS = [Path(__file__).with_name(n) for n in ("gather_gemm.c", "kernel_map.c", "amx_bf16.c")]
+_HEADERS = [Path(__file__).with_name("parallel.h")]
 _FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-pthread"]
+# the kernels' threads are OpenMP's, the team torch's CPU ops use (see parallel.h); a compiler
+# without OpenMP builds the pthreads version instead
+_OPENMP = ["-fopenmp"]
 if platform.machine().lower() in ("x86_64", "amd64"):
     # GCC defaults to 256-bit vectors on AVX-512 parts; the kernels are FMA-bound, so ask for 512
     _FLAGS.insert(2, "-mprefer-vector-width=512")
@@ -55,14 +59,22 @@ def _build() -> ctypes.CDLL:
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if cc is None:
         raise RuntimeError("no C compiler found (set CC)")
-    src = b"".join(p.read_bytes() for p in _SRCS)
-    tag = hashlib.sha256(src + " ".join(_FLAGS).encode() + platform.machine().encode() + _cpu_id().encode()).hexdigest()[:16]
+    src = b"".join(p.read_bytes() for p in _SRCS + _HEADERS)
+    tag = hashlib.sha256(src + " ".join(_FLAGS + _OPENMP).encode() + platform.machine().encode()
+                         + _cpu_id().encode()).hexdigest()[:16]
     out = _cache_dir() / f"gather_gemm_{tag}.so"
     if not out.exists():
         out.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
             tmp_so = Path(tmp) / out.name
-            res = subprocess.run([cc, *_FLAGS, *map(str, _SRCS), "-o", str(tmp_so)], check=False, capture_output=True, text=True)
+            for extra in (_OPENMP, []):
+                res = subprocess.run([cc, *_FLAGS, *extra, *map(str, _SRCS), "-o", str(tmp_so)], check=False,
+                                     capture_output=True, text=True)
+                if res.returncode == 0:
+                    break
+                if extra:
+                    log.info("mtlfw native kernels: %s has no OpenMP (%s); building them on pthreads", cc,
+                             res.stderr.strip()[:300])
             if res.returncode != 0:
                 raise RuntimeError(f"{cc} failed: {res.stderr.strip()[:2000]}")
             os.replace(tmp_so, out)  # atomic: concurrent builders agree
@@ -74,6 +86,8 @@ def _build() -> ctypes.CDLL:
     lib.mtlfw_gather_wgrad.restype = None
     lib.mtlfw_threads_used.argtypes = [ctypes.c_int, i64]
     lib.mtlfw_threads_used.restype = ctypes.c_int
+    lib.mtlfw_openmp.argtypes = []
+    lib.mtlfw_openmp.restype = ctypes.c_int
     lib.mtlfw_amx_available.argtypes = []
     lib.mtlfw_amx_available.restype = ctypes.c_int
     lib.mtlfw_amx_threads_used.argtypes = [ctypes.c_int, i64]
@@ -172,6 +186,13 @@ def gather_wgrad(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor) -> torch
     lib.mtlfw_gather_wgrad(_ptr(x), x.shape[0], x.shape[1], _ptr(table), n_out, k, _ptr(g), g.shape[1], _ptr(bufs),
                            torch.get_num_threads())
     return bufs.sum(0) if nt > 1 else bufs[0]
+
+
+def threading_backend() -> str | None:
+    """How the kernels run on several threads: "openmp" (in the OpenMP team torch's CPU ops use),
+    "pthreads" (threads of their own: the compiler had no OpenMP), or None without the library."""
+    lib = get_lib()
+    return None if lib is None else "openmp" if lib.mtlfw_openmp() else "pthreads"
 
 
 def amx_available() -> bool:

@@ -19,7 +19,7 @@
  * [KCp/32][COp/16][16][16][2]: one contiguous 1 KiB B tile per (chunk, column tile), rows of
  * the tile holding pairs of reduction elements (the VNNI layout AMX expects).
  */
-#include <pthread.h>
+#include "parallel.h"
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -255,17 +255,9 @@ int mtlfw_gather_gemm_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const i
     if (n_out < 256 * nthreads) nthreads = 1;
     int64_t next = 0;
     fwd_job_t J = {x, n_in, cin, table, n_out, k, wp, cout, kcp, cop, out, out_f32, &next, bias, relu};
-    pthread_t th[MAX_THREADS];
-    int ok[MAX_THREADS] = {0};
-    for (int t = 1; t < nthreads; ++t) ok[t] = pthread_create(&th[t], NULL, fwd_thread, &J) == 0;
-    int bad = fwd_thread(&J) != NULL;  /* blocks are shared out dynamically: a missing thread costs only time */
-    for (int t = 1; t < nthreads; ++t) {
-        if (!ok[t]) continue;
-        void *rc;
-        pthread_join(th[t], &rc);
-        bad |= rc != NULL;
-    }
-    return bad ? -1 : 0;
+    fwd_job_t jobs[MAX_THREADS];
+    for (int t = 0; t < nthreads; ++t) jobs[t] = J;  /* one shared block counter: blocks are handed out dynamically */
+    return par_run(nthreads, fwd_thread, jobs, sizeof(fwd_job_t)) ? -1 : 0;
 }
 
 /* Weight gradient, as its transpose: gwT[o, kc] = sum_j g[j, o] * cols[j, kc], cols the
@@ -384,22 +376,12 @@ int mtlfw_gather_wgrad_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const 
     /* static ranges: each partial sum always covers the same rows */
     const int64_t per = ((n_out + nthreads - 1) / nthreads + 31) / 32 * 32;
     wgrad_job_t jobs[MAX_THREADS];
-    pthread_t th[MAX_THREADS];
     for (int t = 0; t < nthreads; ++t) {
         const int64_t a = t * per < n_out ? t * per : n_out, b = (t + 1) * per < n_out ? (t + 1) * per : n_out;
         wgrad_job_t w = {x, n_in, cin, table, n_out, k, g, cout, kcp, cop, gw_bufs + (int64_t)t * kcp * cop, a, b};
         jobs[t] = w;
     }
-    int ok[MAX_THREADS] = {0};
-    for (int t = 1; t < nthreads; ++t) ok[t] = pthread_create(&th[t], NULL, wgrad_thread, &jobs[t]) == 0;
-    int bad = wgrad_thread(&jobs[0]) != NULL;
-    for (int t = 1; t < nthreads; ++t) {
-        if (!ok[t]) { bad |= wgrad_thread(&jobs[t]) != NULL; continue; }  /* no thread: run it here */
-        void *rc;
-        pthread_join(th[t], &rc);
-        bad |= rc != NULL;
-    }
-    return bad ? -1 : 0;
+    return par_run(nthreads, wgrad_thread, jobs, sizeof(wgrad_job_t)) ? -1 : 0;
 }
 
 #else /* no AMX at build time: the entry points exist and say so */

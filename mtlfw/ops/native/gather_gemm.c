@@ -7,7 +7,7 @@
  * vector registers; rows are split over pthreads. Results equal the pure-PyTorch path
  * up to float summation order.
  */
-#include <pthread.h>
+#include "parallel.h"
 #include <stdint.h>
 #include <string.h>
 
@@ -185,7 +185,6 @@ static void run(job_t *base, int nthreads, int64_t n_rows, void *(*fn)(void *), 
     if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
     if (n_rows < 256 * nthreads) nthreads = 1;
     job_t jobs[MAX_THREADS];
-    pthread_t th[MAX_THREADS];
     int64_t next_tile = 0;
     const int64_t per = ((n_rows + nthreads - 1) / nthreads + TILE - 1) / TILE * TILE;
     for (int t = 0; t < nthreads; ++t) {
@@ -200,9 +199,7 @@ static void run(job_t *base, int nthreads, int64_t n_rows, void *(*fn)(void *), 
         jobs[t].next_tile = &next_tile;
         if (gw_bufs) jobs[t].gw = gw_bufs + (int64_t)t * base->k * base->cin * base->cout;
     }
-    for (int t = 1; t < nthreads; ++t) pthread_create(&th[t], NULL, fn, &jobs[t]);
-    fn(&jobs[0]);
-    for (int t = 1; t < nthreads; ++t) pthread_join(th[t], NULL);
+    par_run(nthreads, fn, jobs, sizeof(job_t));
 }
 
 int mtlfw_threads_used(int nthreads, int64_t n_rows) {
@@ -223,4 +220,13 @@ void mtlfw_gather_wgrad(const float *x, int64_t n_in, int64_t cin, const int64_t
                         int64_t k, const float *g, int64_t cout, float *gw_bufs, int nthreads) {
     job_t J = {x, n_in, cin, table, k, NULL, cout, NULL, 0, n_out, g, NULL, NULL, NULL, 0};
     run(&J, nthreads, n_out, wgrad_thread, gw_bufs);
+}
+
+/* 1 when the kernels run their threads in the OpenMP team (see parallel.h), 0 on pthreads */
+int mtlfw_openmp(void) {
+#ifdef _OPENMP
+    return 1;
+#else
+    return 0;
+#endif
 }

@@ -4,7 +4,7 @@
  * (batch, D, H, W) grid. Table layouts match mtlfw/ops/kernel_map.py: offsets in row-major
  * (dz, dy, dx) order, "none" written as the caller's sentinel.
  */
-#include <pthread.h>
+#include "parallel.h"
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -149,16 +149,13 @@ int mtlfw_subm_table(const int32_t *coords, int64_t n, const int64_t *shape /* D
     if (nthreads < 1) nthreads = 1;
     if (n < 4096) nthreads = 1;
     subm_job_t jobs[64];
-    pthread_t th[64];
     if (nthreads > 64) nthreads = 64;
     for (int t = 0; t < nthreads; ++t) {
         subm_job_t S = {coords, keys, n, D, H, W, ksize[0], ksize[1], ksize[2], table, table_t,
                         use_hash ? &h : NULL, n * t / nthreads, n * (t + 1) / nthreads};
         jobs[t] = S;
     }
-    for (int t = 1; t < nthreads; ++t) pthread_create(&th[t], NULL, subm_thread, &jobs[t]);
-    subm_rows(&jobs[0]);
-    for (int t = 1; t < nthreads; ++t) pthread_join(th[t], NULL);
+    par_run(nthreads, subm_thread, jobs, sizeof(subm_job_t));
     if (use_hash) hmap_free(&h);
     free(keys);
     return 0;
@@ -268,16 +265,7 @@ static void *bm_thread(void *p) {
     return NULL;
 }
 
-static void bm_run(bm_job_t *jobs, int nthreads) {
-    pthread_t th[64];
-    int ok[64] = {0};
-    for (int t = 1; t < nthreads; ++t) ok[t] = pthread_create(&th[t], NULL, bm_thread, &jobs[t]) == 0;
-    bm_thread(&jobs[0]);
-    for (int t = 1; t < nthreads; ++t) {
-        if (ok[t]) pthread_join(th[t], NULL);
-        else bm_thread(&jobs[t]);
-    }
-}
+static void bm_run(bm_job_t *jobs, int nthreads) { par_run(nthreads, bm_thread, jobs, sizeof(bm_job_t)); }
 
 int64_t mtlfw_conv_table_bitmap(const int32_t *coords, int64_t n, int64_t batch_size, const int64_t *out_shape,
                                 const int64_t *ksize, const int64_t *stride, const int64_t *pad, int64_t *table_t,
