@@ -79,6 +79,9 @@ def test_detection_ap_matching_ranges_and_classes():
     assert r["ap_bev/PEDESTRIAN/0-30m"] == pytest.approx(1.0)
     assert math.isnan(r["ap_bev/PEDESTRIAN/30-50m"])  # no ground truth there: not in the mean
     assert r["map_bev"] == pytest.approx((1.0 + 0.5 + 0.0 + 1.0) / 4)
+    # what each AP rests on: one car per range, one pedestrian near
+    assert [r[f"num_gt/VEHICLE/{b}"] for b in ("0-30m", "30-50m", "50-70m")] == [1, 1, 1]
+    assert [r[f"num_gt/PEDESTRIAN/{b}"] for b in ("0-30m", "30-50m", "50-70m")] == [1, 0, 0]
 
 
 def test_detection_heading_aos_and_accuracy():
@@ -100,6 +103,7 @@ def test_detection_heading_aos_and_accuracy():
     rows = {row[0]: row[1:] for row in DetectionHead.report(None, r, "val")[0].rows}
     assert rows["AOS_BEV VEHICLE"][0] == f"{100 * r['aos_bev/VEHICLE/0-30m']:.2f}"
     assert rows["VEHICLE matches facing the right way (%)"][0] == "33.33"
+    assert rows["VEHICLE ground-truth objects"] == ["3", "0", "0"]
 
 
 def test_detection_ap_iou_thresholds_bev_vs_3d():

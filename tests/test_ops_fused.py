@@ -95,3 +95,57 @@ def test_bitmap_strided_map_equals_the_hash_and_the_torch_builders(ks, stride, p
         assert torch.equal(bitmap.table, other.table)
         assert torch.equal(bitmap.table_t, other.table_t)
         assert torch.equal(bitmap.out_indices.long(), other.out_indices.long())
+
+
+def _trained_bev2d():
+    from mtlfw.backbones.bev2d import BEVBackbone2D
+
+    torch.manual_seed(0)
+    m = BEVBackbone2D(24, layer_nums=(2, 1), filters=(16, 32), upsample_filters=(16, 16))
+    opt = torch.optim.SGD(m.parameters(), lr=0.1)
+    for _ in range(3):  # BN running statistics and weights move away from their initial values
+        loss = m(torch.randn(2, 24, 16, 24)).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return m.eval()
+
+
+def test_dense_folding_inference_equals_the_unfolded_layers():
+    """BEV 2D backbone (convs, a transposed conv, BN, ReLU): folded inference against the same
+    eval-mode layers run one by one (autograd on, so nothing folds)."""
+    m = _trained_bev2d()
+    x = torch.randn(2, 24, 16, 24)
+    with torch.enable_grad():
+        ref = m(x).detach()
+    with torch.no_grad():
+        out = m(x)
+    assert ref.abs().max() > 0.05
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out16 = m(x)
+    assert out16.dtype == torch.bfloat16
+    # bf16 (8 mantissa bits) through 5 layers: within 2 % of the largest activation
+    err = (out16.float() - ref).abs().max() / ref.abs().max()
+    assert 1e-4 < err < 0.02, err
+    # the folded weights are a cache, not state: checkpoints keep nn.Sequential's keys
+    plain = {k: v for k, v in m.state_dict().items()}
+    assert not any("fold" in k for k in plain)
+    assert "blocks.0.0.weight" in plain and "deblocks.1.1.running_var" in plain
+
+
+def test_dense_folding_refolds_after_a_change():
+    m = _trained_bev2d()
+    x = torch.randn(1, 24, 16, 24)
+    with torch.no_grad():
+        before = m(x)
+        m.blocks[0][1].running_mean.add_(0.5)  # a running statistic
+        after = m(x)
+        with torch.enable_grad():
+            ref = m(x).detach()
+        torch.testing.assert_close(after, ref, rtol=1e-5, atol=1e-5)
+        assert (after - before).abs().max() > 1e-3
+        m.deblocks[1][0].weight.mul_(2)  # a transposed conv's weight
+        with torch.enable_grad():
+            ref = m(x).detach()
+        torch.testing.assert_close(m(x), ref, rtol=1e-5, atol=1e-5)

@@ -10,6 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from mtlfw.ops.conv import autocast_dtype
+from mtlfw.ops.dense import FoldingSequential
 
 
 def _conv_bn(cin: int, cout: int, stride: int = 1, momentum: float = 0.1) -> list[nn.Module]:
@@ -34,9 +35,10 @@ class BEVBackbone2D(nn.Module):
             layers = _conv_bn(c, f, s, bn_momentum)
             for _ in range(n):
                 layers += _conv_bn(f, f, 1, bn_momentum)
-            self.blocks.append(nn.Sequential(*layers))
-            self.deblocks.append(nn.Sequential(nn.ConvTranspose2d(f, uf, us, stride=us, bias=False),
-                                               nn.BatchNorm2d(uf, eps=1e-3, momentum=bn_momentum), nn.ReLU()))
+            # FoldingSequential: in inference each BatchNorm is folded into the conv before it
+            self.blocks.append(FoldingSequential(*layers))
+            self.deblocks.append(FoldingSequential(nn.ConvTranspose2d(f, uf, us, stride=us, bias=False),
+                                                   nn.BatchNorm2d(uf, eps=1e-3, momentum=bn_momentum), nn.ReLU()))
             c = f
         self.out_channels = sum(upsample_filters)
         self.total_stride = math.prod(strides)

@@ -20,6 +20,7 @@ from mtlfw.backbones.base import Features
 from mtlfw.backbones.bev2d import BEVBackbone2D
 from mtlfw.data.batch import Batch
 from mtlfw.heads.detection import DEFAULT_SIZES, DetectionHead
+from mtlfw.ops.dense import FoldingSequential
 from mtlfw.registry import HEADS
 
 
@@ -41,8 +42,8 @@ def gaussian_radius(length: Tensor, width: Tensor, min_overlap: float = 0.1) -> 
 
 
 def _branch(cin: int, cout: int, hidden: int, bias: float | None = None) -> nn.Sequential:
-    seq = nn.Sequential(nn.Conv2d(cin, hidden, 3, padding=1, bias=False), nn.BatchNorm2d(hidden, eps=1e-3), nn.ReLU(),
-                        nn.Conv2d(hidden, cout, 1))
+    seq = FoldingSequential(nn.Conv2d(cin, hidden, 3, padding=1, bias=False), nn.BatchNorm2d(hidden, eps=1e-3), nn.ReLU(),
+                            nn.Conv2d(hidden, cout, 1))
     if bias is not None:
         nn.init.constant_(seq[-1].bias, bias)
     else:
@@ -106,8 +107,8 @@ class CenterDetectionHead(DetectionHead):
         self.point_cloud_range = tuple(float(v) for v in point_cloud_range)
         self.bev = nn.Identity() if bev_backbone is False else BEVBackbone2D(in_channels, **(bev_backbone or {}))
         c = in_channels if bev_backbone is False else self.bev.out_channels
-        self.shared = nn.Sequential(nn.Conv2d(c, head_channels, 3, padding=1, bias=False),
-                                    nn.BatchNorm2d(head_channels, eps=1e-3), nn.ReLU())
+        self.shared = FoldingSequential(nn.Conv2d(c, head_channels, 3, padding=1, bias=False),
+                                        nn.BatchNorm2d(head_channels, eps=1e-3), nn.ReLU())
         self.heatmap = _branch(head_channels, len(self.class_names), head_channels, bias=-2.19)
         self.regression = _branch(head_channels, 8, head_channels)
         if facing_samples < 2:

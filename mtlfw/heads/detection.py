@@ -146,6 +146,9 @@ class DetectionHead(Head):
             if f"aos_bev/{c}/{rbins[0]}" in metrics:
                 rows.append([f"AOS_BEV {c}", *(fmt(metrics.get(f"aos_bev/{c}/{b}"), 100) for b in rbins)])
         for c in classes:
+            if f"num_gt/{c}/{rbins[0]}" in metrics:  # what each AP above rests on
+                rows.append([f"{c} ground-truth objects", *(fmt(metrics.get(f"num_gt/{c}/{b}"), 1, 0) for b in rbins)])
+        for c in classes:
             if f"heading_acc/{c}" in metrics:
                 rows.append([f"{c} matches facing the right way (%)", fmt(metrics.get(f"heading_acc/{c}"), 100), "", ""])
         return [ReportTable(f"Object detection ({name}), AP %, R40", ["", *rbins], rows)]

@@ -186,6 +186,8 @@ class DetectionAP(Metric):
                                 all_sim += [0.0 if j < 0 else (1 + math.cos(float(pp[i, 6] - gg[j, 6]))) / 2 for i, j in pairs]
                         ap = interpolated_ap(torch.tensor(all_s), torch.tensor(all_t), n_gt, self.recall_points)
                         out[f"{key}/{bin_name(lo, hi)}"] = torch.tensor(ap)
+                        if heading:  # how many objects each AP rests on (few: a noisy AP)
+                            out[f"num_gt/{cname}/{bin_name(lo, hi)}"] = torch.tensor(float(n_gt))
                         if not math.isnan(ap):  # a bin without ground truth does not enter the mean
                             aps.append(ap)
                         if heading:

@@ -1,5 +1,5 @@
 """Sparse -> dense conversions: the full grid, BEV height compression, pillar scatter and
-BEV neighbourhood minima."""
+BEV neighbourhood minima; and :class:`FoldingSequential`, the dense 2D layers' inference path."""
 
 from __future__ import annotations
 
@@ -7,8 +7,9 @@ from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
+from mtlfw.ops.conv import autocast_dtype
 from mtlfw.ops.sparse_tensor import SparseTensor
 
 
@@ -67,7 +68,61 @@ def pillar_scatter(features: Tensor, coords: Tensor, batch_size: int, bev_shape:
     return canvas.view(batch_size, h, w, -1).permute(0, 3, 1, 2).contiguous()
 
 
-__all__ = ["height_compression", "pillar_scatter", "to_dense"]
+class FoldingSequential(nn.Sequential):
+    """``nn.Sequential`` whose inference folds each eval-mode BatchNorm2d into the Conv2d or
+    ConvTranspose2d before it (and applies the ReLU after it in place), so a conv + BN + ReLU is
+    one convolution and one pass over its output instead of three. The dense counterpart of
+    :class:`~mtlfw.ops.SparseSequential`'s fused path; the same parameters and state-dict keys as
+    ``nn.Sequential``, and in training (or with autograd recording) exactly ``nn.Sequential``.
+
+    The folded weights are kept, in the dtype the convolution computes in (the autocast dtype
+    when autocast is on) and, on the CPU, channels_last (the layout oneDNN's convolutions run
+    fastest on), until a parameter or running statistic changes (tensor version counters)."""
+
+    def forward(self, x: Tensor) -> Tensor:  # type: ignore[override]
+        if self.training or torch.is_grad_enabled():
+            return super().forward(x)
+        mods = list(self)
+        i = 0
+        while i < len(mods):
+            m = mods[i]
+            bn = mods[i + 1] if i + 1 < len(mods) else None
+            if type(m) in (nn.Conv2d, nn.ConvTranspose2d) and type(bn) is nn.BatchNorm2d and bn.running_var is not None \
+                    and m.padding_mode == "zeros" and (type(m) is nn.Conv2d or m.output_padding == (0, 0)):
+                w, b = self._folded(i, m, bn, x)
+                x = x.to(w.dtype)
+                if type(m) is nn.Conv2d:
+                    x = F.conv2d(x, w, b, m.stride, m.padding, m.dilation, m.groups)
+                else:
+                    x = F.conv_transpose2d(x, w, b, m.stride, m.padding, 0, m.groups, m.dilation)
+                i += 2
+                if i < len(mods) and type(mods[i]) is nn.ReLU:
+                    x = torch.relu_(x)
+                    i += 1
+                continue
+            x = m(x)
+            i += 1
+        return x
+
+    def _folded(self, i: int, conv: nn.Module, bn: nn.BatchNorm2d, x: Tensor) -> tuple[Tensor, Tensor]:
+        dt = autocast_dtype(x.device) or x.dtype
+        tensors = [conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var]
+        key = (dt, x.device, *((id(t), t._version) for t in tensors if t is not None))
+        cache = self.__dict__.setdefault("_fold_cache", {})
+        hit = cache.get(i)
+        if hit is None or hit[0] != key:
+            w, b = torch.nn.utils.fusion.fuse_conv_bn_weights(
+                conv.weight.detach(), None if conv.bias is None else conv.bias.detach(), bn.running_mean, bn.running_var,
+                bn.eps, None if bn.weight is None else bn.weight.detach(), None if bn.bias is None else bn.bias.detach(),
+                transpose=type(conv) is nn.ConvTranspose2d)
+            w, b = w.detach().to(device=x.device, dtype=dt), b.detach().to(device=x.device, dtype=dt)
+            if x.device.type == "cpu":
+                w = w.contiguous(memory_format=torch.channels_last)
+            hit = cache[i] = (key, w, b)
+        return hit[1], hit[2]
+
+
+__all__ = ["FoldingSequential", "height_compression", "pillar_scatter", "to_dense"]
 
 
 @torch.no_grad()

@@ -224,25 +224,38 @@ typedef struct {
     const int32_t *coords; int64_t i0, i1, K, kz, ky, kx, OD, OH, OW;
     const int64_t *stride, *pad;
     int64_t *table_t; uint64_t *bits; const int64_t *base; int64_t m;
-    int phase;
+    int phase, atomic;  /* atomic: several threads mark the same bitmap */
 } bm_job_t;
 
+/* out coordinate along one axis of each of the k taps for input coordinate c (-1: none):
+ * o = (c + pad - a) / stride where that divides exactly and lands inside [0, size) */
+static inline void bm_axis(int64_t c, int64_t pad, int64_t stride, int64_t size, int64_t k, int64_t *o) {
+    for (int64_t a = 0; a < k; ++a) {
+        const int64_t v = c + pad - a;
+        const int64_t q = v >= 0 ? v / stride : -1;
+        o[a] = v >= 0 && q * stride == v && q < size ? q : -1;
+    }
+}
+
 static void bm_mark(const bm_job_t *J) {
+    /* the divisions are per axis and tap (kz + ky + kx of them a row), not per offset */
+    int64_t oz[MAX_K], oy[MAX_K], ox[MAX_K];
     for (int64_t i = J->i0; i < J->i1; ++i) {
         const int32_t *c = J->coords + 4 * i;
         int64_t *t = J->table_t + i * J->K;
+        bm_axis(c[1], J->pad[0], J->stride[0], J->OD, J->kz, oz);
+        bm_axis(c[2], J->pad[1], J->stride[1], J->OH, J->ky, oy);
+        bm_axis(c[3], J->pad[2], J->stride[2], J->OW, J->kx, ox);
         int64_t k = 0;
         for (int64_t a = 0; a < J->kz; ++a) {
-            const int64_t nz = c[1] + J->pad[0] - a;
-            const int ok_z = nz >= 0 && nz % J->stride[0] == 0 && nz / J->stride[0] < J->OD;
             for (int64_t b = 0; b < J->ky; ++b) {
-                const int64_t ny = c[2] + J->pad[1] - b;
-                const int ok_y = ok_z && ny >= 0 && ny % J->stride[1] == 0 && ny / J->stride[1] < J->OH;
+                const int ok = oz[a] >= 0 && oy[b] >= 0;
+                const int64_t row = ((c[0] * J->OD + oz[a]) * J->OH + oy[b]) * J->OW;
                 for (int64_t d = 0; d < J->kx; ++d, ++k) {
-                    const int64_t nx = c[3] + J->pad[2] - d;
-                    if (!(ok_y && nx >= 0 && nx % J->stride[2] == 0 && nx / J->stride[2] < J->OW)) { t[k] = -1; continue; }
-                    const int64_t key = ((c[0] * J->OD + nz / J->stride[0]) * J->OH + ny / J->stride[1]) * J->OW + nx / J->stride[2];
-                    __atomic_fetch_or(&J->bits[key >> 6], 1ull << (key & 63), __ATOMIC_RELAXED);
+                    if (!ok || ox[d] < 0) { t[k] = -1; continue; }
+                    const int64_t key = row + ox[d];
+                    if (J->atomic) __atomic_fetch_or(&J->bits[key >> 6], 1ull << (key & 63), __ATOMIC_RELAXED);
+                    else J->bits[key >> 6] |= 1ull << (key & 63);
                     t[k] = key;
                 }
             }
@@ -273,6 +286,7 @@ int64_t mtlfw_conv_table_bitmap(const int32_t *coords, int64_t n, int64_t batch_
     const int64_t OD = out_shape[0], OH = out_shape[1], OW = out_shape[2];
     const int64_t K = ksize[0] * ksize[1] * ksize[2];
     const int64_t cells = batch_size * OD * OH * OW, words = (cells + 63) / 64;
+    if (ksize[0] > MAX_K || ksize[1] > MAX_K || ksize[2] > MAX_K) return -1;  /* bm_mark's per-axis tap buffers */
     uint64_t *bits = (uint64_t *)calloc((size_t)(words > 0 ? words : 1), sizeof(uint64_t));
     int64_t *base = (int64_t *)malloc((size_t)(words + 1) * sizeof(int64_t));
     if (!bits || !base) { free(bits); free(base); return -1; }
@@ -282,7 +296,7 @@ int64_t mtlfw_conv_table_bitmap(const int32_t *coords, int64_t n, int64_t batch_
     bm_job_t jobs[64];
     for (int t = 0; t < nthreads; ++t) {
         bm_job_t J = {coords, n * t / nthreads, n * (t + 1) / nthreads, K, ksize[0], ksize[1], ksize[2], OD, OH, OW,
-                      stride, pad, table_t, bits, base, 0, 0};
+                      stride, pad, table_t, bits, base, 0, 0, nthreads > 1};
         jobs[t] = J;
     }
     bm_run(jobs, nthreads);
