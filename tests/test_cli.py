@@ -127,6 +127,17 @@ def test_paper_experiment_and_grid_compose():
         assert grid.hydra.sweeper.params["balancer.weights.gh"] == "1,5,10"
 
 
+def test_the_mirror_flip_follows_the_schedule_with_task_all():
+    """+task=all trains without the flip on the default schedule; experiment=detection_cpu turns
+    it back on although the task config is applied after the experiment; other tasks keep the
+    data set's flip, and a command-line value wins over both."""
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        flip = {tuple(ov): compose("train", overrides=ov).data.augment.flip for ov in (
+            ["+task=all"], ["+task=all", "experiment=detection_cpu"], ["+task=od", "experiment=detection_cpu"],
+            ["+task=lidarmtl"], ["+task=all", "data.augment.flip=0.3"])}
+    assert list(flip.values()) == [0.0, 0.5, 0.5, 0.5, 0.3]
+
+
 def test_params_command_reports_unet3d_and_lidarmtl_counts():
     from mtlfw.params import report
 

@@ -22,6 +22,9 @@ heads: {}
 objective: val/score
 objective_mode: max
 seed: 0
+# the mirror-flip probability +task=all trains with (conf/task/all.yaml turns the flip off for the
+# short default schedule; an experiment, which is applied before +task=..., sets this instead)
+all_flip: 0.0
 # resume from a checkpoint path (or "last" for output_dir/checkpoints/last.ckpt)
 resume: null
 output_dir: ${hydra:runtime.output_dir}

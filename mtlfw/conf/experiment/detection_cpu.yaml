@@ -7,3 +7,7 @@ optim:
   scheduler: {name: onecycle}
 trainer:
   max_epochs: 40
+# With +task=all, the mirror flip back on (task/all.yaml turns it off for the 12-epoch default).
+# Over 40 epochs it pays: on 32 held-out worlds (58 pedestrians at 0-30 m) PEDESTRIAN AP_BEV@0.5
+# 0.19 -> 0.25 and mAP_BEV 0.31 -> 0.36, IP RMSE x100 19.4 -> 19.1
+all_flip: 0.5

@@ -18,9 +18,10 @@ heads:
   ip: {hidden: 64}
 balancer:
   weights: {ip: 6.0}
-# No mirror flip: a flipped street is a valid street, but IP's y (which side of the object a
-# point is on) is learnt from traffic's handedness and the heading together, and flipping
-# teaches both handednesses at once. Measured on the default run: IP RMSE x100 20.6 -> 19.4
-# (cars' y 31.1 -> 26.0), DA AP 0.969 -> 0.992, FG AP 0.986 -> 0.953
+# No mirror flip on the default schedule: a flipped street is a valid street, but IP's y (which
+# side of the object a point is on) is learnt from traffic's handedness and the heading
+# together, and flipping teaches both handednesses at once. Measured on the default run: IP RMSE
+# x100 20.6 -> 19.4 (cars' y 31.1 -> 26.0), DA AP 0.969 -> 0.992, FG AP 0.986 -> 0.953. Longer
+# schedules set `all_flip` (train.yaml) back to 0.5: experiment=detection_cpu does
 data:
-  augment: {flip: 0.0}
+  augment: {flip: "${all_flip}"}
