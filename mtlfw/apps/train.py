@@ -161,7 +161,10 @@ def train(cfg: DictConfig) -> float | None:
                                                       "parameters": n_params}, indent=2))
         table = metrics_table(heads, module.task_metrics, metrics.get("val/score"))
         (out / "metrics.md").write_text(table + "\n")
-        print(f"\nvalidation metrics after {trainer.current_epoch} epochs ({elapsed:.0f} s):\n{table}\n"
+        best = ckpt.best_model_score
+        best_note = (f"; checkpoints/best.ckpt is the epoch with the highest {ckpt.monitor}, {float(best):.4f} "
+                     "(python -m mtlfw.evaluate ckpt=... gives its tables)") if best is not None else ""
+        print(f"\nvalidation metrics of the last of {trainer.current_epoch} epochs ({elapsed:.0f} s){best_note}:\n{table}\n"
               f"checkpoints: {out / 'checkpoints'}")
     value = metrics.get(cfg.objective)
     return None if value is None else float(value)
