@@ -6,7 +6,6 @@ OpenMP, the kernels run in the same OpenMP team as torch (the same libgomp, load
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 import textwrap
@@ -19,7 +18,7 @@ pytestmark = pytest.mark.skipif(not native.available(), reason="native kernels u
 
 
 def _compiler_has_openmp(tmp_path) -> bool:
-    cc = shutil.which("cc") or shutil.which("gcc")
+    cc = native.compiler()
     if cc is None:
         return False
     src = tmp_path / "omp.c"

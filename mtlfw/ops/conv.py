@@ -165,6 +165,12 @@ def gather_gemm(x: Tensor, weight2d: Tensor, kmap: KernelMap, transpose: bool = 
     return _GatherGemm.apply(x, weight2d, kmap, transpose)
 
 
+def version_key(tensors) -> tuple:
+    """Identity and version counter of each tensor (None skipped): changes when any of them is
+    replaced or modified in place, so a value derived from them can be cached under it."""
+    return tuple((id(t), t._version) for t in tensors if t is not None)
+
+
 def foldable_bn(m: Any) -> nn.BatchNorm1d | None:
     """``m``'s BatchNorm1d when it can be folded into the convolution before it: eval mode with
     running statistics, and no autograd recording (inference); else None."""
@@ -284,7 +290,7 @@ class _SparseConvBase(SparseModule):
         kept until a parameter or a running statistic changes (tensor version counters)."""
         dt = torch.float64 if dtype == torch.float64 else torch.float32
         tensors = [self.weight, self.bias] + ([bn.weight, bn.bias, bn.running_mean, bn.running_var] if bn is not None else [])
-        key = (dt, dtype == torch.bfloat16, id(bn), *((id(t), t._version) for t in tensors if t is not None))
+        key = (dt, dtype == torch.bfloat16, id(bn), *version_key(tensors))
         cache = getattr(self, "_fold_cache", None)
         if cache is None or cache[0] != key:
             w2, shift = _fold(self.weight2d(), self.bias, bn, dt)

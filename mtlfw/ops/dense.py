@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mtlfw.ops.conv import autocast_dtype
+from mtlfw.ops.conv import autocast_dtype, version_key
 from mtlfw.ops.sparse_tensor import SparseTensor
 
 
@@ -87,8 +87,8 @@ class FoldingSequential(nn.Sequential):
         while i < len(mods):
             m = mods[i]
             bn = mods[i + 1] if i + 1 < len(mods) else None
-            if type(m) in (nn.Conv2d, nn.ConvTranspose2d) and type(bn) is nn.BatchNorm2d and bn.running_var is not None \
-                    and m.padding_mode == "zeros" and (type(m) is nn.Conv2d or m.output_padding == (0, 0)):
+            if type(m) in (nn.Conv2d, nn.ConvTranspose2d) and type(bn) is nn.BatchNorm2d and not bn.training \
+                    and bn.running_var is not None and m.padding_mode == "zeros" and (type(m) is nn.Conv2d or m.output_padding == (0, 0)):
                 w, b = self._folded(i, m, bn, x)
                 x = x.to(w.dtype)
                 if type(m) is nn.Conv2d:
@@ -107,7 +107,7 @@ class FoldingSequential(nn.Sequential):
     def _folded(self, i: int, conv: nn.Module, bn: nn.BatchNorm2d, x: Tensor) -> tuple[Tensor, Tensor]:
         dt = autocast_dtype(x.device) or x.dtype
         tensors = [conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var]
-        key = (dt, x.device, *((id(t), t._version) for t in tensors if t is not None))
+        key = (dt, x.device, *version_key(tensors))
         cache = self.__dict__.setdefault("_fold_cache", {})
         hit = cache.get(i)
         if hit is None or hit[0] != key:

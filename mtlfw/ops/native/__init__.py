@@ -55,8 +55,13 @@ def _cpu_id() -> str:
     return platform.processor()
 
 
+def compiler() -> str | None:
+    """The C compiler the kernels are built with: ``$CC``, else cc, gcc or clang on the PATH."""
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+
+
 def _build() -> ctypes.CDLL:
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    cc = compiler()
     if cc is None:
         raise RuntimeError("no C compiler found (set CC)")
     src = b"".join(p.read_bytes() for p in _SRCS + _HEADERS)

@@ -255,9 +255,8 @@ int mtlfw_gather_gemm_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const i
     if (n_out < 256 * nthreads) nthreads = 1;
     int64_t next = 0;
     fwd_job_t J = {x, n_in, cin, table, n_out, k, wp, cout, kcp, cop, out, out_f32, &next, bias, relu};
-    fwd_job_t jobs[MAX_THREADS];
-    for (int t = 0; t < nthreads; ++t) jobs[t] = J;  /* one shared block counter: blocks are handed out dynamically */
-    return par_run(nthreads, fwd_thread, jobs, sizeof(fwd_job_t)) ? -1 : 0;
+    /* every thread runs the one job: blocks are handed out dynamically through J.next */
+    return par_run(nthreads, fwd_thread, &J, 0) ? -1 : 0;
 }
 
 /* Weight gradient, as its transpose: gwT[o, kc] = sum_j g[j, o] * cols[j, kc], cols the

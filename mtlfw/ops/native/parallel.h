@@ -8,7 +8,8 @@
  * Without OpenMP, plain pthreads (the spin-wait cost returns unless OMP_WAIT_POLICY=PASSIVE).
  *
  * A job that returns non-NULL reports a failure; par_run returns 1 if any did. Jobs are
- * independent: which thread runs which job does not change any result. */
+ * independent: which thread runs which job does not change any result. size 0: every thread
+ * runs the one job (jobs that share out their work themselves, through a counter). */
 #ifndef MTLFW_PARALLEL_H
 #define MTLFW_PARALLEL_H
 #include <pthread.h>
@@ -24,15 +25,15 @@ static inline int par_run(int n, void *(*fn)(void *), void *jobs, size_t size) {
 #pragma omp parallel for num_threads(n) schedule(static, 1) reduction(| : bad)
     for (int t = 0; t < n; ++t) bad |= fn((char *)jobs + (size_t)t * size) != NULL;
 #else
-    pthread_t th[256];
-    int ok[256] = {0};
-    if (n > 256) n = 256;
-    for (int t = 1; t < n; ++t) ok[t] = pthread_create(&th[t], NULL, fn, (char *)jobs + (size_t)t * size) == 0;
+    enum { MAXT = 256 };
+    pthread_t th[MAXT];
+    int ok[MAXT] = {0};
+    for (int t = 1; t < n && t < MAXT; ++t) ok[t] = pthread_create(&th[t], NULL, fn, (char *)jobs + (size_t)t * size) == 0;
     bad |= fn(jobs) != NULL;
     for (int t = 1; t < n; ++t) {
         void *rc = NULL;
-        if (ok[t]) pthread_join(th[t], &rc);
-        else rc = fn((char *)jobs + (size_t)t * size);  /* no thread: run it here */
+        if (t < MAXT && ok[t]) pthread_join(th[t], &rc);
+        else rc = fn((char *)jobs + (size_t)t * size);  /* no thread (or past MAXT): run it here */
         bad |= rc != NULL;
     }
 #endif
