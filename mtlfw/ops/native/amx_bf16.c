@@ -245,14 +245,15 @@ static void *fwd_thread(void *p) {
 
 #define MAX_THREADS 256
 
+int mtlfw_threads_used(int nthreads, int64_t n_rows);  /* gather_gemm.c: the same rule as the fp32 kernels */
+int mtlfw_amx_threads_used(int nthreads, int64_t n_rows) { return mtlfw_threads_used(nthreads, n_rows); }
+
 /* Returns 0, or -1 when AMX is unusable, k > 64 or memory ran out (the caller falls back). */
 int mtlfw_gather_gemm_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out, int64_t k,
                            const uint16_t *wp, int64_t cout, int64_t kcp, int64_t cop, void *out, int out_f32,
                            const float *bias, int relu, int nthreads) {
     if (!mtlfw_amx_available() || k > 64) return -1;  /* row_bits covers up to 64 offsets */
-    if (nthreads < 1) nthreads = 1;
-    if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
-    if (n_out < 256 * nthreads) nthreads = 1;
+    nthreads = mtlfw_amx_threads_used(nthreads, n_out);
     int64_t next = 0;
     fwd_job_t J = {x, n_in, cin, table, n_out, k, wp, cout, kcp, cop, out, out_f32, &next, bias, relu};
     /* every thread runs the one job: blocks are handed out dynamically through J.next */
@@ -362,11 +363,6 @@ static void *wgrad_thread(void *p) {
     return NULL;
 }
 
-int mtlfw_amx_threads_used(int nthreads, int64_t n_rows) {
-    if (nthreads < 1) nthreads = 1;
-    if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
-    return n_rows < 256 * nthreads ? 1 : nthreads;
-}
 
 int mtlfw_gather_wgrad_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out, int64_t k,
                             const uint16_t *g, int64_t cout, int64_t kcp, int64_t cop, float *gw_bufs, int nthreads) {
