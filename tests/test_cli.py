@@ -68,6 +68,15 @@ def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
     assert "| FG |" in md and "| DA |" in md
     # the model's voxel size comes from the checkpoint, the data source may change, a conflicting override is named
     assert "voxel size [0.3, 0.3, 0.3] (the checkpoint's)" in ev.stdout
+    # a fresh run into the folder is refused (evaluate would read the earlier run's best.ckpt) unless
+    # told to overwrite, which replaces the checkpoints and their reports
+    again = _run(args, ok=False)
+    assert again.returncode != 0 and "holds the checkpoints of an earlier run (best.ckpt, last.ckpt)" in again.stderr
+    assert "resume=last" in again.stderr and "overwrite=true" in again.stderr
+    _run([*args, "overwrite=true", "trainer.max_epochs=1"])
+    ckpts = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert ckpts == ["best.ckpt", "last.ckpt"], ckpts
+    assert torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)["epoch"] == 0
     # ... and the held-out test split is evaluated on request, into its own file
     ev2 = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", "data.val_frames=1", "data.test_frames=1", "split=test",
                 f"hydra.run.dir={tmp_path / 'eval2'}", f"out_dir={tmp_path / 'eval2'}"], module="mtlfw.evaluate")

@@ -99,6 +99,21 @@ def build_module(cfg: DictConfig):
     return module, build_datamodule(cfg, module.model.label_names())
 
 
+def _clear_earlier_checkpoints(folder: Path, overwrite: bool) -> None:
+    """A fresh run's checkpoint folder must not hold an earlier run's checkpoints: refused, or
+    (``overwrite``) deleted, so that best.ckpt and last.ckpt are always this run's."""
+    earlier = sorted(folder.glob("*.ckpt")) if folder.is_dir() else []
+    if not earlier:
+        return
+    names = ", ".join(p.name for p in earlier)
+    if not overwrite:
+        raise SystemExit(f"{folder} holds the checkpoints of an earlier run ({names}): continue it with resume=last, "
+                         "replace it with overwrite=true, or choose another hydra.run.dir")
+    for p in earlier + sorted(folder.glob("*.eval.json")) + sorted(folder.glob("*.eval.md")):  # and their reports
+        p.unlink()
+    log.warning("overwrite=true: deleted the earlier run's checkpoints in %s (%s) and their evaluation reports", folder, names)
+
+
 def train(cfg: DictConfig) -> float | None:
     """Fit, validate, write checkpoints + metrics; return ``cfg.objective``'s final value."""
     import lightning as L
@@ -115,13 +130,17 @@ def train(cfg: DictConfig) -> float | None:
     module, dm = build_module(cfg)
     n_params = sum(p.numel() for p in module.model.parameters())
     log.info("model: %s backbone, heads %s, %d parameters", cfg.model.backbone.name, list(cfg.heads), n_params)
+    resume = cfg.get("resume")
+    if resume is None:
+        _clear_earlier_checkpoints(out / "checkpoints", bool(cfg.get("overwrite", False)))
+    # no version counter: best.ckpt is replaced in place (Lightning's default would write best-v1.ckpt
+    # beside a best.ckpt it finds, and evaluate ckpt=.../best.ckpt would read the earlier one)
     ckpt = FiniteModelCheckpoint(dirpath=str(out / "checkpoints"), monitor=cfg.objective, mode=cfg.objective_mode,
-                                 save_top_k=1, filename="best")
+                                 save_top_k=1, filename="best", enable_version_counter=False)
     # Lightning's save_last copies last.ckpt only when the monitored checkpoint is saved, i.e. when
     # the objective improves; a second callback without a monitor writes it after every epoch
     last = ModelCheckpoint(dirpath=str(out / "checkpoints"), monitor=None, save_top_k=1, filename="last",
                            enable_version_counter=False)
-    resume = cfg.get("resume")
     resume_step = None
     if resume is not None:
         from mtlfw.checkpoint import read_checkpoint
