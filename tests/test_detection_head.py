@@ -231,19 +231,24 @@ def test_per_class_score_thresholds_and_nms_come_from_the_config():
     assert out["boxes"].shape[0] == 1 and out["boxes"][0, 0] == 10.0
 
 
-def test_center_head_targets_decode_back_to_their_boxes(batch):
+@pytest.mark.parametrize("map_scale", [1, 2])
+def test_center_head_targets_decode_back_to_their_boxes(batch, map_scale):
     """The centre head's targets, handed to its decoder as outputs (heatmap logits, regression
-    at the centre cells), give back every ground-truth box exactly (BEV IoU 1)."""
+    at the centre cells), give back every ground-truth box exactly (BEV IoU 1), on the maps of
+    the BEV backbone's resolution and on twice as fine ones (``map_scale``)."""
     from mtlfw.geometry import box_iou_bev
 
     register_builtin()
     model = MultiTaskModel({"name": "lidarbev", "grid_shape": grid_shape(PCR, VOX)},
-                           {"od": {"name": "od_center", "point_cloud_range": PCR, "bev_backbone": _od_head_preset("small")}})
+                           {"od": {"name": "od_center", "point_cloud_range": PCR, "bev_backbone": _od_head_preset("small"),
+                                   "map_scale": map_scale}})
     head = model.heads["od"]
     with torch.no_grad():
         out = model(batch)["od"]
     k, h, w = out["heatmap"].shape[1:]
-    assert (k, h, w) == (2, 100, 88)  # stride 4: 0.8 m cells
+    assert (k, h, w) == (2, 100 * map_scale, 88 * map_scale)  # stride 4: 0.8 m cells; map_scale 2: 0.4 m
+    if map_scale == 2:  # the upsampling widths halved
+        assert [d[0].out_channels for d in head.bev.deblocks] == [u // 2 for u in _od_head_preset("small")["upsample_filters"]]
     heat, cells, target, _labels, objects = head.targets(batch.boxes[0], batch.box_labels[0], h, w)
     assert cells.numel() == batch.boxes[0].shape[0] == objects.shape[0] > 5  # every box of the cropped frame is on the map
     assert float(heat.max()) == 1.0 and int(heat.eq(1).sum()) == cells.unique().numel()

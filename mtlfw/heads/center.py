@@ -52,6 +52,21 @@ def _branch(cin: int, cout: int, hidden: int, bias: float | None = None) -> nn.S
     return seq
 
 
+def _scaled(bev_backbone: Mapping, map_scale: int) -> dict:
+    """The BEV backbone's config with its output ``map_scale`` times finer: each upsampling stride
+    times ``map_scale``, each upsampling width divided by it (so the maps cost about as much)."""
+    cfg = dict(bev_backbone)
+    if int(map_scale) != map_scale or map_scale < 1:
+        raise ValueError(f"od_center: map_scale must be a positive integer, got {map_scale!r}")
+    if map_scale == 1:
+        return cfg
+    ups = cfg.get("upsample_strides", (1, 2))
+    widths = cfg.get("upsample_filters", (256, 256))
+    cfg["upsample_strides"] = [int(s * map_scale) for s in ups]
+    cfg["upsample_filters"] = [max(1, int(f) // int(map_scale)) for f in widths]
+    return cfg
+
+
 @HEADS.register("od_center")
 class CenterDetectionHead(DetectionHead):
     """3D boxes from per-class centre heatmaps (CenterPoint).
@@ -83,6 +98,12 @@ class CenterDetectionHead(DetectionHead):
     Decoding: peaks (3x3 max-pooling), the ``max_peaks`` best per frame, then
     :meth:`DetectionHead.postprocess` (score thresholds, centre range, size limits, rotated NMS).
 
+    ``map_scale``: the maps ``map_scale`` times finer than the BEV backbone's own output (its
+    upsampling strides times ``map_scale``, its upsampling widths divided by it). A box's centre
+    is regressed as an offset within its cell, and a pedestrian (0.65 m) in 0.8 m cells came out
+    0.17 m off (median), enough to halve its BEV IoU; 0.4 m cells (``map_scale: 2`` on the CPU
+    preset) cut that.
+
     BEV cell (row i, column j) sits at ``(x0 + j * cell_x, y0 + i * cell_y)``, the anchor
     head's convention.
     """
@@ -96,7 +117,7 @@ class CenterDetectionHead(DetectionHead):
                  score_threshold: float | Mapping[str, float] = 0.1, nms_iou: float = 0.1, max_boxes: int = 500,
                  center_margin: Sequence[float] = (10.0, 10.0, 5.0), size_factor: float = 3.0,
                  loss_weights: Sequence[float] = (1.0, 1.0, 1.0), reg_radius: int = 0, facing_samples: int = 4,
-                 facing_channels: int = 64) -> None:
+                 facing_channels: int = 64, map_scale: int = 1) -> None:
         super().__init__()
         self.class_names = tuple(class_names)
         anchors = anchors or {}
@@ -105,7 +126,7 @@ class CenterDetectionHead(DetectionHead):
         self.register_buffer("prior_size", torch.tensor([prior[c]["size"] for c in self.class_names]), persistent=False)
         self.register_buffer("prior_z", torch.tensor([prior[c]["z"] for c in self.class_names]), persistent=False)
         self.point_cloud_range = tuple(float(v) for v in point_cloud_range)
-        self.bev = nn.Identity() if bev_backbone is False else BEVBackbone2D(in_channels, **(bev_backbone or {}))
+        self.bev = nn.Identity() if bev_backbone is False else BEVBackbone2D(in_channels, **_scaled(bev_backbone or {}, map_scale))
         c = in_channels if bev_backbone is False else self.bev.out_channels
         self.shared = FoldingSequential(nn.Conv2d(c, head_channels, 3, padding=1, bias=False),
                                         nn.BatchNorm2d(head_channels, eps=1e-3), nn.ReLU())

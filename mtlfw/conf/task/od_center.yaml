@@ -9,6 +9,9 @@ heads:
     anchors: ${anchors.classes}  # the class size priors: sizes are regressed relative to them
     bev_backbone: ${od_head}
     head_channels: 64
+    # the maps map_scale times finer than od_head's output (its upsampling strides x map_scale, its
+    # upsampling widths / map_scale): 2 on the CPU preset gives 0.4 m cells at 0.2 m voxels
+    map_scale: 1
     min_overlap: 0.1  # CenterNet's Gaussian radius, at least min_radius cells
     min_radius: 2
     max_peaks: 500
