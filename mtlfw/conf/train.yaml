@@ -25,6 +25,10 @@ seed: 0
 # the mirror-flip probability +task=all trains with (conf/task/all.yaml turns the flip off for the
 # short default schedule; an experiment, which is applied before +task=..., sets this instead)
 all_flip: 0.0
+# the centre maps of +task=all's detection head: od_center's map_scale and head_channels
+# (experiment=detection_cpu sets 2 and 32: 0.4 m cells, for the pedestrians)
+all_od_map_scale: 1
+all_od_head_channels: 64
 # resume from a checkpoint path (or "last" for output_dir/checkpoints/last.ckpt)
 resume: null
 # a fresh run into an output_dir that holds an earlier run's checkpoints is refused unless this

@@ -16,6 +16,8 @@ defaults:
 # -> 0.986); at weight 10, 20.6 as well, with FG AP 0.953
 heads:
   ip: {hidden: 64}
+  # the centre maps: train.yaml's all_od_* (experiment=detection_cpu makes them finer)
+  od: {map_scale: "${all_od_map_scale}", head_channels: "${all_od_head_channels}"}
 balancer:
   weights: {ip: 6.0}
 # No mirror flip on the default schedule: a flipped street is a valid street, but IP's y (which

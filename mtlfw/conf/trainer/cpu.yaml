@@ -1,6 +1,6 @@
 accelerator: cpu
 devices: 1
-max_epochs: 12
+max_epochs: 6  # over the 96 synthetic training frames (conf/data/synthetic.yaml)
 log_every_n_steps: 1
 num_sanity_val_steps: 0
 deterministic: false
