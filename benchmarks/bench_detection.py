@@ -1,8 +1,8 @@
 """Detection learning curves: AP_BEV against wall-clock training minutes on this machine.
 
-    python benchmarks/bench_detection.py [--epochs 20] [--runs lidarbev,lidarmtl,pointpillars] [--head od] [--parallel 2]
+    python benchmarks/bench_detection.py [--epochs 25] [--runs lidarbev,lidarmtl,pointpillars] [--head od] [--parallel 2]
 
-Each run trains with ``experiment=detection_cpu`` (``--epochs`` overrides its 20) through the
+Each run trains with ``experiment=detection_cpu`` (``--epochs`` overrides its 25) through the
 train command, in a subprocess, on the same machine: LidarBEV (``+task=od model=lidarbev``),
 LidarMTL (``+task=lidarmtl``, the paper's composition, or with ``--head od_center``
 ``+task=all``, the main command's) and PointPillars (``+task=od model=pointpillars``);
@@ -62,7 +62,7 @@ def curve(run_dir: Path) -> list[dict]:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--epochs", type=int, default=20)
+    ap.add_argument("--epochs", type=int, default=25)
     ap.add_argument("--runs", default="lidarbev,lidarmtl,pointpillars")
     ap.add_argument("--head", default="od", help="od (anchor head) or od_center")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")

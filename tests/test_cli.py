@@ -149,12 +149,16 @@ def test_the_mirror_flip_follows_the_schedule_with_task_all():
 
 def test_detection_cpu_makes_the_centre_maps_of_task_all_finer():
     """experiment=detection_cpu gives +task=all's centre head maps twice as fine (and a head half
-    as wide); the default schedule and a bare +task=od_center keep the od_head's resolution."""
+    as wide) and IP the paper's loss weight; the default schedule and a bare +task=od_center keep
+    the od_head's resolution."""
     with initialize_config_module("mtlfw.conf", version_base="1.3"):
         od = {tuple(ov): compose("train", overrides=ov).heads.od for ov in (
             ["+task=all"], ["+task=all", "experiment=detection_cpu"], ["+task=od_center", "experiment=detection_cpu"],
             ["+task=all", "experiment=detection_cpu", "all_od_map_scale=4"])}
     assert [(o.map_scale, o.head_channels) for o in od.values()] == [(1, 64), (2, 32), (1, 64), (4, 32)]
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        ip = [compose("train", overrides=ov).balancer.weights.ip for ov in (["+task=all"], ["+task=all", "experiment=detection_cpu"])]
+    assert ip == [6.0, 10.0]
 
 
 def test_params_command_reports_unet3d_and_lidarmtl_counts():

@@ -29,6 +29,8 @@ all_flip: 0.0
 # (experiment=detection_cpu sets 2 and 32: 0.4 m cells, for the pedestrians)
 all_od_map_scale: 1
 all_od_head_channels: 64
+# +task=all's IP loss weight (experiment=detection_cpu: the paper's 10)
+all_ip_weight: 6.0
 # resume from a checkpoint path (or "last" for output_dir/checkpoints/last.ckpt)
 resume: null
 # a fresh run into an output_dir that holds an earlier run's checkpoints is refused unless this

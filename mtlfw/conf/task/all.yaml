@@ -19,7 +19,7 @@ heads:
   # the centre maps: train.yaml's all_od_* (experiment=detection_cpu makes them finer)
   od: {map_scale: "${all_od_map_scale}", head_channels: "${all_od_head_channels}"}
 balancer:
-  weights: {ip: 6.0}
+  weights: {ip: "${all_ip_weight}"}
 # No mirror flip on the default schedule: a flipped street is a valid street, but IP's y (which
 # side of the object a point is on) is learnt from traffic's handedness and the heading
 # together, and flipping teaches both handednesses at once. Measured on the default run: IP RMSE
