@@ -1,8 +1,8 @@
 # the embedded synthetic LiDAR world (generated on first use, cached under ~/.cache/mtlfw)
 name: synthetic
 # 96 worlds: at the same number of steps (6 epochs of 96 against 12 of 48) every task generalises
-# better; on 32 held-out worlds, two seeds: VEHICLE AP_BEV@0.5 0.63 -> 0.75 / 0.85, mAP_BEV 0.14 ->
-# 0.23 / 0.31, IP RMSE x100 25.3 -> 23.5 / 23.5 (more objects, and GT sampling draws from them)
+# better; on 32 held-out worlds, two seeds: VEHICLE AP_BEV@0.5 0.63 -> 0.84 / 0.85, mAP_BEV 0.14 ->
+# 0.23 / 0.31, IP RMSE x100 25.3 -> 23.9 / 23.5 (more objects, and GT sampling draws from them)
 train_frames: 96
 val_frames: 4
 # held out from both, for reports that select on val (python -m mtlfw.evaluate split=test, the studies)
