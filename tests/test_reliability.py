@@ -111,6 +111,12 @@ def test_a_failing_sweep_job_is_in_the_summary_and_the_others_count(tmp_path, ca
     rows = json.loads((sweep / "summary.json").read_text())
     assert len(rows) == 1 and rows[0]["status"] == "ok"
     assert "data.voxel_size=[0.5,0.5,0.5]" in rows[0]["overrides"]
+    # ... and its job folder holds this job's checkpoints only (the earlier job 0's were replaced)
+    import torch
+
+    ck = torch.load(sweep / "0" / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=False)
+    assert ck["hyper_parameters"]["data_spec"]["voxel_size"] == [0.5, 0.5, 0.5]
+    assert sorted(p.name for p in (sweep / "0" / "checkpoints").iterdir()) == ["best.ckpt", "last.ckpt"]
 
 
 @pytest.mark.parametrize("kind", ["fixed", "kendall"])

@@ -101,7 +101,8 @@ def build_module(cfg: DictConfig):
 
 def _clear_earlier_checkpoints(folder: Path, overwrite: bool) -> None:
     """A fresh run's checkpoint folder must not hold an earlier run's checkpoints: refused, or
-    (``overwrite``) deleted, so that best.ckpt and last.ckpt are always this run's."""
+    (``overwrite``, and every job of a sweep) deleted, so that best.ckpt and last.ckpt are always
+    this run's."""
     earlier = sorted(folder.glob("*.ckpt")) if folder.is_dir() else []
     if not earlier:
         return
@@ -111,7 +112,7 @@ def _clear_earlier_checkpoints(folder: Path, overwrite: bool) -> None:
                          "replace it with overwrite=true, or choose another hydra.run.dir")
     for p in earlier + sorted(folder.glob("*.eval.json")) + sorted(folder.glob("*.eval.md")):  # and their reports
         p.unlink()
-    log.warning("overwrite=true: deleted the earlier run's checkpoints in %s (%s) and their evaluation reports", folder, names)
+    log.warning("deleted the earlier run's checkpoints in %s (%s) and their evaluation reports", folder, names)
 
 
 def train(cfg: DictConfig) -> float | None:
@@ -132,7 +133,10 @@ def train(cfg: DictConfig) -> float | None:
     log.info("model: %s backbone, heads %s, %d parameters", cfg.model.backbone.name, list(cfg.heads), n_params)
     resume = cfg.get("resume")
     if resume is None:
-        _clear_earlier_checkpoints(out / "checkpoints", bool(cfg.get("overwrite", False)))
+        from mtlfw.apps.sweep import in_multirun
+
+        # a sweep launched again into its folder replaces its jobs (as Hydra does their configs)
+        _clear_earlier_checkpoints(out / "checkpoints", bool(cfg.get("overwrite", False)) or in_multirun())
     # no version counter: best.ckpt is replaced in place (Lightning's default would write best-v1.ckpt
     # beside a best.ckpt it finds, and evaluate ckpt=.../best.ckpt would read the earlier one)
     ckpt = FiniteModelCheckpoint(dirpath=str(out / "checkpoints"), monitor=cfg.objective, mode=cfg.objective_mode,

@@ -34,7 +34,8 @@ all_ip_weight: 6.0
 # resume from a checkpoint path (or "last" for output_dir/checkpoints/last.ckpt)
 resume: null
 # a fresh run into an output_dir that holds an earlier run's checkpoints is refused unless this
-# is true (then they are deleted first, so that evaluate never reads an earlier run's best.ckpt)
+# is true (then they are deleted first, so that evaluate never reads an earlier run's best.ckpt);
+# the jobs of a sweep launched again into its folder replace theirs
 overwrite: false
 output_dir: ${hydra:runtime.output_dir}
 
