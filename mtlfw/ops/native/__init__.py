@@ -95,8 +95,6 @@ def _build() -> ctypes.CDLL:
     lib.mtlfw_openmp.restype = ctypes.c_int
     lib.mtlfw_amx_available.argtypes = []
     lib.mtlfw_amx_available.restype = ctypes.c_int
-    lib.mtlfw_amx_threads_used.argtypes = [ctypes.c_int, i64]
-    lib.mtlfw_amx_threads_used.restype = ctypes.c_int
     lib.mtlfw_gather_gemm_bf16.argtypes = [p, i64, i64, p, i64, i64, p, i64, i64, i64, p, ctypes.c_int, p, ctypes.c_int, ctypes.c_int]
     lib.mtlfw_gather_gemm_bf16.restype = ctypes.c_int
     lib.mtlfw_gather_wgrad_bf16.argtypes = [p, i64, i64, p, i64, i64, p, i64, i64, i64, p, ctypes.c_int]
@@ -257,7 +255,7 @@ def gather_wgrad_bf16(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor) -> 
     n_out, k = table.shape
     cin, cout = x.shape[1], g.shape[1]
     kcp, cop = _round_up(k * cin, 32), _round_up(cout, 16)
-    nt = lib.mtlfw_amx_threads_used(torch.get_num_threads(), n_out)
+    nt = lib.mtlfw_threads_used(torch.get_num_threads(), n_out)
     bufs = torch.zeros(nt, cop, kcp)  # transposed: (C_out, K*C_in) per thread
     rc = lib.mtlfw_gather_wgrad_bf16(_ptr(x), x.shape[0], cin, _ptr(table), n_out, k, _ptr(g), cout, kcp, cop, _ptr(bufs),
                                      torch.get_num_threads())

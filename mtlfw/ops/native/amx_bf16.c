@@ -246,14 +246,13 @@ static void *fwd_thread(void *p) {
 #define MAX_THREADS 256
 
 int mtlfw_threads_used(int nthreads, int64_t n_rows);  /* gather_gemm.c: the same rule as the fp32 kernels */
-int mtlfw_amx_threads_used(int nthreads, int64_t n_rows) { return mtlfw_threads_used(nthreads, n_rows); }
 
 /* Returns 0, or -1 when AMX is unusable, k > 64 or memory ran out (the caller falls back). */
 int mtlfw_gather_gemm_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out, int64_t k,
                            const uint16_t *wp, int64_t cout, int64_t kcp, int64_t cop, void *out, int out_f32,
                            const float *bias, int relu, int nthreads) {
     if (!mtlfw_amx_available() || k > 64) return -1;  /* row_bits covers up to 64 offsets */
-    nthreads = mtlfw_amx_threads_used(nthreads, n_out);
+    nthreads = mtlfw_threads_used(nthreads, n_out);
     int64_t next = 0;
     fwd_job_t J = {x, n_in, cin, table, n_out, k, wp, cout, kcp, cop, out, out_f32, &next, bias, relu};
     /* every thread runs the one job: blocks are handed out dynamically through J.next */
@@ -363,11 +362,10 @@ static void *wgrad_thread(void *p) {
     return NULL;
 }
 
-
 int mtlfw_gather_wgrad_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out, int64_t k,
                             const uint16_t *g, int64_t cout, int64_t kcp, int64_t cop, float *gw_bufs, int nthreads) {
     if (!mtlfw_amx_available() || k > 64) return -1;  /* row_bits covers up to 64 offsets */
-    nthreads = mtlfw_amx_threads_used(nthreads, n_out);
+    nthreads = mtlfw_threads_used(nthreads, n_out);
     /* static ranges: each partial sum always covers the same rows */
     const int64_t per = ((n_out + nthreads - 1) / nthreads + 31) / 32 * 32;
     wgrad_job_t jobs[MAX_THREADS];
@@ -382,7 +380,6 @@ int mtlfw_gather_wgrad_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const 
 #else /* no AMX at build time: the entry points exist and say so */
 
 int mtlfw_amx_available(void) { return 0; }
-int mtlfw_amx_threads_used(int nthreads, int64_t n_rows) { (void)n_rows; return nthreads < 1 ? 1 : nthreads; }
 int mtlfw_gather_gemm_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out, int64_t k,
                            const uint16_t *wp, int64_t cout, int64_t kcp, int64_t cop, void *out, int out_f32,
                            const float *bias, int relu, int nthreads) {
