@@ -22,12 +22,18 @@ class BEVBackbone2D(nn.Module):
     """Two blocks of 3x3 convs (block 1: ``layer_nums[0] + 1`` convs at ``filters[0]``; block 2:
     a stride-2 conv to ``filters[1]`` and ``layer_nums[1]`` more), each upsampled back to the
     input stride (``upsample_strides``) to ``upsample_filters`` channels and concatenated.
-    ``bn_momentum`` 0.1 by default (OpenPCDet's 0.01 suits long schedules only)."""
+    ``bn_momentum`` 0.1 by default (OpenPCDet's 0.01 suits long schedules only).
+    ``map_scale``: the output that many times finer, at about the same cost (each upsampling
+    stride times it, each upsampling width divided by it)."""
 
     def __init__(self, in_channels: int, layer_nums: Sequence[int] = (5, 5), strides: Sequence[int] = (1, 2),
                  filters: Sequence[int] = (128, 256), upsample_strides: Sequence[int] = (1, 2),
-                 upsample_filters: Sequence[int] = (256, 256), bn_momentum: float = 0.1) -> None:
+                 upsample_filters: Sequence[int] = (256, 256), bn_momentum: float = 0.1, map_scale: int = 1) -> None:
         super().__init__()
+        if int(map_scale) != map_scale or map_scale < 1:
+            raise ValueError(f"BEV backbone: map_scale must be a positive integer, got {map_scale!r}")
+        upsample_strides = [int(s) * int(map_scale) for s in upsample_strides]
+        upsample_filters = [max(1, int(f) // int(map_scale)) for f in upsample_filters]
         self.blocks = nn.ModuleList()
         self.deblocks = nn.ModuleList()
         c = in_channels

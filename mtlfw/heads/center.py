@@ -52,21 +52,6 @@ def _branch(cin: int, cout: int, hidden: int, bias: float | None = None) -> nn.S
     return seq
 
 
-def _scaled(bev_backbone: Mapping, map_scale: int) -> dict:
-    """The BEV backbone's config with its output ``map_scale`` times finer: each upsampling stride
-    times ``map_scale``, each upsampling width divided by it (so the maps cost about as much)."""
-    cfg = dict(bev_backbone)
-    if int(map_scale) != map_scale or map_scale < 1:
-        raise ValueError(f"od_center: map_scale must be a positive integer, got {map_scale!r}")
-    if map_scale == 1:
-        return cfg
-    ups = cfg.get("upsample_strides", (1, 2))
-    widths = cfg.get("upsample_filters", (256, 256))
-    cfg["upsample_strides"] = [int(s * map_scale) for s in ups]
-    cfg["upsample_filters"] = [max(1, int(f) // int(map_scale)) for f in widths]
-    return cfg
-
-
 @HEADS.register("od_center")
 class CenterDetectionHead(DetectionHead):
     """3D boxes from per-class centre heatmaps (CenterPoint).
@@ -126,7 +111,7 @@ class CenterDetectionHead(DetectionHead):
         self.register_buffer("prior_size", torch.tensor([prior[c]["size"] for c in self.class_names]), persistent=False)
         self.register_buffer("prior_z", torch.tensor([prior[c]["z"] for c in self.class_names]), persistent=False)
         self.point_cloud_range = tuple(float(v) for v in point_cloud_range)
-        self.bev = nn.Identity() if bev_backbone is False else BEVBackbone2D(in_channels, **_scaled(bev_backbone or {}, map_scale))
+        self.bev = nn.Identity() if bev_backbone is False else BEVBackbone2D(in_channels, **(bev_backbone or {}), map_scale=map_scale)
         c = in_channels if bev_backbone is False else self.bev.out_channels
         self.shared = FoldingSequential(nn.Conv2d(c, head_channels, 3, padding=1, bias=False),
                                         nn.BatchNorm2d(head_channels, eps=1e-3), nn.ReLU())

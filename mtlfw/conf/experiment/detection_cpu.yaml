@@ -1,13 +1,14 @@
 # @package _global_
 # Detection on a CPU. The BEV anchor head needs ~2,000 frame iterations before its boxes pass
-# VEHICLE's 0.7 BEV IoU: 25 epochs over the 96 synthetic frames with a one-cycle learning rate. Use with +task=od (any detection backbone) or +task=all.
+# VEHICLE's 0.7 BEV IoU: 25 epochs over the 96 synthetic frames with a one-cycle learning rate.
+# Use with +task=od (any detection backbone) or +task=all.
 optim:
   lr: 0.003
   scheduler: {name: onecycle}
 trainer:
   max_epochs: 25
-# With +task=all, the mirror flip back on (task/all.yaml turns it off for the 12-epoch default).
-# Over 40 epochs it pays: on 32 held-out worlds (58 pedestrians at 0-30 m) PEDESTRIAN AP_BEV@0.5
+# With +task=all, the mirror flip back on (task/all.yaml turns it off for the 6-epoch default).
+# Over 40 epochs of 48 frames it paid: on 32 held-out worlds (58 pedestrians at 0-30 m) PEDESTRIAN AP_BEV@0.5
 # 0.19 -> 0.25 and mAP_BEV 0.31 -> 0.36, IP RMSE x100 19.4 -> 19.1
 all_flip: 0.5
 # and the centre maps twice as fine (0.4 m cells; the upsampling and the head half as wide, a
