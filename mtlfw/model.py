@@ -75,16 +75,18 @@ class MultiTaskModel(nn.Module):
             if not (isinstance(cls, type) and issubclass(cls, Head)):
                 raise TypeError(f"head {hcfg['name']!r} (task {task!r}) must be a subclass of mtlfw.heads.Head, got {cls!r}")
             classes[task] = cls
-        self.backbone = build_backbone(backbone, {c.requires for c in classes.values()})
+        needs = {t: classes[t].required_features(**{k: v for k, v in h.items() if k != "name"}) for t, h in heads.items()}
+        self.backbone = build_backbone(backbone, {kind for kinds in needs.values() for kind in kinds})
         self.spec: BackboneSpec = self.backbone.output_shape()
         bname = _plain(backbone).get("name")
         self.heads = nn.ModuleDict()
         for task, hcfg in heads.items():
             cls = classes[task]
             name = hcfg.pop("name")
-            if self.spec.get(cls.requires) is None:
-                raise ValueError(f"head {name!r} (task {task!r}) needs {cls.requires!r} features, but backbone {bname!r} "
-                                 f"provides only {list(self.spec.provides)}")
+            for kind in needs[task]:
+                if self.spec.get(kind) is None:
+                    raise ValueError(f"head {name!r} (task {task!r}) needs {kind!r} features, but backbone {bname!r} "
+                                     f"provides only {list(self.spec.provides)}")
             try:
                 self.heads[task] = cls.from_spec(self.spec, **hcfg)
             except TypeError as e:

@@ -153,3 +153,49 @@ def test_unet3d_parameter_count_and_shapes():
     assert torch.equal(f.voxel.indices, idx)
     # encoder at 1/8 in y, x; the (3,1,1)/(2,1,1) conv_out then folds height into 128 * D channels
     assert f.bev.shape[2:] == (8, 8) and f.bev.shape[1] == 128 * 2  # D: 41 -> 21 -> 11 -> 5 -> 2
+
+
+def test_sample_bev_is_bilinear_between_cell_centres_and_clamps_at_the_edges():
+    g = torch.Generator().manual_seed(0)
+    bev = torch.randn(2, 5, 4, 6, generator=g, dtype=torch.float64)
+    # (batch, z, y, x) at stride 8: cell (1, 2); between cells (0..1, 2..3); beyond the last row; frame 1
+    idx = torch.tensor([[0, 3, 8, 16], [0, 0, 4, 20], [0, 1, 100, 0], [1, 0, 12, 40]], dtype=torch.int32)
+    got = ops.sample_bev(bev, idx, 8)
+    assert got.shape == (4, 5) and got.dtype == torch.float64
+    torch.testing.assert_close(got[0], bev[0, :, 1, 2])
+    torch.testing.assert_close(got[1], bev[0, :, 0:2, 2:4].mean(dim=(1, 2)))
+    torch.testing.assert_close(got[2], bev[0, :, 3, 0])
+    torch.testing.assert_close(got[3], 0.5 * bev[1, :, 1, 5] + 0.5 * bev[1, :, 2, 5])  # y 1.5, x 5 (the last column)
+    assert torch.autograd.gradcheck(lambda m: ops.sample_bev(m, idx, 8), (bev.clone().requires_grad_(True),))
+    with pytest.raises(ValueError, match="batch indices span \\[2, 2\\], the map holds 2 frames"):
+        ops.sample_bev(bev, torch.tensor([[2, 0, 0, 0]]), 8)
+    with pytest.raises(ValueError, match="expected bev \\(B, C, H, W\\) and indices \\(N, 4\\)"):
+        ops.sample_bev(bev[0], idx, 8)
+
+
+def test_ip_head_reads_the_bev_map_around_each_voxel_only():
+    grid = (41, 64, 64)
+    model = MultiTaskModel({"name": "unet3d", "grid_shape": list(grid)},
+                           {"ip": {"name": "ip", "hidden": 16, "context_channels": 8, "context_dilations": [1]}}).eval()
+    head = model.heads["ip"]
+    assert model.backbone.has_bev and head.context.stride == 8
+    g = torch.Generator().manual_seed(0)
+    # every voxel in the BEV cells of x, y < 24 (cells 0..3 of 8, stride 8)
+    idx = torch.unique(torch.stack([torch.zeros(400, dtype=torch.long), torch.randint(0, 41, (400,), generator=g),
+                                    torch.randint(0, 24, (400,), generator=g), torch.randint(0, 24, (400,), generator=g)], 1), dim=0).int()
+    feats = model.backbone(ops.SparseTensor(torch.randn(idx.shape[0], 4, generator=g), idx, grid, 1))
+    with torch.no_grad():
+        out = head(feats)
+        assert out.shape == (idx.shape[0], 3)
+        far = feats.bev.clone()
+        far[:, :, 6:, 6:] += 10.0  # a 1x1 conv and one 3x3 conv: cells >= 2 away from every voxel's cells 0..3
+        assert torch.equal(head(Features(voxel=feats.voxel, bev=far)), out)
+        near = feats.bev.clone()
+        near[:, :, 1, 1] += 10.0
+        assert (head(Features(voxel=feats.voxel, bev=near)) - out).abs().amax() > 1e-3
+    # trains the context: the loss reaches the BEV map and the context convs
+    model.train()
+    feats = model.backbone(ops.SparseTensor(torch.randn(idx.shape[0], 4, generator=g), idx, grid, 1))
+    head(feats).square().mean().backward()
+    assert head.context.net[0].weight.grad.abs().sum() > 0
+    assert model.backbone.conv_out[0].weight.grad.abs().sum() > 0

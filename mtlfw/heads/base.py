@@ -75,8 +75,9 @@ class Head(nn.Module):
 
     ``task``: the label key it learns from (``batch.labels[task]``); ``extra_labels``: labels it
     also reads when a frame has them. ``requires``: the :class:`Features` field it consumes
-    ("voxel" or "bev"); building a model whose backbone does not declare it fails naming both.
-    ``primary``: the metric its :meth:`primary_score` reads.
+    ("voxel" or "bev"), its ``in_channels``; a head whose config makes it read more declares
+    them in :meth:`required_features`. Building a model whose backbone does not declare one
+    fails naming both. ``primary``: the metric its :meth:`primary_score` reads.
     """
 
     task: str = ""
@@ -84,6 +85,11 @@ class Head(nn.Module):
     requires: str = "voxel"
     primary: str = ""
     headline: tuple[Headline, ...] = ()
+
+    @classmethod
+    def required_features(cls, **cfg: Any) -> tuple[str, ...]:
+        """Every :class:`Features` field the head built from ``cfg`` reads: ``requires`` first."""
+        return (cls.requires,)
 
     @classmethod
     def from_spec(cls, spec: BackboneSpec, **cfg: Any) -> Head:

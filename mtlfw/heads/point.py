@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -17,6 +18,7 @@ from mtlfw.heads.base import (
     Headline,
     PointHead,
     ReportTable,
+    feat_channels,
     fmt,
     sigmoid_focal_loss,
     to_points,
@@ -124,17 +126,83 @@ class GroundHead(_BCEPointHead):
     colour = LABEL_COLOURS["gc"]
 
 
+class BEVContext(nn.Module):
+    """What a BEV map says around each voxel: a 1x1 conv of the map to ``channels``, then a 3x3
+    conv per entry of ``dilations`` (that dilation; each with BN and ReLU), read at every
+    voxel's BEV position bilinearly (:func:`mtlfw.ops.sample_bev`). ``stride``: the map's cell
+    in the voxels' units."""
+
+    def __init__(self, in_channels: int, channels: int, dilations: Sequence[int], stride: float) -> None:
+        super().__init__()
+        layers: list[nn.Module] = [nn.Conv2d(in_channels, channels, 1, bias=False), nn.BatchNorm2d(channels, eps=1e-3),
+                                   nn.ReLU()]
+        for d in dilations:
+            layers += [nn.Conv2d(channels, channels, 3, padding=int(d), dilation=int(d), bias=False),
+                       nn.BatchNorm2d(channels, eps=1e-3), nn.ReLU()]
+        self.net = nn.Sequential(*layers)
+        self.stride = float(stride)
+
+    def forward(self, bev: Tensor, voxel) -> Tensor:
+        return ops.sample_bev(self.net(bev), voxel.indices, self.stride)
+
+
 @HEADS.register("ip")
 class PartLocationHead(PointHead):
     """Intra-object part location: three sigmoid outputs in [0, 1]^3 (position in the object's
     box), trained with BCE on foreground points only. Primary score exp(-RMSE / 0.1); the
-    learns-nothing baselines are the constant 0.5 and the per-axis mean of the labels."""
+    learns-nothing baselines are the constant 0.5 and the per-axis mean of the labels.
+
+    The paper's head reads the decoder's voxel features alone (``context_channels=0``). Where
+    a point lies in its object is a question about the whole object (its heading, where its
+    centre is), so with ``context_channels`` > 0 the head also reads the backbone's BEV map
+    around each voxel (:class:`BEVContext`: a 3x3 conv of that width per entry of
+    ``context_dilations``, at that dilation; at the UNet3D encoder's stride 8 (1.6 m cells on
+    0.2 m voxels) dilations (1, 2) see 7 cells, 11 m, a bus's length). It then needs a
+    backbone with both voxel features and a BEV map (UNet3D).
+    """
 
     task = "ip"
     out_channels = 3
     primary = "rmse"
     headline = (Headline("rmse_all", "RMSE x100", baseline="const_rmse_all", higher=False),
                 Headline("mae_all", "MAE x100", baseline="const_mae_all", higher=False))
+
+    @classmethod
+    def required_features(cls, **cfg) -> tuple[str, ...]:
+        return ("voxel", "bev") if cfg.get("context_channels", 0) > 0 else ("voxel",)
+
+    @classmethod
+    def from_spec(cls, spec, **cfg) -> PartLocationHead:
+        if cfg.get("context_channels", 0) > 0:
+            bev, voxel = spec.get("bev"), spec.get("voxel")
+            if bev is None:
+                raise ValueError(f"ip head: context_channels={cfg['context_channels']} reads a BEV map; the backbone "
+                                 f"provides {list(spec.provides)}")
+            cfg.setdefault("bev_channels", feat_channels(bev))
+            cfg.setdefault("bev_stride", bev.stride / (voxel.stride if voxel is not None else 1))
+        return super().from_spec(spec, **cfg)
+
+    def __init__(self, in_channels: int = 16, hidden: int = 0, context_channels: int = 0,
+                 context_dilations: Sequence[int] = (1, 1), bev_channels: int | None = None, bev_stride: float = 8) -> None:
+        if context_channels < 0 or any(int(d) < 1 for d in context_dilations):
+            raise ValueError(f"ip head: context_channels must be >= 0 and context_dilations >= 1, got {context_channels} "
+                             f"and {list(context_dilations)}")
+        if context_channels > 0 and not bev_channels:
+            raise ValueError("ip head: context_channels > 0 needs bev_channels (the BEV map's channels; from_spec "
+                             "reads them from the backbone)")
+        super().__init__(in_channels + context_channels, hidden)
+        self.in_channels = in_channels
+        self.context = (BEVContext(bev_channels, context_channels, context_dilations, bev_stride) if context_channels > 0
+                        else None)
+
+    def forward(self, features: Features) -> Tensor:
+        f = features.voxel.features
+        if self.context is None:
+            return self.fc(f)
+        if features.bev is None:
+            raise ValueError("ip head (context_channels > 0): the backbone handed no BEV map (Features.bev)")
+        ctx = self.context(features.bev, features.voxel)
+        return self.fc(torch.cat([f, ctx.to(f.dtype)], dim=1))
 
     def primary_score(self, metrics) -> float:
         return math.exp(-float(metrics["rmse"]) / 0.1)

@@ -21,7 +21,13 @@ from mtlfw.ops.conv import (
     SubMConv3d,
     gather_gemm,
 )
-from mtlfw.ops.dense import height_compression, lowest_in_neighbourhood, pillar_scatter, to_dense
+from mtlfw.ops.dense import (
+    height_compression,
+    lowest_in_neighbourhood,
+    pillar_scatter,
+    sample_bev,
+    to_dense,
+)
 from mtlfw.ops.kernel_map import KernelMap, build_conv_map, build_subm_map
 from mtlfw.ops.sparse_tensor import SparseConvTensor, SparseTensor
 from mtlfw.ops.spconv_compat import load_spconv_state_dict
@@ -47,5 +53,6 @@ __all__ = [
     "load_spconv_state_dict",
     "lowest_in_neighbourhood",
     "pillar_scatter",
+    "sample_bev",
     "to_dense",
 ]
