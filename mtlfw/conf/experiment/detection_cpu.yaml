@@ -18,5 +18,6 @@ all_od_map_scale: 2
 all_od_head_channels: 32
 # and IP at the paper's weight, 10 (the default's 6 suits 6 epochs). With +task=all, val [32
 # held-out worlds]: IP RMSE x100 16.1 [20.9] at 20 epochs and weight 6, 15.1 [19.8] at 25 and
-# 6, 15.3 at 20 and 10, 14.6 [19.4] at 25 and 10
+# 6, 15.3 at 20 and 10, 14.6 [19.4] at 25 and 10; with IP reading the BEV map (task/all.yaml) 11.2 [15.9],
+# PEDESTRIAN AP_BEV@0.5 0.59 [0.68], VEHICLE AP_BEV@0.7 1.00 [0.87]
 all_ip_weight: 10.0
