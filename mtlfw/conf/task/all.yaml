@@ -18,8 +18,9 @@ defaults:
 # point lies in its object depends on the whole object, which the 16 decoder channels carry
 # poorly (trained on them alone, IP fits its own training worlds no better than it scores on
 # new ones). On the 6-epoch default, val [32 held-out worlds]: 19.2 [23.8] -> 15.4 [20.7] and
-# 15.8 [21.4] in two runs (17.1 [22.5] without the convs, 17.3 [21.2] with dilations 1 and 2);
-# experiment=detection_cpu 14.6 [19.4] -> 11.2 [15.9]. A training step 1.04x
+# 15.8 [21.4] in two runs (17.1 [22.5] without the convs, 17.3 [21.2] with dilations 1 and 2,
+# 16.7 [21.7] with 1, 2 and 4); experiment=detection_cpu 14.6 [19.4] -> 11.2 [15.9] (dilations 1,
+# 2 and 4: 10.5 [16.4]). A training step 1.04x
 heads:
   ip: {hidden: 64, context_channels: 64}
   # the centre maps: train.yaml's all_od_* (experiment=detection_cpu makes them finer)
