@@ -138,6 +138,11 @@ def test_model_build_errors():
         MultiTaskModel({"name": "unet3d"}, {"fg": {"name": "fgg"}})
     with pytest.raises(ValueError, match="at least one head"):
         MultiTaskModel({"name": "unet3d"}, {})
+    # a second feature kind asked for by the head's config (required_features) is checked as well
+    with pytest.raises(ValueError, match="head 'ip' \\(task 'ip'\\) needs 'bev' features, but backbone 'unet3d' provides only \\['voxel'\\]"):
+        MultiTaskModel({"name": "unet3d", "bev": False, "grid_shape": [41, 64, 64]}, {"ip": {"name": "ip", "context_channels": 8}})
+    with pytest.raises(ValueError, match="context_channels must be >= 0 and context_dilations >= 1"):
+        MultiTaskModel({"name": "unet3d", "grid_shape": [41, 64, 64]}, {"ip": {"name": "ip", "context_channels": 8, "context_dilations": [0]}})
 
 
 def test_unet3d_parameter_count_and_shapes():
