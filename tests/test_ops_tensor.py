@@ -77,6 +77,19 @@ def test_dense_height_compression_and_pillar_scatter():
     assert bev[0, 0 * 2 + 1, 2, 3].item() == 1.0 and bev[0, 1 * 2 + 1, 2, 3].item() == 2.0
     bev.sum().backward()
     assert torch.equal(f.grad, torch.ones(2, 2))
+    # many sites: the dense grid with height folded into channels, laid out channels_last, and its gradient
+    g = torch.Generator().manual_seed(0)
+    idx = torch.unique(torch.stack([torch.randint(0, s, (3000,), generator=g) for s in (2, 5, 30, 40)], 1), dim=0).int()
+    fm = torch.randn(idx.shape[0], 7, generator=g, requires_grad=True)
+    xm = ops.SparseTensor(fm, idx, (5, 30, 40), 2)
+    bevm = ops.height_compression(xm)
+    assert torch.equal(bevm, xm.dense().reshape(2, 35, 30, 40))
+    assert bevm.is_contiguous(memory_format=torch.channels_last)
+    up = torch.randn(2, 35, 30, 40, generator=g)
+    (bevm * up).sum().backward()
+    grad, fm.grad = fm.grad.clone(), None
+    (xm.dense().reshape(2, 35, 30, 40) * up).sum().backward()
+    assert torch.equal(grad, fm.grad)
     canvas = ops.pillar_scatter(f, torch.tensor([[0, 1, 2], [1, 0, 3]]), 2, (2, 4))
     assert canvas.shape == (2, 2, 2, 4) and canvas[1, :, 0, 3].tolist() == [3.0, 4.0]
     with pytest.raises(ValueError, match="outside the canvas"):
