@@ -94,11 +94,11 @@ class Head(nn.Module):
     @classmethod
     def from_spec(cls, spec: BackboneSpec, **cfg: Any) -> Head:
         """Build from the backbone's declared outputs: ``in_channels`` from the required feature."""
-        feat = spec.get(cls.requires)
-        if feat is None:  # checked by the model with both names first; a direct call gets this
-            raise ValueError(f"{cls.__name__} needs {cls.requires!r} features; the backbone provides {list(spec.provides)}")
+        for kind in cls.required_features(**cfg):  # checked by the model with both names first; a direct call gets this
+            if spec.get(kind) is None:
+                raise ValueError(f"{cls.__name__} needs {kind!r} features; the backbone provides {list(spec.provides)}")
         if "in_channels" not in cfg:
-            cfg["in_channels"] = feat_channels(feat)
+            cfg["in_channels"] = feat_channels(spec.get(cls.requires))
         return cls(**cfg)
 
     def label_names(self) -> tuple[str, ...]:

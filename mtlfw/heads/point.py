@@ -157,8 +157,8 @@ class PartLocationHead(PointHead):
     centre is), so with ``context_channels`` > 0 the head also reads the backbone's BEV map
     around each voxel (:class:`BEVContext`: a 3x3 conv of that width per entry of
     ``context_dilations``, at that dilation; at the UNet3D encoder's stride 8 (1.6 m cells on
-    0.2 m voxels) dilations (1, 2) see 7 cells, 11 m, a bus's length). It then needs a
-    backbone with both voxel features and a BEV map (UNet3D).
+    0.2 m voxels) the default (1, 1) sees 5 cells, 8 m, beyond what the encoder itself sees).
+    It then needs a backbone with both voxel features and a BEV map (UNet3D).
     """
 
     task = "ip"
@@ -173,13 +173,10 @@ class PartLocationHead(PointHead):
 
     @classmethod
     def from_spec(cls, spec, **cfg) -> PartLocationHead:
-        if cfg.get("context_channels", 0) > 0:
-            bev, voxel = spec.get("bev"), spec.get("voxel")
-            if bev is None:
-                raise ValueError(f"ip head: context_channels={cfg['context_channels']} reads a BEV map; the backbone "
-                                 f"provides {list(spec.provides)}")
+        bev, voxel = spec.get("bev"), spec.get("voxel")
+        if cfg.get("context_channels", 0) > 0 and bev is not None and voxel is not None:  # else the base refuses
             cfg.setdefault("bev_channels", feat_channels(bev))
-            cfg.setdefault("bev_stride", bev.stride / (voxel.stride if voxel is not None else 1))
+            cfg.setdefault("bev_stride", bev.stride / voxel.stride)
         return super().from_spec(spec, **cfg)
 
     def __init__(self, in_channels: int = 16, hidden: int = 0, context_channels: int = 0,

@@ -181,6 +181,7 @@ def sample_bev(bev: Tensor, indices: Tensor, stride: float) -> Tensor:
     with torch.autocast(device_type=bev.device.type, enabled=False):  # the sparse product has no bf16 kernel
         return (interp @ flat).to(bev.dtype)
 
+
 @torch.no_grad()
 def lowest_in_neighbourhood(xyz: Tensor, batch_idx: Tensor, cell: float, windows: Sequence[int]) -> Tensor:
     """(N, len(windows)): for each row, the lowest z of the rows of its frame whose BEV cell
