@@ -159,7 +159,7 @@ def sample_bev(bev: Tensor, indices: Tensor, stride: float) -> Tensor:
     n = indices.shape[0]
     if n == 0:
         return bev.new_zeros(0, c)
-    lo, hi = int(indices[:, 0].min()), int(indices[:, 0].max())
+    lo, hi = torch.stack(torch.aminmax(indices[:, 0])).tolist()  # one device sync
     if lo < 0 or hi >= b:
         raise ValueError(f"sample_bev: site batch indices span [{lo}, {hi}], the map holds {b} frames")
     if h < 2 or w < 2:  # two cells a side, so that every site has four neighbours
