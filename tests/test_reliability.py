@@ -54,10 +54,10 @@ def _kill_when(proc: subprocess.Popen, ckpt: Path, epoch: int, timeout: float = 
     proc.wait()
 
 
-@pytest.mark.parametrize("extra", [["data.gt_sampling=null"], ["data.gt_sampling={sample: {VEHICLE: 15, PEDESTRIAN: 10}}"]],
-                         ids=["plain", "gt_sampling"])
-def test_resume_after_sigkill_ends_bitwise_equal_to_the_uninterrupted_run(tmp_path, cache_dir, extra):
-    args = ["+task=[fg,ip,gh]", *SMALL, "trainer.max_epochs=5", f"data.cache_dir={cache_dir}", *extra]
+def test_resume_after_sigkill_ends_bitwise_equal_to_the_uninterrupted_run(tmp_path, cache_dir):
+    # with ground-truth sampling, as the default config trains: its draws must resume where they were too
+    args = ["+task=[fg,ip,gh]", *SMALL, "trainer.max_epochs=5", f"data.cache_dir={cache_dir}",
+            "data.gt_sampling={sample: {VEHICLE: 15, PEDESTRIAN: 10}}"]
     full = tmp_path / "full"
     _run([*args, f"hydra.run.dir={full}"])
     cut = tmp_path / "cut"
