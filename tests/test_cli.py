@@ -54,6 +54,8 @@ def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
     metrics = json.loads((out / "metrics.json").read_text())["metrics"]
     assert {"val/fg/ap", "val/da/ap", "val/score"} <= set(metrics)
     assert "| fg |" in res.stdout
+    # Lightning's lines come out once, in the job's log format (not also through its own console handler)
+    assert (res.stdout + res.stderr).count("Seed set to 0") == 1, res.stderr[-2000:]
     _run([*args, "resume=last", "trainer.max_epochs=2"])
     import torch
 
@@ -62,6 +64,7 @@ def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
     # the evaluate command reads the run's own data settings and writes the paper's tables
     ev = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", f"hydra.run.dir={tmp_path / 'eval'}"], module="mtlfw.evaluate")
     assert "Segmentation (per point)" in ev.stdout and "Object detection" not in ev.stdout
+    assert (ev.stdout + ev.stderr).count("GPU available:") == 1, ev.stderr[-2000:]
     rec = json.loads((out / "checkpoints" / "last.eval.json").read_text())["results"]
     assert 0 <= rec["fg"]["ap"] <= 1 and 0 <= rec["da"]["iou"] <= 1
     md = (out / "checkpoints" / "last.eval.md").read_text()

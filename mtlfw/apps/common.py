@@ -23,6 +23,26 @@ def startup(plugins: Iterable[str] | None = ()) -> None:
     of the ``mtlfw.plugins`` group, then the modules listed in the config)."""
     register_builtin()
     load_plugins(list(plugins or []))
+    lightning_logs_through_root()
+
+
+def lightning_logs_through_root() -> None:
+    """Where the root logger has handlers (Hydra's console and job-log file), Lightning's own
+    console handlers are taken off its loggers, which then hand their records to the root's:
+    each Lightning line is printed once, in the job's format, and lands in the job's log file
+    (``lightning`` keeps a console handler of its own beside the root's, so that every line
+    came out twice). Without root handlers (no Hydra) Lightning's stay. Call it again after
+    lightning is first imported, where that comes after :func:`startup`."""
+    import logging
+
+    if not logging.getLogger().hasHandlers():
+        return
+    for name in ("lightning", "lightning.pytorch", "lightning.fabric"):
+        lg = logging.getLogger(name)
+        for h in list(lg.handlers):
+            if type(h) is logging.StreamHandler:
+                lg.removeHandler(h)
+        lg.propagate = True
 
 
 def plugin_conf_dirs(modules: Iterable[str]) -> list[Path]:

@@ -71,6 +71,9 @@ def validate(module, dm, split: str = "val", precision: str = "fp32", accelerato
     """Each task's metrics of ``module`` over ``dm``'s ``split`` ("val" or "test")."""
     import lightning as L
 
+    from mtlfw.apps.common import lightning_logs_through_root
+
+    lightning_logs_through_root()
     loader = dm.eval_dataloader(split)
     trainer = L.Trainer(accelerator=accelerator, devices=1, logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, inference_mode=False,
