@@ -23,7 +23,6 @@ def startup(plugins: Iterable[str] | None = ()) -> None:
     of the ``mtlfw.plugins`` group, then the modules listed in the config)."""
     register_builtin()
     load_plugins(list(plugins or []))
-    lightning_logs_through_root()
 
 
 def lightning_logs_through_root() -> None:
@@ -31,8 +30,8 @@ def lightning_logs_through_root() -> None:
     console handlers are taken off its loggers, which then hand their records to the root's:
     each Lightning line is printed once, in the job's format, and lands in the job's log file
     (``lightning`` keeps a console handler of its own beside the root's, so that every line
-    came out twice). Without root handlers (no Hydra) Lightning's stay. Call it again after
-    lightning is first imported, where that comes after :func:`startup`."""
+    came out twice). Without root handlers (no Hydra) Lightning's stay. Called where a command
+    builds its Trainer, after importing lightning (whose import adds those handlers)."""
     import logging
 
     if not logging.getLogger().hasHandlers():

@@ -14,6 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 from mtlfw.apps.common import (
     MODEL_DATA_KEYS,
     build_datamodule,
+    lightning_logs_through_root,
     register_builtin,
     run_hydra,
     startup,
@@ -122,6 +123,7 @@ def train(cfg: DictConfig) -> float | None:
 
     from mtlfw.checkpoint import AtomicCheckpointIO, FiniteModelCheckpoint
 
+    lightning_logs_through_root()
     startup(cfg.get("plugins") or [])
     if not cfg.heads:
         raise SystemExit("no task selected: add +task=all (or +task=fg, +task=[fg,gh], ...)")
