@@ -82,6 +82,25 @@ def test_every_object_has_a_front_its_points_show():
     assert total > 40 and lower / total > 0.85, (lower, total)
 
 
+def test_vehicles_face_their_sides_traffic():
+    """Right-hand traffic on every road: a vehicle on the right of ``road.yaw`` (v < 0) heads
+    along it and one on the left against it, parked or moving (parked cars face their side's
+    traffic, as they stand at a curb)."""
+    from mtlfw.data.synthetic.world import VEHICLE
+
+    seen = {(moving, right): 0 for moving in (False, True) for right in (False, True)}
+    for seed in range(6):
+        w = World(seed)
+        for box, label, vel in zip(w.objects, w.object_labels, w.velocities, strict=True):
+            road = next((r for r in w.roads if r.contains(box[0], box[1])), None)
+            if label != VEHICLE or road is None or len([r for r in w.roads if r.contains(box[0], box[1])]) > 1:
+                continue  # in a junction the road is ambiguous
+            _, v = road.local(box[0], box[1])
+            along = abs(np.angle(np.exp(1j * (box[6] - road.yaw)))) < np.pi / 2
+            assert along == (v < 0), (seed, box, v)
+            seen[(bool(np.hypot(*vel) > 0), bool(v < 0))] += 1
+    assert min(seen.values()) > 5, seen
+
 def test_ground_height_matches_the_world_height_function(frame):
     world = World(11)
     pose = frame.pose

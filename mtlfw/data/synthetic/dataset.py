@@ -16,8 +16,8 @@ from mtlfw.data.synthetic import LidarConfig, SpinningLidar, drive_poses, genera
 from mtlfw.data.synthetic.world import World, WorldConfig
 
 _SPLIT_OFFSET = {"train": 0, "val": 1_000_000, "test": 2_000_000}
-CACHE_VERSION = 5  # 2: ring and material per point; 3: cars have a cabin; 4: boxes of objects reaching into range;
-# 5: trucks, buses and pedestrians have a front
+CACHE_VERSION = 6  # 2: ring and material per point; 3: cars have a cabin; 4: boxes of objects reaching into range;
+# 5: trucks, buses and pedestrians have a front; 6: parked vehicles face their side's traffic
 
 
 def default_cache_dir() -> Path:

@@ -239,7 +239,8 @@ class World:
                 u += rng.uniform(12.0, 35.0)
 
     def _vehicles(self, rng, ri: int, road: Road) -> None:
-        """Parking strips at the road edges, moving traffic in the lanes."""
+        """Parking strips at the road edges, moving traffic in the lanes: right-hand traffic (the lane
+        at v < 0 heads along ``road.yaw``), and parked vehicles face their side's traffic."""
         cfg = self.config
         ext = cfg.extent
         half = road.width / 2
@@ -251,7 +252,9 @@ class World:
                 x, y = road.to_world(u + l / 2, v)
                 near_ego = np.hypot(x, y) - l / 2 < cfg.ego_clearance
                 if rng.random() < cfg.parked_prob and not near_ego and self._off_other_roads(ri, u, u + l, v - w, v + w, 0.5):
-                    yaw = road.yaw + (0.0 if side > 0 else np.pi) + rng.normal(0, 0.04)
+                    # facing the way of their side's traffic (right-hand: the lane at v < 0 heads
+                    # along road.yaw), as parked cars stand
+                    yaw = road.yaw + (np.pi if side > 0 else 0.0) + rng.normal(0, 0.04)
                     self._add_object(x, y, l, w, h, yaw, VEHICLE)
                 u += l + rng.uniform(0.8, 6.0)
             n_moving = int(rng.integers(cfg.moving_per_lane[0], cfg.moving_per_lane[1] + 1))
