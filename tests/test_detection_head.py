@@ -261,9 +261,17 @@ def test_center_head_targets_decode_back_to_their_boxes(batch, map_scale):
     cx, cy = 70.4 / w, 80.0 / h
     vehicle = batch.box_labels[0] == 0
     n = head.facing_samples
-    for b in objects[vehicle]:
+    # a vehicle whose front end lies beyond the map (its centre in range) cannot show its front:
+    # its heading is left out of the check below
+    shown = torch.zeros_like(vehicle)
+    for i in torch.nonzero(vehicle)[:, 0].tolist():
+        b = objects[i]
         front = b[:2] + (0.5 - 0.5 / n) * b[3] * torch.stack([torch.cos(b[6]), torch.sin(b[6])])
-        shared[0, 0, int(torch.round((front[1] + 40.0) / cy)), int(torch.round(front[0] / cx))] = 1.0
+        row, col = int(torch.round((front[1] + 40.0) / cy)), int(torch.round(front[0] / cx))
+        if 0 <= row < h and 0 <= col < w:
+            shared[0, 0, row, col] = 1.0
+            shown[i] = True
+    assert shown.sum() >= vehicle.sum() - 1 > 5
     with torch.no_grad():
         for layer in (head.facing[0], head.facing[2]):
             layer.weight.zero_()
@@ -279,7 +287,7 @@ def test_center_head_targets_decode_back_to_their_boxes(batch, map_scale):
     assert torch.allclose(iou.max(dim=0).values, torch.ones(cells.numel()), atol=1e-4)
     assert torch.equal(det["labels"][iou.argmax(dim=0)], batch.box_labels[0])
     dyaw = torch.remainder(det["boxes"][iou.argmax(dim=0), 6] - batch.boxes[0][:, 6] + math.pi, 2 * math.pi) - math.pi
-    assert dyaw[vehicle].abs().max() < 1e-4  # the heading too, not only the axis
+    assert dyaw[shown].abs().max() < 1e-4  # the heading too, not only the axis
     assert (dyaw[~vehicle].abs() - math.pi / 2).abs().min() > math.pi / 2 - 1e-4  # the pedestrians' axis
 
 

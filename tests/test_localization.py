@@ -137,12 +137,14 @@ def test_registration_recovers_a_known_perturbation_against_its_own_map(method):
 
 def test_removing_fg_and_da_beats_the_raw_scan_on_a_changed_street():
     """Map drive (session 0) and localization drive (session 1) differ by every vehicle and
-    pedestrian; with the initial guesses perturbed (1 m, 3 degrees; three draws per drive) the
-    scans without ground-truth FG and DA localize better than the raw ones. Measured: raw
-    0.196 m translation RMSE (a draw of two out of three drags it 0.29 m along), no DA + FG
-    0.001 m."""
+    pedestrian, on a busy street (90 % of the parking slots taken, 3-6 moving vehicles per
+    lane); with the initial guesses perturbed (1 m, 3 degrees; three draws per drive) the scans
+    without ground-truth FG and DA localize better than the raw ones, and no draw worse.
+    Measured: translation RMSE per draw raw 0.001-0.002 m but one of six dragged 4.49 m along
+    the road, no DA + FG 0.001-0.002 m and that draw 0.83 m. (On the default street every draw
+    of both stays within 2 mm, the raw one 2 mm against 1: the changed cars pull, but little.)"""
     cfg = RegistrationConfig(threads=1)
-    world = WorldConfig(facade_rows=0.5)
+    world = WorldConfig(facade_rows=0.5, parked_prob=0.9, moving_per_lane=(3, 6))
     results = {}
     for seed in (5001, 5002):
         mapping = list(sequence(seed, 14, speed=8.0, dt=0.5, beams=32, start=-50.0, world_config=world))
@@ -159,6 +161,8 @@ def test_removing_fg_and_da_beats_the_raw_scan_on_a_changed_street():
     raw, clean = summarize(results["raw"]), summarize(results["no_da_fg"])
     msg = f"raw {raw['rmse_translation']:.3f} m vs no DA + FG {clean['rmse_translation']:.3f} m"
     assert clean["rmse_translation"] < 0.5 * raw["rmse_translation"], msg
+    per_draw = [(r["rmse_translation"], c["rmse_translation"]) for r, c in zip(results["raw"], results["no_da_fg"], strict=True)]
+    assert all(c <= r + 0.01 for r, c in per_draw), per_draw
     assert clean["points_per_scan"] < 0.6 * raw["points_per_scan"], msg
 
 
