@@ -119,8 +119,13 @@ def main(argv=None):
     results = {k: results[k] for k in keys if k in results}
     import torch
 
+    from mtlfw.ops import native
+
+    # the AMX bf16 kernels decide the precision the runs trained in (trainer.precision: ${cpu_precision:})
+    amx = native.amx_available()
     meta = {"torch": torch.__version__, "threads": threads if args.parallel > 1 else torch.get_num_threads(),
-            "parallel": args.parallel, "machine": platform.machine(), "epochs": args.epochs, "head": args.head,
+            "parallel": args.parallel, "machine": platform.machine(), "amx_bf16_kernels": amx,
+            "precision": "bf16-mixed" if amx else "32-true", "epochs": args.epochs, "head": args.head,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "detection.json").write_text(json.dumps({"meta": meta, "runs": results}, indent=1))
@@ -143,7 +148,7 @@ def main(argv=None):
     for ax, key in zip(axes, ("VEHICLE AP_BEV@0.7 0-30m", "VEHICLE AP_BEV@0.5 0-30m")):
         for r in results.values():
             ax.plot([p["train_minutes"] for p in r["curve"]], [p[key] for p in r["curve"]], marker="o", ms=3, label=r["label"])
-        ax.set_xlabel("training wall-clock (min, 2 CPU cores)")
+        ax.set_xlabel(f"training wall-clock (min; {meta['threads']} thread(s) per run, {args.parallel} at a time)")
         ax.set_ylabel(f"{key} (R40)")
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
