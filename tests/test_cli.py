@@ -83,7 +83,9 @@ def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
     # ... and the held-out test split is evaluated on request, into its own file
     ev2 = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", "data.val_frames=1", "data.test_frames=1", "split=test",
                 f"hydra.run.dir={tmp_path / 'eval2'}", f"out_dir={tmp_path / 'eval2'}"], module="mtlfw.evaluate")
-    assert "1 validation / 1 test frames" in ev2.stdout and "test split" in ev2.stdout
+    # the data.* overrides go on top of the run's own data settings (its 4 training frames, its
+    # cache), not on the data group's defaults
+    assert "(4 training / 1 validation / 1 test frames" in ev2.stdout and "test split" in ev2.stdout
     assert "voxel size [0.3, 0.3, 0.3] (the checkpoint's)" in ev2.stdout
     assert json.loads((tmp_path / "eval2" / "last.test.eval.json").read_text())["split"] == "test"
     bad = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", "data.voxel_size=[0.2,0.2,0.2]",

@@ -171,14 +171,31 @@ def run_data(ckpt: Path) -> dict[str, Any] | None:
 
 
 def _data_config(cfg: DictConfig, ckpt: Path, spec: dict[str, Any], command: str) -> dict[str, Any]:
-    """The data config to evaluate ``ckpt`` on: the command line's data when it names one, else
-    the training run's (its .hydra/config.yaml); the model-defining settings in either case
-    from the checkpoint (``spec``). An explicit override that contradicts them is an error."""
+    """The data config to evaluate ``ckpt`` on: the command line's data when it names a data set
+    (``data=...``), else the training run's (its .hydra/config.yaml) with the command line's
+    ``data.<key>`` overrides on top (``data.test_frames=32`` evaluates more frames of the run's
+    own world, beams and cache); the model-defining settings in either case from the checkpoint
+    (``spec``). An explicit override that contradicts them is an error."""
     overrides = hydra_overrides()
-    overridden = any(o.split("=")[0].lstrip("+~").startswith("data") for o in overrides)
+    names = [o.lstrip("+~").partition("=")[0] for o in overrides]
     run = run_data(ckpt)
     cli_data = OmegaConf.to_container(cfg.data, resolve=True)
-    data = dict(run if run is not None and not overridden else cli_data)
+    if run is None or "data" in names:
+        data = dict(cli_data)
+    else:
+        merged = OmegaConf.create(run)
+        for o, name in zip(overrides, names, strict=True):
+            if not name.startswith("data."):
+                continue
+            path = name[len("data."):]
+            if o.startswith("~"):
+                parent, _, leaf = path.rpartition(".")
+                node = OmegaConf.select(merged, parent) if parent else merged
+                if node is not None and leaf in node:
+                    del node[leaf]
+            else:
+                OmegaConf.update(merged, path, OmegaConf.select(cfg.data, path), merge=False, force_add=True)
+        data = OmegaConf.to_container(merged, resolve=True)
     if not spec and run is not None:  # a checkpoint from before format 2: its run's settings
         spec = {k: run[k] for k in MODEL_DATA_KEYS if k in run}
     for key, value in spec.items():
