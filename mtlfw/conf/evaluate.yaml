@@ -1,6 +1,6 @@
 # python -m mtlfw.evaluate ckpt=outputs/<date>/<time>/checkpoints/best.ckpt [data=...]
 # Without a data= override, the data settings of the checkpoint's own training run are used
-# (read from its .hydra/config.yaml) when they can be found.
+# (read from its .hydra/config.yaml) when they can be found, with data.<key>=... overrides on top.
 defaults:
   - data: synthetic
   - _self_
