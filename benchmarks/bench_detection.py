@@ -120,12 +120,12 @@ def main(argv=None):
     import torch
 
     from mtlfw.ops import native
+    from mtlfw.resolvers import cpu_precision
 
-    # the AMX bf16 kernels decide the precision the runs trained in (trainer.precision: ${cpu_precision:})
-    amx = native.amx_available()
+    # the precision the runs trained in: trainer.precision is ${cpu_precision:}
     meta = {"torch": torch.__version__, "threads": threads if args.parallel > 1 else torch.get_num_threads(),
-            "parallel": args.parallel, "machine": platform.machine(), "amx_bf16_kernels": amx,
-            "precision": "bf16-mixed" if amx else "32-true", "epochs": args.epochs, "head": args.head,
+            "parallel": args.parallel, "machine": platform.machine(), "amx_bf16_kernels": native.amx_available(),
+            "precision": cpu_precision(), "epochs": args.epochs, "head": args.head,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "detection.json").write_text(json.dumps({"meta": meta, "runs": results}, indent=1))
