@@ -199,8 +199,7 @@ def _data_config(cfg: DictConfig, ckpt: Path, spec: dict[str, Any], command: str
     if not spec and run is not None:  # a checkpoint from before format 2: its run's settings
         spec = {k: run[k] for k in MODEL_DATA_KEYS if k in run}
     for key, value in spec.items():
-        for o in overrides:
-            name = o.lstrip("+~").partition("=")[0]
+        for o, name in zip(overrides, names, strict=True):
             if name == f"data.{key}":
                 mine = cli_data.get(key)
                 if _norm(mine) != _norm(value):
