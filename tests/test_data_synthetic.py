@@ -92,14 +92,16 @@ def test_vehicles_face_their_sides_traffic():
     for seed in range(6):
         w = World(seed)
         for box, label, vel in zip(w.objects, w.object_labels, w.velocities, strict=True):
-            road = next((r for r in w.roads if r.contains(box[0], box[1])), None)
-            if label != VEHICLE or road is None or len([r for r in w.roads if r.contains(box[0], box[1])]) > 1:
-                continue  # in a junction the road is ambiguous
+            on = [r for r in w.roads if r.contains(box[0], box[1])]
+            if label != VEHICLE or len(on) != 1:
+                continue  # off the roads, or in a junction, where the road is ambiguous
+            road = on[0]
             _, v = road.local(box[0], box[1])
             along = abs(np.angle(np.exp(1j * (box[6] - road.yaw)))) < np.pi / 2
             assert along == (v < 0), (seed, box, v)
             seen[(bool(np.hypot(*vel) > 0), bool(v < 0))] += 1
     assert min(seen.values()) > 5, seen
+
 
 def test_ground_height_matches_the_world_height_function(frame):
     world = World(11)
