@@ -138,3 +138,19 @@ def test_points_in_boxes_equals_the_all_pairs_test_with_overlaps():
     want = torch.where(inside.any(1), inside.to(torch.uint8).argmax(1), torch.full((pts.shape[0],), -1))
     got = points_in_boxes(pts, b)
     assert torch.equal(got, want) and (got >= 0).sum() > 500 and (inside.sum(1) > 1).any()
+    assert torch.equal(points_in_boxes(pts, b, chunk=257), want)  # in slices of the (point, box) pairs
+    assert torch.equal(points_in_boxes(pts.double(), b.double()), want)
+    # a box with a non-finite value holds no point; the others keep their indices
+    bad = b.clone()
+    bad[3, 0], bad[5, 6] = float("nan"), float("inf")
+    keep = torch.ones(40, dtype=torch.bool)
+    keep[[3, 5]] = False
+    inside_kept = inside & keep
+    want_bad = torch.where(inside_kept.any(1), inside_kept.to(torch.uint8).argmax(1), torch.full((pts.shape[0],), -1))
+    assert torch.equal(points_in_boxes(pts, bad), want_bad) and not torch.equal(want_bad, want)
+    # a far box beside a field-sized one, NaN points: the grid grows its cells, NaN is outside
+    far = torch.tensor([[0.0, 0, 0, 70, 70, 10, 0.3], [1e6, 0, 0, 1, 1, 1, 0]])
+    p2 = pts.clone()
+    p2[:10, 0] = float("nan")
+    got_far = points_in_boxes(p2, far)
+    assert (got_far[:10] == -1).all() and (got_far[10:] == 0).sum() > 10000 and not (got_far == 1).any()

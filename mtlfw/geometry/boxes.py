@@ -25,57 +25,104 @@ def points_to_box_frame(points: Tensor, boxes: Tensor) -> Tensor:
     return torch.stack([lx, ly, d[..., 2]], dim=-1)
 
 
-def points_in_boxes(points: Tensor, boxes: Tensor, chunk: int = 65536) -> Tensor:
+def _expand_ranges(starts: Tensor, counts: Tensor) -> Tensor:
+    """Concatenation of arange(s, s + c) for each (s, c): the indices the ranges cover."""
+    total = int(counts.sum())
+    offs = torch.cumsum(counts, 0) - counts
+    return torch.arange(total, device=starts.device) + torch.repeat_interleave(starts - offs, counts, output_size=total)
+
+
+def points_in_boxes(points: Tensor, boxes: Tensor, chunk: int = 1 << 20) -> Tensor:
     """Index of the box containing each point, or -1: (N, 3+) x (M, 7) -> (N,) int64.
 
     A point on a face counts as inside. Where boxes overlap, the lowest index wins.
-    The cost scales with the points near each box, not with N x M: points are sorted by x
-    once, each box tests only the points within its BEV circumradius in x and y (exactly, in
-    its own frame). Device-agnostic; ``chunk`` bounds the candidates tested at once.
+    The cost scales with the points near each box, not with N x M: a BEV grid over the boxes
+    (cells the size of a typical box's half-diagonal) lists the boxes whose bounding square
+    reaches each cell; a point is tested (exactly, in the box's own frame) only against the
+    boxes of its cell. No sort of the points; a box with a non-finite value holds no point.
+    Device-agnostic; ``chunk`` bounds the (point,
+    box) pairs tested at once.
     """
     _check_boxes(boxes, "boxes")
     n, m = points.shape[0], boxes.shape[0]
     out = torch.full((n,), -1, dtype=torch.long, device=points.device)
     if n == 0 or m == 0:
         return out
+    finite = torch.isfinite(boxes).all(dim=1)
+    if not bool(finite.all()):  # a box with a non-finite value holds no point
+        kept = torch.nonzero(finite).squeeze(1)
+        idx = points_in_boxes(points, boxes[kept], chunk)
+        return torch.where(idx >= 0, kept[idx.clamp(min=0)], out) if kept.numel() else out
     xyz = points[:, :3]
-    if xyz.device.type == "cpu":  # numpy's quicksort is ~6x faster than torch.sort on one CPU thread
-        import numpy as np
-
-        order = torch.from_numpy(np.argsort(xyz[:, 0].detach().contiguous().numpy()))
-        xs = xyz[order, 0]
-    else:
-        xs, order = torch.sort(xyz[:, 0])
+    dev = xyz.device
     reach = torch.sqrt(boxes[:, 3] ** 2 + boxes[:, 4] ** 2) / 2 * (1 + 1e-6) + 1e-6
-    lo = torch.searchsorted(xs, boxes[:, 0] - reach).tolist()
-    hi = torch.searchsorted(xs, boxes[:, 0] + reach, right=True).tolist()
+    lo, hi = boxes[:, :2] - reach[:, None], boxes[:, :2] + reach[:, None]
+    g0 = lo.min(0).values
+    ext = hi.max(0).values - g0
+    cell = max(float(reach.median()), float(ext.max()) / 1024, 1e-6)
+    ncell = (ext / cell).floor().long() + 1
+    nx, ny = int(ncell[0]), int(ncell[1])
+    # the cells of each box's bounding square (floor is monotone: a point inside lands in them)
+    b0 = ((lo - g0) / cell).floor().long()
+    b1 = ((hi - g0) / cell).floor().long().minimum(ncell - 1)
+    bw = b1 - b0 + 1
+    per_box = bw[:, 0] * bw[:, 1]
+    box_of = torch.repeat_interleave(torch.arange(m, device=dev), per_box)
+    k = torch.arange(box_of.numel(), device=dev) - torch.repeat_interleave(torch.cumsum(per_box, 0) - per_box, per_box)
+    wy = bw[box_of, 1]
+    cells = (b0[box_of, 0] + k // wy) * ny + b0[box_of, 1] + k % wy
+    cells, perm = torch.sort(cells)
+    box_of = box_of[perm]
+    empty = nx * ny  # the cell of every point outside the grid, with no box
+    cell_count = torch.bincount(cells, minlength=empty + 1)
+    cell_start = torch.cumsum(cell_count, 0) - cell_count
+    # points: their cell (NaN and points off the grid compare False: the empty cell)
+    fx = (xyz[:, 0] - g0[0]) / cell
+    fy = (xyz[:, 1] - g0[1]) / cell
+    ok = (fx >= 0) & (fx < nx) & (fy >= 0) & (fy < ny)
+    pc = torch.where(ok, fx.floor().clamp(0, nx - 1).long() * ny + fy.floor().clamp(0, ny - 1).long(), empty)
+    cnt = cell_count.index_select(0, pc)
+    pi = torch.nonzero(cnt).squeeze(1)
+    if pi.numel() == 0:
+        return out
+    pc, cnt = pc.index_select(0, pi), cnt.index_select(0, pi)
+    best = torch.full((n,), m, dtype=torch.long, device=dev)
     half = boxes[:, 3:6] / 2
-    for j in range(m):
-        for s in range(lo[j], hi[j], chunk):
-            cand = order[s : min(hi[j], s + chunk)]
-            p = xyz[cand]
-            near = (p[:, 1] - boxes[j, 1]).abs() <= reach[j]
-            cand, p = cand[near], p[near]
-            if cand.numel() == 0:
-                continue
-            local = points_to_box_frame(p, boxes[j : j + 1])[:, 0]
-            inside = (local.abs() <= half[j]).all(dim=1) & (out[cand] < 0)
-            out[cand[inside]] = j
-    return out
+    cs_all, sn_all = torch.cos(boxes[:, 6]), torch.sin(boxes[:, 6])
+    cum = torch.cumsum(cnt, 0)
+    total = int(cum[-1])
+    # slices of the points whose pairs number about ``chunk`` (at most chunk + m)
+    edges = torch.searchsorted(cum, torch.arange(1, (total - 1) // chunk + 1, device=dev) * chunk, right=True).tolist()
+    s = 0
+    for e in [*edges, pi.numel()]:
+        if e <= s:
+            continue
+        c = cnt[s:e]
+        pair_pt = torch.repeat_interleave(pi[s:e], c)
+        pair_box = box_of.index_select(0, _expand_ranges(cell_start.index_select(0, pc[s:e]), c))
+        d = xyz.index_select(0, pair_pt) - boxes.index_select(0, pair_box)[:, :3]
+        cs, sn = cs_all.index_select(0, pair_box), sn_all.index_select(0, pair_box)
+        lx = d[:, 0] * cs + d[:, 1] * sn
+        ly = -d[:, 0] * sn + d[:, 1] * cs
+        hb = half.index_select(0, pair_box)
+        inside = (lx.abs() <= hb[:, 0]) & (ly.abs() <= hb[:, 1]) & (d[:, 2].abs() <= hb[:, 2])
+        best.scatter_reduce_(0, pair_pt, torch.where(inside, pair_box, m), "amin")
+        s = e
+    return torch.where(best < m, best, out)
 
 
 def box_local_coords(points: Tensor, boxes: Tensor, box_idx: Tensor) -> Tensor:
     """Part location in [0, 1]^3: each point's position in the box ``box_idx`` of it, as a
     fraction of (l, w, h) from the box's rear-right-bottom corner. NaN where box_idx < 0."""
     out = torch.full((points.shape[0], 3), float("nan"), dtype=points.dtype, device=points.device)
-    sel = box_idx >= 0
-    if not bool(sel.any()):
+    sel = torch.nonzero(box_idx >= 0).squeeze(1)  # index_select, not boolean masks: faster on the CPU
+    if sel.numel() == 0:
         return out
-    b = boxes[box_idx[sel]]
-    d = points[sel, :3] - b[:, :3]
+    b = boxes.index_select(0, box_idx.index_select(0, sel))
+    d = points.index_select(0, sel)[:, :3] - b[:, :3]
     c, s = torch.cos(b[:, 6]), torch.sin(b[:, 6])
     local = torch.stack([d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c, d[:, 2]], dim=1)
-    out[sel] = (local / b[:, 3:6] + 0.5).clamp(0.0, 1.0)
+    out.index_copy_(0, sel, (local / b[:, 3:6] + 0.5).clamp(0.0, 1.0).to(out.dtype))
     return out
 
 
