@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from mtlfw.data.av2 import AV2Dataset, read_flow_ground
+from mtlfw.data.geometry import points_in_polygons
 from mtlfw.geometry.boxes import points_in_boxes
 
 pytestmark = pytest.mark.av2
@@ -25,6 +26,17 @@ def test_reads_both_sweeps_with_all_labels(ds):
     assert set(f.labels) == {"fg", "ip", "da", "gc", "gh"}
     assert f.boxes.shape[0] > 20 and set(np.unique(f.box_labels)) <= {0, 1}
     assert f.pose.shape == (4, 4) and np.allclose(f.pose[:3, :3] @ f.pose[:3, :3].T, np.eye(3), atol=1e-6)
+
+
+def test_drivable_area_grid_equals_the_plain_polygon_test(ds):
+    """The map's drivable-area grid answers every point of both sweeps as the plain even-odd test."""
+    for i, (log, _) in enumerate(ds.items):
+        f = ds[i]
+        lmap = ds._log(log)[0]
+        xy = (f.points[:, :3].astype(np.float64) @ f.pose[:3, :3].T + f.pose[:3, 3])[:, :2]
+        want = points_in_polygons(xy, lmap.drivable)
+        assert 0.05 < want.mean() < 0.95
+        assert np.array_equal(lmap.on_drivable(xy), want)
 
 
 def test_fg_agrees_with_num_interior_pts(ds):

@@ -7,7 +7,7 @@ from shapely.geometry import Point, Polygon
 
 from mtlfw.data.batch import collate_frames
 from mtlfw.data.frame import Frame
-from mtlfw.data.geometry import points_in_polygons
+from mtlfw.data.geometry import PolygonGrid, points_in_polygons
 from mtlfw.data.synthetic import generate_frame
 from mtlfw.data.synthetic.dataset import SyntheticDataset
 from mtlfw.data.transforms import (
@@ -34,6 +34,43 @@ def test_points_in_polygons_matches_shapely():
     shp = [Polygon(p) for p in polys]
     ref = np.array([any(s.contains(Point(*q)) for s in shp) for q in pts])
     assert np.array_equal(ours, ref)
+
+
+def _star_polygons(rng, k=5):
+    polys = []
+    for _ in range(k):  # random star-shaped (possibly concave, overlapping) polygons
+        c = rng.uniform(-10, 10, 2)
+        ang = np.sort(rng.uniform(0, 2 * np.pi, 9))
+        r = rng.uniform(1, 5, 9)
+        polys.append(np.stack([c[0] + r * np.cos(ang), c[1] + r * np.sin(ang)], 1))
+    return polys
+
+
+def test_polygon_grid_answers_exactly_as_points_in_polygons():
+    """The grid index gives the plain test's answer for every point, those on vertices, edges and
+    the grid's own lines included, for fine and coarse cells; it tests only the boundary's points."""
+    rng = np.random.default_rng(4)
+    for trial in range(8):
+        polys = _star_polygons(rng)
+        pts = rng.uniform(-15, 15, (6000, 2))
+        on_edges = [(p + np.roll(p, -1, axis=0)) / 2 for p in polys]
+        pts = np.concatenate([pts, *polys, *on_edges, np.round(pts[:1500] * 2) / 2, [[np.nan, 0.0], [0.0, np.inf]]])
+        want = points_in_polygons(pts, polys)
+        assert 500 < want.sum() < len(pts) - 500
+        for cell in (0.25, 1.0, 4.0):
+            grid = PolygonGrid(polys, cell)
+            assert np.array_equal(grid.contains(pts), want), (trial, cell)
+    squares = [np.array([[0, 0], [4, 0], [4, 4], [0, 4.0]]), np.array([[1, 1], [2, 1], [2, 2], [1, 2.0]])]
+    lattice = np.stack(np.meshgrid(np.arange(-1, 5.01, 0.25), np.arange(-1, 5.01, 0.25)), -1).reshape(-1, 2)
+    for cell in (0.25, 0.5, 1.0):  # edges along the grid's lines, points on them
+        assert np.array_equal(PolygonGrid(squares, cell).contains(lattice), points_in_polygons(lattice, squares))
+    grid = PolygonGrid(polys, 0.25)
+    assert (grid.state == 2).mean() < 0.2  # most cells answer without the exact test
+    assert not PolygonGrid([], 1.0).contains(pts).any()
+    with pytest.raises(ValueError, match=r"polygon 1 must be \(V, 2\)"):
+        PolygonGrid([polys[0], np.zeros((4, 3))])
+    with pytest.raises(ValueError, match=r"xy must be \(N, 2\)"):
+        grid.contains(np.zeros((3, 3)))
 
 
 def test_points_in_boxes_matches_shapely():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ import torch
 
 from mtlfw.data.cache import cache_root, cached
 from mtlfw.data.frame import DEFAULT_CLASSES, Frame
-from mtlfw.data.geometry import points_in_polygons, quat_to_matrix, quat_to_yaw
+from mtlfw.data.geometry import PolygonGrid, quat_to_matrix, quat_to_yaw
 from mtlfw.geometry.boxes import box_local_coords, points_in_boxes
 
 #: the version of the label derivation; cached frames of another version are derived again
@@ -107,13 +108,23 @@ class LogMap:
 
     def height_at(self, xy_city: np.ndarray) -> np.ndarray:
         """Raster height at city (x, y) as the Argoverse map API reads it; NaN outside the raster."""
-        img = (xy_city @ self.rot.T + self.trans) * self.scale
-        ij = img.astype(np.int64)  # truncation, as the map API
+        # column by column: numpy broadcasts an (N, 2) array against a (2,) one slowly
+        x, y = xy_city[:, 0], xy_city[:, 1]
+        (r00, r01), (r10, r11) = self.rot
+        u = ((r00 * x + r01 * y + self.trans[0]) * self.scale).astype(np.int64)  # truncation, as the map API
+        v = ((r10 * x + r11 * y + self.trans[1]) * self.scale).astype(np.int64)
         h, w = self.ground.shape
-        ok = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
-        out = np.full(xy_city.shape[0], np.nan, dtype=np.float32)
-        out[ok] = self.ground[ij[ok, 1], ij[ok, 0]]
-        return out
+        ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        return np.where(ok, self.ground.ravel()[np.where(ok, v * w + u, 0)], np.float32(np.nan))
+
+    @cached_property
+    def drivable_grid(self) -> PolygonGrid:
+        """The drivable-area polygons' grid index, built on first use (tens of ms a log)."""
+        return PolygonGrid(self.drivable)
+
+    def on_drivable(self, xy_city: np.ndarray) -> np.ndarray:
+        """(N,) bool: inside a drivable-area polygon (even-odd per polygon, a union over them)."""
+        return self.drivable_grid.contains(xy_city)
 
 
 class AV2Dataset:
@@ -240,14 +251,17 @@ class AV2Dataset:
         ip = box_local_coords(tp, torch.from_numpy(boxes), inside).numpy().astype(np.float32)
         # ground height: raster in the city frame, moved into the ego frame
         rot, trans = pose[:3, :3], pose[:3, 3]
-        city = points[:, :3].astype(np.float64) @ rot.T + trans
-        h_city = lmap.height_at(city[:, :2]).astype(np.float64)
+        # (3, N) layout: numpy broadcasts an (N, 3) array against a (3,) one slowly
+        city = rot @ points[:, :3].T.astype(np.float64) + trans[:, None]
+        xy_city = city[:2].T
+        h_city = lmap.height_at(xy_city).astype(np.float64)
         known = np.isfinite(h_city)
-        g_city = np.concatenate([city[:, :2], h_city[:, None]], axis=1)
-        gh = ((g_city - trans) @ rot)[:, 2].astype(np.float32)
+        # the ground point (x, y, h) in the city frame, back in the ego frame: its z
+        gh = (rot[0, 2] * (city[0] - trans[0]) + rot[1, 2] * (city[1] - trans[1]) + rot[2, 2] * (h_city - trans[2]))
+        gh = gh.astype(np.float32)
         gh[~known] = np.nan
-        gc = np.where(known, np.abs(city[:, 2] - h_city) <= GROUND_THRESHOLD, -1).astype(np.int8)
-        on_da = points_in_polygons(city[:, :2], lmap.drivable)
+        gc = np.where(known, np.abs(city[2] - h_city) <= GROUND_THRESHOLD, -1).astype(np.int8)
+        on_da = lmap.on_drivable(xy_city)
         da = np.where(known, on_da & ~fg, -1).astype(np.int8)
         fg_lab = fg.astype(np.int8)
         fg_lab[other & ~fg] = -1
