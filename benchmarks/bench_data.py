@@ -4,7 +4,8 @@ worker runs it, for the synthetic world and an Argoverse 2 log.
     python benchmarks/bench_data.py [--av2 ../shared/data/av2] [--reps 5]
 
 Rows, each timed in the same run (medians): reading an AV2 sweep's points alone (the floor),
-deriving every label of a sweep (no cache), reading it back from the label cache, and for the
+deriving every label of a sweep (no cache), reading it back from the label cache (these three
+interleaved, so their ratios come from the same moments of a noisy machine), and for the
 synthetic world generating a frame and reading it from its cache; then the transform + collate
 of a training batch. Ratios against reading the points are printed beside each time. Writes
 benchmarks/results/data.json and data.md.
@@ -15,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -23,9 +23,8 @@ from pathlib import Path
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_ops import median_time  # the sibling script's timer
+from mtlfw.timing import interleaved, median_time
 
 
 def main(argv=None):
@@ -50,12 +49,15 @@ def main(argv=None):
             log, ts = plain.items[0]
             sweep = log / "sensors" / "lidar" / f"{ts}.feather"
             plain[0], cached[0]  # the log's map and annotations are read once per log; the cache is filled
-            base = median_time(lambda: read_lidar_sweep(sweep), args.reps)
+            # interleaved, so that the machine's noise hits the three alike and the ratios hold
+            t = interleaved({"points": lambda: read_lidar_sweep(sweep), "derived": lambda: plain[0],
+                             "cached": lambda: cached[0]}, args.reps)
+            base = t["points"]
             f = plain[0]
             info = f"{f.num_points:,} points, {len(f.boxes)} boxes"
             rows.append(("AV2 sweep: points alone", info, base, base))
-            rows.append(("AV2 sweep: every label derived (no cache)", info, median_time(lambda: plain[0], args.reps), base))
-            rows.append(("AV2 sweep: every label, from the label cache", info, median_time(lambda: cached[0], args.reps), base))
+            rows.append(("AV2 sweep: every label derived (no cache)", info, t["derived"], base))
+            rows.append(("AV2 sweep: every label, from the label cache", info, t["cached"], base))
         f = generate_frame(1)
         info = f"{f.num_points:,} points, {len(f.boxes)} boxes"
         syn = SyntheticDataset(1, "val", seed=0, cache_dir=Path(tmp) / "syn")
