@@ -177,7 +177,9 @@ class SpinningLidar:
             ok = (ts > 0) & (np.abs(residual(ts, level, steep)) < 1e-3)
             t[steep[ok]] = ts[ok]
             # grazing rays and non-converged ones: march to the first sign change, then bisect
-            rest = np.setdiff1d(np.arange(dz.size), steep[ok])
+            unsolved = np.ones(dz.size, dtype=bool)  # a mask, not np.setdiff1d: its sort-and-unique took 25 ms a call
+            unsolved[steep[ok]] = False
+            rest = np.nonzero(unsolved)[0]
             if rest.size:
                 grid = np.geomspace(0.5, 1.2 * max_range, 40)
                 f = np.stack([residual(np.full(rest.size, g), level, rest) for g in grid], axis=1)

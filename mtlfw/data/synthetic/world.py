@@ -125,8 +125,20 @@ class World:
     # ---------------------------------------------------------------- terrain
     def base_height(self, x, y):
         h = self.slope[0] * x + self.slope[1] * y
+        if not isinstance(h, np.ndarray):  # scalars
+            for (kx, ky), a, p in zip(self._wk, self._wa, self._wp):
+                h = h + a * np.sin(kx * x + ky * y + p)
+            return h
+        # the same operations in the same order, in place: the ray marcher calls this ~250 times a frame
+        t, u = np.empty_like(h), np.empty_like(h)
         for (kx, ky), a, p in zip(self._wk, self._wa, self._wp):
-            h = h + a * np.sin(kx * x + ky * y + p)
+            np.multiply(kx, x, out=t)
+            np.multiply(ky, y, out=u)
+            t += u
+            t += p
+            np.sin(t, out=t)
+            t *= a
+            h += t
         return h
 
     def on_road(self, x, y):
