@@ -180,8 +180,16 @@ class SpinningLidar:
             unsolved = np.ones(dz.size, dtype=bool)  # a mask, not np.setdiff1d: its sort-and-unique took 25 ms a call
             unsolved[steep[ok]] = False
             rest = np.nonzero(unsolved)[0]
+            grid = np.geomspace(0.5, 1.2 * max_range, 40)
             if rest.size:
-                grid = np.geomspace(0.5, 1.2 * max_range, 40)
+                # a ray above the terrain's upper bound (a line along the ray) at both ends of the
+                # march stays above it, so its residual never changes sign: it meets no ground
+                def clear(t):
+                    x, y = o[0] + t * dd[rest, 0], o[1] + t * dd[rest, 1]
+                    return o[2] + t * dz[rest] - world.base_height_upper(x, y) - level > 1e-6
+
+                rest = rest[~(clear(0.0) & clear(grid[-1]))]
+            if rest.size:
                 f = np.stack([residual(np.full(rest.size, g), level, rest) for g in grid], axis=1)
                 below = f <= 0
                 has = below.any(axis=1)

@@ -141,6 +141,11 @@ class World:
             h += t
         return h
 
+    def base_height_upper(self, x, y):
+        """An upper bound of :meth:`base_height`: the slope plane plus every undulation's amplitude
+        (linear in x and y, so along a ray it is one straight line)."""
+        return self.slope[0] * x + self.slope[1] * y + float(np.abs(self._wa).sum())
+
     def on_road(self, x, y):
         m = self.roads[0].contains(x, y)
         for r in self.roads[1:]:
