@@ -11,9 +11,16 @@
 #include <stdint.h>
 #include <string.h>
 
+/* 16 floats (one AVX-512 register; two AVX or four NEON registers elsewhere). Written out for
+ * the 16-channel blocks, which GCC otherwise vectorises across the wrong loop (shuffles
+ * and 128-bit FMAs: 5 GFLOP/s where the 32-channel blocks reach 30-80). */
+typedef float vf16 __attribute__((vector_size(64)));
+static inline vf16 ld16(const float *p) { vf16 v; memcpy(&v, p, sizeof v); return v; }
+static inline void st16(float *p, vf16 v) { memcpy(p, &v, sizeof v); }
+
 #define R64 4
 #define R32 4
-#define R16 1
+#define R16 8
 
 typedef struct {
     const float *x; int64_t n_in; int64_t cin;
@@ -97,9 +104,47 @@ static void fwd_tile_##R##_##OB(const job_t *J, int64_t ob, int64_t t0, int64_t 
 }
 DEFINE_BLOCK(R64, 64)
 DEFINE_BLOCK(R32, 32)
-DEFINE_BLOCK(R16, 16)
 DEFINE_BLOCK(1, 8)
 DEFINE_BLOCK(1, 1)
+
+/* 16 output channels: R16 rows at once in vector registers, one weight load serving R16
+ * rows, R16 independent FMA chains. */
+static void fwd_tile_16(const job_t *J, int64_t ob, int64_t t0, int64_t t1, float *buf) {
+    const int64_t cin = J->cin, cout = J->cout, K = J->k;
+    const int64_t nt = t1 - t0;
+    int rows[TILE];
+    const float *xs[TILE];
+    for (int64_t q = 0; q < nt * 16; ++q) buf[q] = 0.f;
+    for (int64_t k = 0; k < K; ++k) {
+        int cnt = 0;
+        for (int64_t j = 0; j < nt; ++j) {
+            const int64_t i = J->table[(t0 + j) * K + k];
+            if (i < J->n_in) { rows[cnt] = (int)j; xs[cnt] = J->x + i * cin; ++cnt; }
+        }
+        if (!cnt) continue;
+        const float *wk = J->w + k * cin * cout + ob;
+        int p = 0;
+        for (; p + R16 <= cnt; p += R16) {
+            if (p + 2 * R16 <= cnt)
+                for (int r = 0; r < R16; ++r)
+                    for (int64_t c = 0; c < cin; c += 16) __builtin_prefetch(xs[p + R16 + r] + c);
+            vf16 acc[R16];
+            for (int r = 0; r < R16; ++r) acc[r] = ld16(buf + rows[p + r] * 16);
+            for (int64_t c = 0; c < cin; ++c) {
+                const vf16 wv = ld16(wk + c * cout);
+                for (int r = 0; r < R16; ++r) acc[r] += xs[p + r][c] * wv;
+            }
+            for (int r = 0; r < R16; ++r) st16(buf + rows[p + r] * 16, acc[r]);
+        }
+        for (; p < cnt; ++p) {
+            vf16 acc = ld16(buf + rows[p] * 16);
+            for (int64_t c = 0; c < cin; ++c) acc += xs[p][c] * ld16(wk + c * cout);
+            st16(buf + rows[p] * 16, acc);
+        }
+    }
+    for (int64_t j = 0; j < nt; ++j)
+        epilogue(J, J->out + (t0 + j) * cout + ob, buf + j * 16, ob, 16);
+}
 
 static void fwd_rows(const job_t *J) {
     const int64_t cout = J->cout;
@@ -109,7 +154,7 @@ static void fwd_rows(const job_t *J) {
         int64_t ob = 0;
         for (; ob + 64 <= cout; ob += 64) fwd_tile_R64_64(J, ob, t0, t1, buf);
         for (; ob + 32 <= cout; ob += 32) fwd_tile_R32_32(J, ob, t0, t1, buf);
-        for (; ob + 16 <= cout; ob += 16) fwd_tile_R16_16(J, ob, t0, t1, buf);
+        for (; ob + 16 <= cout; ob += 16) fwd_tile_16(J, ob, t0, t1, buf);
         for (; ob + 8 <= cout; ob += 8) fwd_tile_1_8(J, ob, t0, t1, buf);
         for (; ob < cout; ob += 1) fwd_tile_1_1(J, ob, t0, t1, buf);
     }
@@ -137,9 +182,24 @@ static void wgrad_block_##CB##_##OB(const float **xs, const float **gs, int cnt,
 }
 DEFINE_WBLOCK(4, 64)
 DEFINE_WBLOCK(4, 32)
-DEFINE_WBLOCK(4, 16)
-DEFINE_WBLOCK(1, 16)
 DEFINE_WBLOCK(1, 1)
+
+/* 16 output channels: CB input channels' gw rows in vector registers */
+#define DEFINE_WBLOCK16(CB)                                                            \
+static void wgrad_block16_##CB(const float **xs, const float **gs, int cnt,            \
+                               float *gwk, int64_t cout, int64_t c0, int64_t ob) {     \
+    vf16 acc[CB];                                                                      \
+    for (int a = 0; a < CB; ++a) acc[a] = ld16(gwk + (c0 + a) * cout + ob);            \
+    for (int p = 0; p < cnt; ++p) {                                                    \
+        const vf16 gv = ld16(gs[p] + ob);                                              \
+        const float *xr = xs[p] + c0;                                                  \
+        for (int a = 0; a < CB; ++a) acc[a] += xr[a] * gv;                             \
+    }                                                                                  \
+    for (int a = 0; a < CB; ++a) st16(gwk + (c0 + a) * cout + ob, acc[a]);             \
+}
+DEFINE_WBLOCK16(8)
+DEFINE_WBLOCK16(4)
+DEFINE_WBLOCK16(1)
 
 static void wgrad_rows(const job_t *J) {
     const int64_t cin = J->cin, cout = J->cout, K = J->k;
@@ -160,13 +220,15 @@ static void wgrad_rows(const job_t *J) {
             for (; ob + 16 <= cout; ob += 16) {
                 const int64_t w = cout - ob >= 64 ? 64 : cout - ob >= 32 ? 32 : 16;
                 int64_t c0 = 0;
+                if (w == 16)
+                    for (; c0 + 8 <= cin; c0 += 8) wgrad_block16_8(xs, gs, cnt, gwk, cout, c0, ob);
                 for (; c0 + 4 <= cin; c0 += 4) {
                     if (w == 64) wgrad_block_4_64(xs, gs, cnt, gwk, cout, c0, ob);
                     else if (w == 32) wgrad_block_4_32(xs, gs, cnt, gwk, cout, c0, ob);
-                    else wgrad_block_4_16(xs, gs, cnt, gwk, cout, c0, ob);
+                    else wgrad_block16_4(xs, gs, cnt, gwk, cout, c0, ob);
                 }
                 for (; c0 < cin; ++c0)
-                    for (int64_t o = ob; o < ob + w; o += 16) wgrad_block_1_16(xs, gs, cnt, gwk, cout, c0, o);
+                    for (int64_t o = ob; o < ob + w; o += 16) wgrad_block16_1(xs, gs, cnt, gwk, cout, c0, o);
                 ob += w - 16;
             }
             for (; ob < cout; ++ob)
