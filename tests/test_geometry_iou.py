@@ -49,6 +49,29 @@ def test_bev_and_3d_iou_match_shapely_on_random_pairs():
     assert np.abs(box_iou_3d(ta, tb).double().numpy() - _ref(a32, b32, True)).max() <= 1e-5
 
 
+def test_corner_to_corner_pairs_at_the_edge_of_reach_are_not_skipped():
+    """Pairs are clipped only where the boxes' BEV circumcircles meet: boxes turned so that
+    their corners point at each other, centres a hair nearer than the two half-diagonals
+    (they overlap) or farther (they do not), agree with shapely; far pairs are exactly 0."""
+    rng = np.random.default_rng(5)
+    rows_a, rows_b = [], []
+    for _ in range(40):
+        la, wa, lb, wb = rng.uniform(0.5, 6.0, 4)
+        phi = rng.uniform(-math.pi, math.pi)
+        d = (math.hypot(la, wa) + math.hypot(lb, wb)) / 2 + rng.choice([-1e-2, -1e-3, 1e-3])
+        rows_a.append([0.0, 0.0, 0.0, la, wa, 1.0, phi - math.atan2(wa, la)])
+        rows_b.append([d * math.cos(phi), d * math.sin(phi), 0.0, lb, wb, 1.0, phi + math.pi - math.atan2(wb, lb)])
+    a, b = np.array(rows_a), np.array(rows_b)
+    ta, tb = torch.tensor(a), torch.tensor(b)
+    bev, ref = box_iou_bev(ta, tb).numpy(), _ref(a, b)
+    assert 5 < (np.diag(ref) > 0).sum() < 35  # both sides of the edge are there
+    assert np.abs(bev - ref).max() <= 1e-9
+    assert np.abs(box_iou_3d(ta, tb).numpy() - _ref(a, b, True)).max() <= 1e-9
+    far = tb.clone()
+    far[:, 0] += 1000.0
+    assert torch.equal(box_iou_bev(ta, far), torch.zeros(40, 40, dtype=torch.float64))
+
+
 @pytest.mark.parametrize("yaw", [0.0, 0.3, math.pi / 2, math.pi])
 def test_special_cases_are_exact(yaw):
     base = torch.tensor([[1.0, 2.0, 0.0, 4.0, 2.0, 1.5, yaw]])

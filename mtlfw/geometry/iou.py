@@ -27,12 +27,6 @@ def _inside(points: Tensor, poly: Tensor, eps: float) -> Tensor:
     return (c >= -eps).all(dim=-1)
 
 
-def _intersection_area(ca: Tensor, cb: Tensor) -> Tensor:
-    """ca (N, 4, 2), cb (M, 4, 2) CCW corners, float64 -> (N, M) intersection areas."""
-    n, m = ca.shape[0], cb.shape[0]
-    return _intersection_area_ab(ca[:, None].expand(n, m, 4, 2), cb[None].expand(n, m, 4, 2))
-
-
 def _intersection_area_ab(A: Tensor, B: Tensor) -> Tensor:
     """A, B (n, m, 4, 2) CCW corners, float64 -> (n, m) intersection area of each A/B pair."""
     n, m = A.shape[0], A.shape[1]
@@ -73,34 +67,42 @@ def _intersection_area_ab(A: Tensor, B: Tensor) -> Tensor:
 
 
 def _pairwise(a: Tensor, b: Tensor, fn, chunk: int) -> Tensor:
+    """fn over every (a, b) pair whose BEV circumcircles meet, ``chunk`` rows of a at a time;
+    every other pair has no intersection and stays 0 (NMS, matching and pasting compare
+    boxes mostly far apart, so most pairs are never clipped)."""
     _check_boxes(a, "boxes a")
     _check_boxes(b, "boxes b")
     out = torch.zeros(a.shape[0], b.shape[0], dtype=a.dtype, device=a.device)
     if a.shape[0] == 0 or b.shape[0] == 0:
         return out
     a64, b64 = a.double(), b.double()
-    cb = box_corners_bev(b64)
+    ca, cb = box_corners_bev(a64), box_corners_bev(b64)
+    ra, rb = torch.hypot(a64[:, 3], a64[:, 4]) / 2, torch.hypot(b64[:, 3], b64[:, 4]) / 2
     for s in range(0, a.shape[0], chunk):
-        out[s : s + chunk] = fn(a64[s : s + chunk], b64, cb).to(a.dtype)
+        e = min(s + chunk, a.shape[0])
+        d2 = (a64[s:e, None, 0] - b64[None, :, 0]) ** 2 + (a64[s:e, None, 1] - b64[None, :, 1]) ** 2
+        reach = (ra[s:e, None] + rb[None]) * (1 + 1e-6) + 1e-6
+        ia, ib = torch.nonzero(d2 <= reach**2, as_tuple=True)  # NaN boxes compare False: 0
+        if ia.numel():
+            ia = ia + s
+            out[ia, ib] = fn(a64[ia], b64[ib], ca[ia], cb[ib]).to(a.dtype)
     return out
 
 
-def _bev(a, b, cb):
-    inter = _intersection_area(box_corners_bev(a), cb)
-    area_a = (a[:, 3] * a[:, 4])[:, None]
-    area_b = (b[:, 3] * b[:, 4])[None]
-    union = area_a + area_b - inter
+def _bev(a, b, ca, cb):
+    """BEV IoU of corresponding rows (float64 boxes and their corners)."""
+    inter = _intersection_area_ab(ca[:, None], cb[:, None])[:, 0]
+    union = a[:, 3] * a[:, 4] + b[:, 3] * b[:, 4] - inter
     return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(inter))
 
 
-def _3d(a, b, cb):
-    inter = _intersection_area(box_corners_bev(a), cb)
-    top = torch.minimum((a[:, 2] + a[:, 5] / 2)[:, None], (b[:, 2] + b[:, 5] / 2)[None])
-    bot = torch.maximum((a[:, 2] - a[:, 5] / 2)[:, None], (b[:, 2] - b[:, 5] / 2)[None])
+def _3d(a, b, ca, cb):
+    """3D IoU of corresponding rows (float64 boxes and their BEV corners)."""
+    inter = _intersection_area_ab(ca[:, None], cb[:, None])[:, 0]
+    top = torch.minimum(a[:, 2] + a[:, 5] / 2, b[:, 2] + b[:, 5] / 2)
+    bot = torch.maximum(a[:, 2] - a[:, 5] / 2, b[:, 2] - b[:, 5] / 2)
     vol_i = inter * (top - bot).clamp(min=0)
-    vol_a = (a[:, 3] * a[:, 4] * a[:, 5])[:, None]
-    vol_b = (b[:, 3] * b[:, 4] * b[:, 5])[None]
-    union = vol_a + vol_b - vol_i
+    union = a[:, 3] * a[:, 4] * a[:, 5] + b[:, 3] * b[:, 4] * b[:, 5] - vol_i
     return torch.where(union > 0, vol_i / union.clamp(min=1e-12), torch.zeros_like(vol_i))
 
 
@@ -123,9 +125,7 @@ def box_iou_bev_paired(a: Tensor, b: Tensor) -> Tensor:
     if a.shape[0] == 0:
         return a.new_zeros(0)
     a64, b64 = a.double(), b.double()
-    inter = _intersection_area_ab(box_corners_bev(a64)[:, None], box_corners_bev(b64)[:, None])[:, 0]
-    union = a64[:, 3] * a64[:, 4] + b64[:, 3] * b64[:, 4] - inter
-    return torch.where(union > 0, inter / union.clamp(min=1e-12), torch.zeros_like(inter)).to(a.dtype)
+    return _bev(a64, b64, box_corners_bev(a64), box_corners_bev(b64)).to(a.dtype)
 
 
 def nms_rotated(boxes: Tensor, scores: Tensor, iou_threshold: float, labels: Tensor | None = None,
