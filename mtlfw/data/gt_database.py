@@ -218,11 +218,25 @@ class GTSampling:
             self._index(db)
         return self._db
 
-    def _ground(self, frame: Frame, box: np.ndarray) -> float | None:
+    def _ground(self, frame: Frame, box: np.ndarray, by_x: tuple | None = None) -> float | None:
+        """Median ground height of the frame's points within ``ground_radius`` of the box centre
+        (in BEV); None where none is known. ``by_x``: the points with a known ground height,
+        sorted by x (:meth:`_by_x`), so that only a strip of them is measured."""
+        if by_x is None:
+            by_x = self._by_x(frame)
+        xs, ys, gh = by_x
+        r = self.ground_radius
+        pad = r * (1 + 1e-5) + 1e-5  # the strip a little wider than the circle: the exact test decides
+        s, e = np.searchsorted(xs, box[0] - pad, side="left"), np.searchsorted(xs, box[0] + pad, side="right")
+        x, y, g = xs[s:e], ys[s:e], gh[s:e]
+        near = (x - box[0]) ** 2 + (y - box[1]) ** 2 <= r**2
+        return float(np.median(g[near])) if near.any() else None
+
+    def _by_x(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         gh = frame.labels[self.ground_label]
-        d2 = (frame.points[:, 0] - box[0]) ** 2 + (frame.points[:, 1] - box[1]) ** 2
-        near = (d2 <= self.ground_radius**2) & np.isfinite(gh)
-        return float(np.median(gh[near])) if near.any() else None
+        known = np.flatnonzero(np.isfinite(gh))
+        order = known[np.argsort(frame.points[known, 0])]
+        return frame.points[order, 0], frame.points[order, 1], gh.take(order)
 
     def __call__(self, frame: Frame, rng: np.random.Generator) -> Frame:
         from mtlfw.geometry.boxes import points_in_boxes
@@ -239,16 +253,17 @@ class GTSampling:
             return frame
         placed = torch.from_numpy(frame.boxes.astype(np.float32))
         cb = torch.from_numpy(db.boxes[cand].astype(np.float32))
-        free = ((box_iou_bev(cb, placed) > 0).any(dim=1) == 0) if placed.shape[0] else torch.ones(cand.size, dtype=torch.bool)
-        pair = box_iou_bev(cb, cb) > 0
+        free = ~(box_iou_bev(cb, placed) > 0).any(dim=1).numpy() if placed.shape[0] else np.ones(cand.size, dtype=bool)
+        pair = (box_iou_bev(cb, cb) > 0).numpy()
         ground = self.ground_label is not None and self.ground_label in frame.labels and self.ground_label in db.labels
+        by_x = self._by_x(frame) if ground else None
         kept, shifts = [], []
         for j in range(cand.size):
-            if not bool(free[j]) or any(bool(pair[j, k]) for k in kept):
+            if not free[j] or pair[j, kept].any():
                 continue
             dz = 0.0
             if ground:
-                g = self._ground(frame, db.boxes[cand[j]])
+                g = self._ground(frame, db.boxes[cand[j]], by_x)
                 if g is None:  # no ground known under it: it cannot be placed
                     continue
                 s, e = self._starts[cand[j]], self._starts[cand[j] + 1]
@@ -263,7 +278,7 @@ class GTSampling:
         new_boxes = db.boxes[ids].copy()
         new_boxes[:, 2] += np.asarray(shifts, np.float32)
         inside = points_in_boxes(torch.from_numpy(np.ascontiguousarray(frame.points[:, :3])), torch.from_numpy(new_boxes)).numpy()
-        keep = inside < 0
+        keep = np.flatnonzero(inside < 0)  # rows by index: a take is ~10x a boolean mask's speed
         sl = [np.arange(self._starts[i], self._starts[i + 1]) for i in ids]
         rows = np.concatenate(sl)
         dz_pt = np.repeat(np.asarray(shifts, np.float32), [s.size for s in sl])
@@ -273,12 +288,12 @@ class GTSampling:
         for k, v in frame.labels.items():
             spec = label_spec(k)
             obj = spec.translate_z(db.labels[k][rows], dz_pt) if k in db.labels else spec.unknown(rows.size)
-            labels[k] = np.concatenate([v[keep], obj.astype(v.dtype, copy=False)])
+            labels[k] = np.concatenate([v.take(keep, axis=0), obj.astype(v.dtype, copy=False)])
         attributes = {}
         for k, v in frame.attributes.items():
             obj = db.attributes[k][rows] if k in db.attributes else _fill(v.dtype, (rows.size, *v.shape[1:]))
-            attributes[k] = np.concatenate([v[keep], obj.astype(v.dtype, copy=False)])
-        return replace(frame, points=np.concatenate([frame.points[keep], pts.astype(frame.points.dtype, copy=False)]),
+            attributes[k] = np.concatenate([v.take(keep, axis=0), obj.astype(v.dtype, copy=False)])
+        return replace(frame, points=np.concatenate([frame.points.take(keep, axis=0), pts.astype(frame.points.dtype, copy=False)]),
                        boxes=np.concatenate([frame.boxes, new_boxes]).astype(np.float32),
                        box_labels=np.concatenate([frame.box_labels, db.box_labels[ids]]), labels=labels, attributes=attributes)
 
