@@ -6,6 +6,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -129,7 +130,7 @@ class Voxelizer:
         key = torch.where(inside, key, torch.full_like(key, big))  # out of range sorts last
 
         # a stable sort groups points by cell and keeps input order inside each cell
-        skey, order = torch.sort(key, stable=True)
+        skey, order = _stable_sort(key, big)
         is_start = torch.ones(n, dtype=torch.bool, device=device)
         is_start[1:] = skey[1:] != skey[:-1]
         group = torch.cumsum(is_start.long(), 0) - 1  # cell group of each sorted point
@@ -168,6 +169,17 @@ class Voxelizer:
         feats = feats / counts.clamp(min=1).unsqueeze(1)
         coords = keys_to_indices(vkeys, self.spatial_shape)
         return Voxels(feats, coords, counts.int(), point2voxel, self.spatial_shape, batch_size)
+
+
+def _stable_sort(key: Tensor, big: int) -> tuple[Tensor, Tensor]:
+    """``torch.sort(key, stable=True)`` for keys in [0, big]. On the CPU: numpy's vectorised sort
+    of key * n + position (unique values, so their order is the stable order), ~4x faster on one
+    thread than torch's stable sort."""
+    n = key.numel()
+    if key.device.type != "cpu" or n == 0 or (big + 1) * n >= 2**62:
+        return torch.sort(key, stable=True)
+    comp = np.sort((key * n + torch.arange(n)).numpy())
+    return torch.from_numpy(comp // n), torch.from_numpy(comp % n)
 
 
 def _check_points(p: Tensor, name: str) -> None:
