@@ -88,8 +88,8 @@ class PolygonGrid:
         c0 = np.floor((np.minimum(p0, p1) - eps - lo) / cell).astype(np.int64).clip(0, shape - 1)
         c1 = np.floor((np.maximum(p0, p1) + eps - lo) / cell).astype(np.int64).clip(0, shape - 1)
         boundary = np.zeros(shape, dtype=bool)
-        for dx in (0, 1):  # a piece no longer than a cell spans at most two cells an axis
-            for dy in (0, 1):
+        for dx in (0, 1, 2):  # a piece no longer than a cell, widened, spans at most three cells an axis
+            for dy in (0, 1, 2):
                 boundary[np.minimum(c0[:, 0] + dx, c1[:, 0]), np.minimum(c0[:, 1] + dy, c1[:, 1])] = True
         # a run of unmarked cells along a row is connected and no edge touches it: one answer,
         # its first cell's centre's
@@ -100,8 +100,9 @@ class PolygonGrid:
         reps = np.nonzero(first)[0]
         centres = lo + (np.stack([reps // shape[1], reps % shape[1]], axis=1) + 0.5) * cell
         answer = points_in_polygons(centres, self.polygons).astype(np.int8)
-        state = np.where(free, answer[np.cumsum(first) - 1], 2).astype(np.int8).reshape(shape)
-        self.state = state
+        state = np.full(free.size, 2, dtype=np.int8)
+        state[free] = answer[(np.cumsum(first) - 1)[free]]
+        self.state = state.reshape(shape)
 
     def contains(self, xy: np.ndarray) -> np.ndarray:
         """(N,) bool: inside any polygon, exactly as :func:`points_in_polygons` answers."""
