@@ -115,6 +115,8 @@ class LogMap:
         v = ((r10 * x + r11 * y + self.trans[1]) * self.scale).astype(np.int64)
         h, w = self.ground.shape
         ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        if not ok.any():  # an empty raster too
+            return np.full(x.shape[0], np.nan, dtype=np.float32)
         return np.where(ok, self.ground.ravel()[np.where(ok, v * w + u, 0)], np.float32(np.nan))
 
     @cached_property
