@@ -68,7 +68,7 @@ def points_in_boxes(points: Tensor, boxes: Tensor, chunk: int = 1 << 20) -> Tens
     bw = b1 - b0 + 1
     per_box = bw[:, 0] * bw[:, 1]
     box_of = torch.repeat_interleave(torch.arange(m, device=dev), per_box)
-    k = torch.arange(box_of.numel(), device=dev) - torch.repeat_interleave(torch.cumsum(per_box, 0) - per_box, per_box)
+    k = _expand_ranges(torch.zeros_like(per_box), per_box)  # each cell's place in its box's square
     wy = bw[box_of, 1]
     cells = (b0[box_of, 0] + k // wy) * ny + b0[box_of, 1] + k % wy
     cells, perm = torch.sort(cells)
