@@ -124,11 +124,7 @@ class World:
 
     # ---------------------------------------------------------------- terrain
     def base_height(self, x, y):
-        h = self.slope[0] * x + self.slope[1] * y
-        if not isinstance(h, np.ndarray):  # scalars
-            for (kx, ky), a, p in zip(self._wk, self._wa, self._wp):
-                h = h + a * np.sin(kx * x + ky * y + p)
-            return h
+        h = np.asarray(self.slope[0] * x + self.slope[1] * y)
         # the same operations in the same order, in place: the ray marcher calls this ~250 times a frame
         t, u = np.empty_like(h), np.empty_like(h)
         for (kx, ky), a, p in zip(self._wk, self._wa, self._wp):
@@ -139,7 +135,7 @@ class World:
             np.sin(t, out=t)
             t *= a
             h += t
-        return h
+        return h[()]  # a scalar for scalars
 
     def base_height_upper(self, x, y):
         """An upper bound of :meth:`base_height`: the slope plane plus every undulation's amplitude
