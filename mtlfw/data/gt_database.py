@@ -218,12 +218,10 @@ class GTSampling:
             self._index(db)
         return self._db
 
-    def _ground(self, frame: Frame, box: np.ndarray, by_x: tuple | None = None) -> float | None:
+    def _ground(self, box: np.ndarray, by_x: tuple[np.ndarray, np.ndarray, np.ndarray]) -> float | None:
         """Median ground height of the frame's points within ``ground_radius`` of the box centre
-        (in BEV); None where none is known. ``by_x``: the points with a known ground height,
-        sorted by x (:meth:`_by_x`), so that only a strip of them is measured."""
-        if by_x is None:
-            by_x = self._by_x(frame)
+        (in BEV); None where none is known. ``by_x``: the frame's points with a known ground
+        height, sorted by x (:meth:`_by_x`), so that only a strip of them is measured."""
         xs, ys, gh = by_x
         r = self.ground_radius
         pad = r * (1 + 1e-5) + 1e-5  # the strip a little wider than the circle: the exact test decides
@@ -256,14 +254,15 @@ class GTSampling:
         free = ~(box_iou_bev(cb, placed) > 0).any(dim=1).numpy() if placed.shape[0] else np.ones(cand.size, dtype=bool)
         pair = (box_iou_bev(cb, cb) > 0).numpy()
         ground = self.ground_label is not None and self.ground_label in frame.labels and self.ground_label in db.labels
-        by_x = self._by_x(frame) if ground else None
+        by_x = None  # sorted on the first candidate that needs it
         kept, shifts = [], []
         for j in range(cand.size):
             if not free[j] or pair[j, kept].any():
                 continue
             dz = 0.0
             if ground:
-                g = self._ground(frame, db.boxes[cand[j]], by_x)
+                by_x = self._by_x(frame) if by_x is None else by_x
+                g = self._ground(db.boxes[cand[j]], by_x)
                 if g is None:  # no ground known under it: it cannot be placed
                     continue
                 s, e = self._starts[cand[j]], self._starts[cand[j] + 1]
