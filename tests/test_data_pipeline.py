@@ -21,21 +21,6 @@ from mtlfw.geometry.boxes import box_local_coords, points_in_boxes
 from mtlfw.ops import Voxelizer
 
 
-def test_points_in_polygons_matches_shapely():
-    rng = np.random.default_rng(0)
-    polys = []
-    for _ in range(5):  # random star-shaped (possibly concave) polygons
-        c = rng.uniform(-10, 10, 2)
-        ang = np.sort(rng.uniform(0, 2 * np.pi, 9))
-        r = rng.uniform(1, 5, 9)
-        polys.append(np.stack([c[0] + r * np.cos(ang), c[1] + r * np.sin(ang)], 1))
-    pts = rng.uniform(-15, 15, (3000, 2))
-    ours = points_in_polygons(pts, polys)
-    shp = [Polygon(p) for p in polys]
-    ref = np.array([any(s.contains(Point(*q)) for s in shp) for q in pts])
-    assert np.array_equal(ours, ref)
-
-
 def _star_polygons(rng, k=5):
     polys = []
     for _ in range(k):  # random star-shaped (possibly concave, overlapping) polygons
@@ -44,6 +29,16 @@ def _star_polygons(rng, k=5):
         r = rng.uniform(1, 5, 9)
         polys.append(np.stack([c[0] + r * np.cos(ang), c[1] + r * np.sin(ang)], 1))
     return polys
+
+
+def test_points_in_polygons_matches_shapely():
+    rng = np.random.default_rng(0)
+    polys = _star_polygons(rng)
+    pts = rng.uniform(-15, 15, (3000, 2))
+    ours = points_in_polygons(pts, polys)
+    shp = [Polygon(p) for p in polys]
+    ref = np.array([any(s.contains(Point(*q)) for s in shp) for q in pts])
+    assert np.array_equal(ours, ref)
 
 
 def test_polygon_grid_answers_exactly_as_points_in_polygons():
