@@ -47,17 +47,31 @@ def _run(net, feats, idx, shape, dtype, g_out=None):
     return out, x.grad, [p.grad.clone() for p in net.parameters() if p.dim() > 1], g_out
 
 
-@pytest.mark.parametrize("path", ["native", "torch"])
+@contextlib.contextmanager
+def _without_amx():
+    """bf16 as on a CPU without AMX: the native fp32 kernels on the bf16 values."""
+    orig = native.usable_bf16
+    native.usable_bf16 = lambda *t: False
+    try:
+        yield
+    finally:
+        native.usable_bf16 = orig
+
+
+@pytest.mark.parametrize("path", ["amx", "fp32_kernels", "torch"])
 def test_bf16_sparse_convs_match_fp64_within_the_bf16_tolerance(path):
-    if path == "native" and not native.amx_available():
+    if path == "amx" and not native.amx_available():
         pytest.skip("no AMX bf16 on this CPU")
+    if path == "fp32_kernels" and not native.available():
+        pytest.skip("no native kernels (no C compiler)")
     shape = (12, 40, 40)
     idx = random_sites(3000, shape, 2, torch.Generator().manual_seed(0))
     feats = torch.randn(idx.shape[0], 4, generator=torch.Generator().manual_seed(2))
     net = _net()
     ref_out, ref_dx, ref_dw, g = _run(net.double(), feats, idx, shape, torch.float64)
     net = net.float()
-    with pytorch_path() if path == "torch" else contextlib.nullcontext():
+    paths = {"torch": pytorch_path, "fp32_kernels": _without_amx, "amx": contextlib.nullcontext}
+    with paths[path]():
         out, dx, dw, _ = _run(net, feats, idx, shape, torch.bfloat16, g)
     assert out.dtype == torch.bfloat16 and dx.dtype == torch.float32
     assert all(w.dtype == torch.float32 for w in dw)  # fp32 parameters get fp32 gradients
@@ -89,6 +103,37 @@ def test_amx_kernels_equal_the_torch_bf16_path(cin, cout, k):
     # bf16 output: the same fp32 sums, rounded once to nearest even
     out = native.gather_gemm_bf16(x, km.table, w2.view(-1, cin, cout))
     assert torch.equal(out, amx.bfloat16())
+
+
+@pytest.mark.skipif(not native.available(), reason="no native kernels (no C compiler)")
+@pytest.mark.parametrize("cin,cout,k", [(4, 16, 3), (16, 16, 3), (32, 64, 3), (64, 128, 3), (8, 8, (3, 1, 1))])
+def test_bf16_without_amx_is_the_amx_arithmetic_on_the_fp32_kernels(cin, cout, k):
+    """No AMX: bf16 values, bf16-rounded weights, exact fp32 products and fp32 sums, as the torch bf16
+    path reads them (up to the order of the sums); the forward rounded once to bf16."""
+    shape = (10, 30, 30)
+    idx = random_sites(2500, shape, 2, torch.Generator().manual_seed(3))
+    x = torch.randn(idx.shape[0], cin, generator=torch.Generator().manual_seed(4)).bfloat16()
+    layer = ops.SubMConv3d(cin, cout, k, bias=False)
+    km = ops.build_subm_map(idx, shape, layer.kernel_size)
+    w2 = layer.weight2d().detach()
+    shift = torch.randn(cout, generator=torch.Generator().manual_seed(6))
+    g = torch.randn(idx.shape[0], cout, generator=torch.Generator().manual_seed(5)).bfloat16()
+    ref = torch.relu(conv_mod._gemm_rows(x.float(), km.table, w2.bfloat16().float()) + shift)
+    with _without_amx():
+        out = conv_mod._forward(x, km.table, w2, shift, True)
+        xg = x.clone().requires_grad_(True)  # bf16 features, fp32 weights (as autocast hands them)
+        wg = w2.clone().requires_grad_(True)
+        y = conv_mod.gather_gemm(xg, wg, km)
+        y.backward(g)
+    assert out.dtype == y.dtype == xg.grad.dtype == torch.bfloat16
+    # one rounding to bf16 (8 significant bits) of the fp32 result: within half an ulp, 2^-9 relative
+    assert ((out.double() - ref.double()).abs() <= ref.double().abs() * 2.0**-8 + 1e-6).all()
+    assert (out > 0).any() and (out == 0).any()  # the epilogue: shift, then ReLU
+    gw_ref = conv_mod._weight_grad(x.float(), km.table, g.float())
+    assert wg.grad.dtype == torch.float32 and _rel(wg.grad, gw_ref) < 1e-5
+    w2t = w2.bfloat16().float().view(-1, cin, cout).transpose(1, 2).reshape(-1, cin)
+    gx_ref = conv_mod._gemm_rows(g.float(), km.table_t, w2t)
+    assert _rel(xg.grad, gx_ref) < 2.0**-8
 
 
 @needs_amx
@@ -155,4 +200,6 @@ def test_bf16_without_the_amx_kernels_still_runs_and_says_so_once(monkeypatch, c
             out, dx, _dw, _ = _run(net, torch.randn(idx.shape[0], 4), idx, shape, torch.bfloat16)
     said = [r.getMessage() for r in caplog.records if "bf16 sparse convolutions" in r.getMessage()]
     assert len(said) == 1 and "AMX" in said[0], said
+    if native.available():
+        assert "native fp32 kernels" in said[0], said
     assert out.dtype == torch.bfloat16 and torch.isfinite(dx).all()

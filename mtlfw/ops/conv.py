@@ -9,8 +9,11 @@ and run in parallel on any device torch supports.
 
 Precision follows the features: fp32 features give fp32 results (the native fp32 kernel on
 the CPU); bf16 features, or fp32 features under ``torch.autocast`` with bf16, compute in
-bf16 with fp32 accumulation (on a CPU with AMX, the native AMX kernel) and give bf16
-features. Weights stay fp32 parameters and their gradients are fp32.
+bf16 with fp32 accumulation and give bf16 features. On a CPU with AMX that is the native AMX
+kernel; on a CPU without it, the native fp32 kernel on the bf16 values (a product of two bf16
+numbers is exact in fp32, so it is the same arithmetic, up to the order of the fp32 sums, and
+far faster than a bf16 matmul the CPU has to emulate). Weights stay fp32 parameters and their
+gradients are fp32.
 """
 
 from __future__ import annotations
@@ -63,7 +66,8 @@ def _weight_grad(x: Tensor, table: Tensor, g: Tensor, chunk: int = CHUNK_ROWS) -
 
 
 def _use_native(x: Tensor) -> bool:
-    return x.dtype == torch.float32 and native.usable(x)
+    """The native fp32 kernels serve ``x``: fp32, or bf16 where the AMX kernels do not (checked first)."""
+    return x.dtype in (torch.float32, torch.bfloat16) and native.usable(x)
 
 
 def _use_amx(x: Tensor, table: Tensor) -> bool:
@@ -73,19 +77,26 @@ def _use_amx(x: Tensor, table: Tensor) -> bool:
 _said_slow_bf16 = False
 
 
+def _why_not_amx(table: Tensor) -> str:
+    if native.get_lib() is None:
+        return f"no native kernels ({native.build_error() or 'disabled by MTLFW_NATIVE=0'})"
+    if table.shape[1] > 64:
+        return f"kernels of {table.shape[1]} offsets (the AMX kernels take up to 64)"
+    return "this CPU has no AMX bf16 units (or the OS refused them)"
+
+
 def _say_slow_bf16(x: Tensor, table: Tensor) -> None:
+    """Say once, on the CPU, that bf16 sparse convolutions run without the AMX kernels, and on what."""
     global _said_slow_bf16
     if _said_slow_bf16 or x.device.type != "cpu" or x.dtype != torch.bfloat16:
         return
     _said_slow_bf16 = True
-    if table.shape[1] > 64:
-        why = f"kernels of {table.shape[1]} offsets (the AMX kernels take up to 64)"
-    elif native.get_lib() is None:
-        why = f"no native kernels ({native.build_error() or 'disabled by MTLFW_NATIVE=0'})"
+    if native.get_lib() is None:
+        log.warning("bf16 sparse convolutions on the PyTorch path (index_select + bf16 matmul), slower than the "
+                    "native kernels: %s", _why_not_amx(table))
     else:
-        why = "this CPU has no AMX bf16 units (or the OS refused them)"
-    log.warning("bf16 sparse convolutions on the PyTorch path (index_select + bf16 matmul), slower than the AMX "
-                "kernels: %s", why)
+        log.warning("bf16 sparse convolutions on the native fp32 kernels (bf16 values, exact fp32 products, fp32 "
+                    "sums), at about fp32 speed rather than the AMX kernels' bf16 speed: %s", _why_not_amx(table))
 
 
 def _forward(x: Tensor, table: Tensor, w2: Tensor, shift: Tensor | None = None, relu: bool = False,
@@ -94,11 +105,13 @@ def _forward(x: Tensor, table: Tensor, w2: Tensor, shift: Tensor | None = None, 
     ``shift`` and ``relu`` are the epilogue of a folded BatchNorm (+ ReLU); ``packed``: w2 already
     packed for the AMX kernel (:func:`native.pack_weight_bf16`)."""
     w3 = w2.view(table.shape[1], x.shape[1], w2.shape[1])
-    if _use_native(x):
-        return native.gather_gemm(x, table, w3.float(), bias=shift, relu=relu)
     if _use_amx(x, table):
         return native.gather_gemm_bf16(x, table, w3, bias=shift, relu=relu, packed=packed)
     _say_slow_bf16(x, table)
+    if _use_native(x):
+        if x.dtype == torch.bfloat16:  # the AMX kernel's arithmetic on the fp32 kernel: bf16 values, fp32 sums
+            return native.gather_gemm(x.float(), table, w3.bfloat16().float(), bias=shift, relu=relu).bfloat16()
+        return native.gather_gemm(x, table, w3.float(), bias=shift, relu=relu)
     f = _gemm_rows(x, table, w2.to(x.dtype))
     if shift is not None:
         f = f + shift.to(f.dtype)
@@ -143,10 +156,10 @@ class _GatherGemm(torch.autograd.Function):
             w2t = w2.view(k, cin, cout).transpose(1, 2).reshape(k * cout, cin)
             gx = _forward(g, table_t, w2t)
         if ctx.needs_input_grad[1]:
-            if _use_native(x):
-                gw = native.gather_wgrad(x, table, g).view(k * cin, cout)
-            elif _use_amx(x, table):
+            if _use_amx(x, table):
                 gw = native.gather_wgrad_bf16(x, table, g).view(k * cin, cout)
+            elif _use_native(x):  # bf16 x and g: exact products in fp32, as the AMX kernel
+                gw = native.gather_wgrad(x.float(), table, g.float()).view(k * cin, cout)
             else:
                 gw = _weight_grad(x, table, g)
             gw = gw.to(w2.dtype)
