@@ -144,6 +144,41 @@ def test_native_kernels_equal_torch_path(cin, cout, monkeypatch):
             assert ((a - b).abs().max() / b.abs().max()).item() < 1e-5
 
 
+@pytest.mark.skipif(not native.available(), reason="native kernels unavailable")
+@pytest.mark.parametrize("n_out,k,n_in,valid", [(3 * 128 + 37, 27, 500, 0.2), (128, 5, 40, 0.9), (90, 1, 7, 1.0), (0, 27, 10, 0.5),
+                                                 (300, 27, 300, 0.0)])
+def test_plan_holds_every_pair_of_the_table_grouped_by_tile_and_offset(n_out, k, n_in, valid):
+    """The kernels' plan: group (tile, offset) lists the tile's rows with an input at that offset,
+    ascending, with that input; nothing else. Tail tiles, one offset, no rows, no pairs."""
+    g = torch.Generator().manual_seed(n_out + k)
+    table = torch.randint(0, n_in, (n_out, k), generator=g)
+    table[torch.rand(n_out, k, generator=g) >= valid] = n_in + torch.randint(0, 3, (1,), generator=g).item()  # none: >= n_in
+    p = native.plan(table, n_in)
+    tile = native.get_lib().mtlfw_tile_rows()
+    tiles = -(-n_out // tile)
+    assert p.offs.shape == (tiles * k + 1,) and p.offs[0] == 0
+    assert p.offs[-1] == int((table < n_in).sum())
+    for t in range(tiles):
+        for o in range(k):
+            s, e = int(p.offs[t * k + o]), int(p.offs[t * k + o + 1])
+            rows = torch.arange(t * tile, min((t + 1) * tile, n_out))
+            want = rows[table[rows, o] < n_in]
+            assert torch.equal(p.rows[s:e].long() + t * tile, want)
+            assert torch.equal(p.idx[s:e], table[want, o])
+
+
+@pytest.mark.skipif(not native.available(), reason="native kernels unavailable")
+def test_a_kernel_map_keeps_its_plans_and_a_plan_of_another_table_is_refused():
+    shape = (8, 20, 20)
+    idx = random_sites(600, shape, 2)
+    km = ops.build_conv_map(idx, shape, (3, 3, 3), (2, 2, 2), (1, 1, 1))
+    assert km.plan() is km.plan() and km.plan(True) is km.plan(True) and km.plan() is not km.plan(True)
+    x, w3 = torch.randn(idx.shape[0], 8), torch.randn(27, 8, 16)
+    assert torch.equal(native.gather_gemm(x, km.table, w3, plan=km.plan()), native.gather_gemm(x, km.table, w3))
+    with pytest.raises(ValueError, match="plan of a"):
+        native.gather_gemm(torch.randn(km.out_indices.shape[0], 8), km.table_t, w3, plan=km.plan())
+
+
 def test_small_sparse_network_trains_on_cpu():
     """spconv's CPU build cannot run a backward pass; ours trains."""
     g = torch.Generator().manual_seed(1)

@@ -100,18 +100,21 @@ def _say_slow_bf16(x: Tensor, table: Tensor) -> None:
 
 
 def _forward(x: Tensor, table: Tensor, w2: Tensor, shift: Tensor | None = None, relu: bool = False,
-             packed=None) -> Tensor:
+             packed=None, plan=None) -> Tensor:
     """relu?(x @ w2 + shift) through the table; w2 in any float dtype, the result in x's dtype.
     ``shift`` and ``relu`` are the epilogue of a folded BatchNorm (+ ReLU); ``packed``: w2 already
-    packed for the AMX kernel (:func:`native.pack_weight_bf16`)."""
+    packed for the AMX kernel (:func:`native.pack_weight_bf16`); ``plan``: a callable giving the
+    table's :func:`native.plan` for the fp32 kernels (a kernel map's, kept across layers), called
+    only when they run."""
     w3 = w2.view(table.shape[1], x.shape[1], w2.shape[1])
     if _use_amx(x, table):
         return native.gather_gemm_bf16(x, table, w3, bias=shift, relu=relu, packed=packed)
     _say_slow_bf16(x, table)
     if _use_native(x):
+        p = plan() if plan is not None else None
         if x.dtype == torch.bfloat16:  # the AMX kernel's arithmetic on the fp32 kernel: bf16 values, fp32 sums
-            return native.gather_gemm(x.float(), table, w3.bfloat16().float(), bias=shift, relu=relu).bfloat16()
-        return native.gather_gemm(x, table, w3.float(), bias=shift, relu=relu)
+            return native.gather_gemm(x.float(), table, w3.bfloat16().float(), bias=shift, relu=relu, plan=p).bfloat16()
+        return native.gather_gemm(x, table, w3.float(), bias=shift, relu=relu, plan=p)
     f = _gemm_rows(x, table, w2.to(x.dtype))
     if shift is not None:
         f = f + shift.to(f.dtype)
@@ -139,7 +142,7 @@ class _GatherGemm(torch.autograd.Function):
         ctx.save_for_backward(x, w2)
         ctx.kmap, ctx.transpose = kmap, transpose
         with torch.autocast(x.device.type, enabled=False):
-            return _forward(x, kmap.table_t if transpose else kmap.table, w2)
+            return _forward(x, kmap.table_t if transpose else kmap.table, w2, plan=lambda: kmap.plan(transpose))
 
     @staticmethod
     def backward(ctx: Any, g: Tensor):  # type: ignore[override]
@@ -154,12 +157,12 @@ class _GatherGemm(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             # dx[i] = sum_k g[table_t[i, k]] @ W_k^T
             w2t = w2.view(k, cin, cout).transpose(1, 2).reshape(k * cout, cin)
-            gx = _forward(g, table_t, w2t)
+            gx = _forward(g, table_t, w2t, plan=lambda: kmap.plan(not transpose))
         if ctx.needs_input_grad[1]:
             if _use_amx(x, table):
                 gw = native.gather_wgrad_bf16(x, table, g).view(k * cin, cout)
             elif _use_native(x):  # bf16 x and g: exact products in fp32, as the AMX kernel
-                gw = native.gather_wgrad(x.float(), table, g.float()).view(k * cin, cout)
+                gw = native.gather_wgrad(x.float(), table, g.float(), plan=kmap.plan(transpose)).view(k * cin, cout)
             else:
                 gw = _weight_grad(x, table, g)
             gw = gw.to(w2.dtype)
@@ -288,7 +291,8 @@ class _SparseConvBase(SparseModule):
             feats = feats.to(low)
         if bn is not None or relu:
             w2, shift, packed = self._folded(bn, feats.dtype)
-            f = _forward(feats, kmap.table_t if transpose else kmap.table, w2, shift, relu, packed)
+            f = _forward(feats, kmap.table_t if transpose else kmap.table, w2, shift, relu, packed,
+                         plan=lambda: kmap.plan(transpose))
             return SparseTensor(f, out_idx, out_shape, x.batch_size, x.indice_dict, validate=False)
         w2 = self.weight2d()
         if feats.dtype in (torch.float32, torch.float64):  # bf16/fp16 features keep fp32 weights (and gradients)

@@ -16,7 +16,7 @@ vectorised, on whatever device the indices live.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -68,12 +68,22 @@ class KernelMap:
     stride: tuple[int, int, int]
     padding: tuple[int, int, int]
     subm: bool
+    _plans: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def table_t(self) -> Tensor:
         if self._table_t is None:
             self._table_t = self.table.flip(1).contiguous()
         return self._table_t
+
+    def plan(self, transposed: bool = False) -> native.Plan:
+        """``table`` (or ``table_t``) as the native fp32 kernels read it (:func:`native.plan`),
+        built on first use and kept: every layer through this map, forward and weight gradient,
+        reads its pairs from it."""
+        if transposed not in self._plans:
+            table, n_in = (self.table_t, self.out_indices.shape[0]) if transposed else (self.table, self.in_indices.shape[0])
+            self._plans[transposed] = native.plan(table, n_in)
+        return self._plans[transposed]
 
     @property
     def num_offsets(self) -> int:

@@ -9,6 +9,7 @@
  */
 #include "parallel.h"
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 /* 16 floats (one AVX-512 register; two AVX or four NEON registers elsewhere). Written out for
@@ -24,7 +25,8 @@ static inline void st16(float *p, vf16 v) { memcpy(p, &v, sizeof v); }
 
 typedef struct {
     const float *x; int64_t n_in; int64_t cin;
-    const int64_t *table; int64_t k;
+    /* the map as a plan (see mtlfw_plan_count): pairs grouped by (tile, offset) */
+    const int64_t *poffs; const uint8_t *prows; const int64_t *pidx; int64_t k;
     const float *w; int64_t cout;
     float *out; int64_t row0, row1;
     /* weight-gradient mode */
@@ -48,6 +50,19 @@ static inline int64_t take_tile(const job_t *J) {
     return __atomic_fetch_add(J->next_tile, TILE, __ATOMIC_RELAXED);
 }
 
+/* The pairs of tile t0 / TILE at offset k, from the plan: cnt of them, their rows in the tile
+ * (ascending) and their input rows. Reading them is a contiguous copy; compacting the table's
+ * column k in place (a strided read and a branch per entry) cost half the time of a 16-channel
+ * convolution. */
+static inline int tile_pairs(const job_t *J, int64_t t0, int64_t k, int *rows, const float **xs) {
+    const int64_t s = J->poffs[(t0 / TILE) * J->k + k];
+    const int cnt = (int)(J->poffs[(t0 / TILE) * J->k + k + 1] - s);
+    const uint8_t *pr = J->prows + s;
+    const int64_t *pi = J->pidx + s;
+    for (int q = 0; q < cnt; ++q) { rows[q] = pr[q]; xs[q] = J->x + pi[q] * J->cin; }
+    return cnt;
+}
+
 /* Rows are processed in tiles of TILE. Within a tile the loop runs over kernel offsets
  * outermost, so the (C_in x OB) weight slice of one offset stays in L1 while every row of
  * the tile that has a neighbour at that offset is accumulated: the valid rows are
@@ -62,11 +77,7 @@ static void fwd_tile_##R##_##OB(const job_t *J, int64_t ob, int64_t t0, int64_t 
     const float *xs[TILE];                                                             \
     for (int64_t q = 0; q < nt * OB; ++q) buf[q] = 0.f;                                \
     for (int64_t k = 0; k < K; ++k) {                                                  \
-        int cnt = 0;                                                                   \
-        for (int64_t j = 0; j < nt; ++j) {                                             \
-            const int64_t i = J->table[(t0 + j) * K + k];                              \
-            if (i < J->n_in) { rows[cnt] = (int)j; xs[cnt] = J->x + i * cin; ++cnt; }  \
-        }                                                                              \
+        const int cnt = tile_pairs(J, t0, k, rows, xs);                                \
         if (!cnt) continue;                                                            \
         const float *wk = J->w + k * cin * cout + ob;                                  \
         int p = 0;                                                                     \
@@ -116,11 +127,7 @@ static void fwd_tile_16(const job_t *J, int64_t ob, int64_t t0, int64_t t1, floa
     const float *xs[TILE];
     for (int64_t q = 0; q < nt * 16; ++q) buf[q] = 0.f;
     for (int64_t k = 0; k < K; ++k) {
-        int cnt = 0;
-        for (int64_t j = 0; j < nt; ++j) {
-            const int64_t i = J->table[(t0 + j) * K + k];
-            if (i < J->n_in) { rows[cnt] = (int)j; xs[cnt] = J->x + i * cin; ++cnt; }
-        }
+        const int cnt = tile_pairs(J, t0, k, rows, xs);
         if (!cnt) continue;
         const float *wk = J->w + k * cin * cout + ob;
         int p = 0;
@@ -204,17 +211,14 @@ DEFINE_WBLOCK16(1)
 static void wgrad_rows(const job_t *J) {
     const int64_t cin = J->cin, cout = J->cout, K = J->k;
     const float *xs[TILE], *gs[TILE];
-    /* a static row range per thread: each thread's partial sum always covers the same rows,
-     * so the weight gradient is bitwise reproducible whatever the thread timing */
+    int rows[TILE];
+    /* a static row range per thread (whole tiles): each thread's partial sum always covers the
+     * same rows, so the weight gradient is bitwise reproducible whatever the thread timing */
     for (int64_t t0 = J->row0; t0 < J->row1; t0 += TILE) {
-        const int64_t t1 = t0 + TILE < J->row1 ? t0 + TILE : J->row1;
         for (int64_t k = 0; k < K; ++k) {
-            int cnt = 0;
-            for (int64_t j = t0; j < t1; ++j) {
-                const int64_t i = J->table[j * K + k];
-                if (i < J->n_in) { xs[cnt] = J->x + i * cin; gs[cnt] = J->g + j * cout; ++cnt; }
-            }
+            const int cnt = tile_pairs(J, t0, k, rows, xs);
             if (!cnt) continue;
+            for (int q = 0; q < cnt; ++q) gs[q] = J->g + (t0 + rows[q]) * cout;
             float *gwk = J->gw + k * cin * cout;
             int64_t ob = 0;
             for (; ob + 16 <= cout; ob += 16) {
@@ -270,17 +274,105 @@ int mtlfw_threads_used(int nthreads, int64_t n_rows) {
     return n_rows < 256 * nthreads ? 1 : nthreads;
 }
 
-void mtlfw_gather_gemm(const float *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out,
-                       int64_t k, const float *w, int64_t cout, float *out, const float *bias, int relu,
-                       int nthreads) {
-    job_t J = {x, n_in, cin, table, k, w, cout, out, 0, n_out, NULL, NULL, NULL, bias, relu};
+/* A kernel map's table (n_out, K; entries >= n_in: none) as the kernels read it, a "plan": its
+ * (output row, offset, input row) pairs grouped by tile of TILE output rows, then by offset,
+ * each group in ascending row order (the order the per-offset scan of the table gave, so every
+ * result is bit for bit the same). offs[(t * K + k)] .. offs[t * K + k + 1] is group (t, k);
+ * rows[] holds the row within the tile, idx[] the input row. Built once per map and direction
+ * and used by every convolution through it (forward, weight gradient), in two passes over the
+ * table, split over threads by tile: mtlfw_plan_count fills offs (ntiles * K + 1 entries,
+ * zeroed by the caller) and returns the number of pairs; mtlfw_plan_fill writes the pairs. */
+typedef struct {
+    const int64_t *table; int64_t n_out, K, n_in, tile0, tile1;
+    int64_t *offs; uint8_t *rows; int64_t *idx;
+} plan_job_t;
+
+static void *plan_count_thread(void *p) {
+    const plan_job_t *P = (const plan_job_t *)p;
+    for (int64_t t = P->tile0; t < P->tile1; ++t) {
+        int64_t *c = P->offs + 1 + t * P->K;
+        const int64_t j1 = (t + 1) * TILE < P->n_out ? (t + 1) * TILE : P->n_out;
+        for (int64_t j = t * TILE; j < j1; ++j)
+            for (int64_t k = 0; k < P->K; ++k) c[k] += P->table[j * P->K + k] < P->n_in;
+    }
+    return NULL;
+}
+
+/* Each tile's groups are built in a buffer of TILE slots per offset without a branch (every
+ * entry is written, the cursor advances on valid ones: an unpredictable branch per entry cost
+ * more than the writes), then copied to their place. */
+static void *plan_fill_thread(void *p) {
+    const plan_job_t *P = (const plan_job_t *)p;
+    const int64_t K = P->K > 0 ? P->K : 1;
+    int64_t *cnt = (int64_t *)malloc((size_t)K * sizeof(int64_t));
+    uint8_t *rr = (uint8_t *)malloc((size_t)K * TILE);
+    int64_t *ii = (int64_t *)malloc((size_t)K * TILE * sizeof(int64_t));
+    if (!cnt || !rr || !ii) { free(cnt); free(rr); free(ii); return (void *)1; }
+    for (int64_t t = P->tile0; t < P->tile1; ++t) {
+        memset(cnt, 0, (size_t)K * sizeof(int64_t));
+        const int64_t j0 = t * TILE, j1 = j0 + TILE < P->n_out ? j0 + TILE : P->n_out;
+        for (int64_t j = j0; j < j1; ++j) {
+            const int64_t *row = P->table + j * P->K;
+            for (int64_t k = 0; k < P->K; ++k) {
+                const int64_t i = row[k], c = cnt[k];
+                rr[k * TILE + c] = (uint8_t)(j - j0);
+                ii[k * TILE + c] = i;
+                cnt[k] = c + (i < P->n_in);
+            }
+        }
+        const int64_t *o = P->offs + t * P->K;
+        for (int64_t k = 0; k < P->K; ++k) {
+            memcpy(P->rows + o[k], rr + k * TILE, (size_t)cnt[k]);
+            memcpy(P->idx + o[k], ii + k * TILE, (size_t)cnt[k] * sizeof(int64_t));
+        }
+    }
+    free(cnt); free(rr); free(ii);
+    return NULL;
+}
+
+static int plan_run(plan_job_t *base, int nthreads, void *(*fn)(void *)) {
+    const int64_t ntiles = (base->n_out + TILE - 1) / TILE;
+    if (nthreads < 1) nthreads = 1;
+    if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
+    if (ntiles < 8 * nthreads) nthreads = 1;
+    plan_job_t jobs[MAX_THREADS];
+    for (int t = 0; t < nthreads; ++t) {
+        jobs[t] = *base;
+        jobs[t].tile0 = ntiles * t / nthreads;
+        jobs[t].tile1 = ntiles * (t + 1) / nthreads;
+    }
+    return par_run(nthreads, fn, jobs, sizeof(plan_job_t));
+}
+
+int mtlfw_tile_rows(void) { return TILE; }
+
+int64_t mtlfw_plan_count(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in, int64_t *offs, int nthreads) {
+    plan_job_t P = {table, n_out, K, n_in, 0, 0, offs, NULL, NULL};
+    plan_run(&P, nthreads, plan_count_thread);
+    const int64_t groups = (n_out + TILE - 1) / TILE * K;
+    for (int64_t q = 0; q < groups; ++q) offs[q + 1] += offs[q];
+    return offs[groups];
+}
+
+/* 0 on success, -1 when a thread's cursor buffer could not be allocated */
+int mtlfw_plan_fill(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in, const int64_t *offs, uint8_t *rows,
+                    int64_t *idx, int nthreads) {
+    plan_job_t P = {table, n_out, K, n_in, 0, 0, (int64_t *)offs, rows, idx};
+    return plan_run(&P, nthreads, plan_fill_thread) ? -1 : 0;
+}
+
+void mtlfw_gather_gemm(const float *x, int64_t n_in, int64_t cin, const int64_t *poffs, const uint8_t *prows,
+                       const int64_t *pidx, int64_t n_out, int64_t k, const float *w, int64_t cout, float *out,
+                       const float *bias, int relu, int nthreads) {
+    job_t J = {x, n_in, cin, poffs, prows, pidx, k, w, cout, out, 0, n_out, NULL, NULL, NULL, bias, relu};
     run(&J, nthreads, n_out, fwd_thread, NULL);
 }
 
 /* gw_bufs: nthreads_used * k * cin * cout floats, zeroed by the caller; the caller sums them */
-void mtlfw_gather_wgrad(const float *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out,
-                        int64_t k, const float *g, int64_t cout, float *gw_bufs, int nthreads) {
-    job_t J = {x, n_in, cin, table, k, NULL, cout, NULL, 0, n_out, g, NULL, NULL, NULL, 0};
+void mtlfw_gather_wgrad(const float *x, int64_t n_in, int64_t cin, const int64_t *poffs, const uint8_t *prows,
+                        const int64_t *pidx, int64_t n_out, int64_t k, const float *g, int64_t cout, float *gw_bufs,
+                        int nthreads) {
+    job_t J = {x, n_in, cin, poffs, prows, pidx, k, NULL, cout, NULL, 0, n_out, g, NULL, NULL, NULL, 0};
     run(&J, nthreads, n_out, wgrad_thread, gw_bufs);
 }
 
