@@ -164,7 +164,7 @@ def test_plan_holds_every_pair_of_the_table_grouped_by_tile_and_offset(n_out, k,
             rows = torch.arange(t * tile, min((t + 1) * tile, n_out))
             want = rows[table[rows, o] < n_in]
             assert torch.equal(p.rows[s:e].long() + t * tile, want)
-            assert torch.equal(p.idx[s:e], table[want, o])
+            assert torch.equal(p.idx[s:e].long(), table[want, o])
 
 
 @pytest.mark.skipif(not native.available(), reason="native kernels unavailable")

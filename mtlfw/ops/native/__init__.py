@@ -169,7 +169,8 @@ def _bias_arg(bias: torch.Tensor | None, cout: int):
 class Plan(NamedTuple):
     """A gather table as the fp32 kernels read it (:func:`plan`): its pairs grouped by tile of
     output rows and kernel offset. ``offs`` (tiles * K + 1) int64 bounds each group, ``rows``
-    uint8 the output row within its tile, ``idx`` int64 the input row."""
+    uint8 the output row within its tile, ``idx`` int32 the input row (5 bytes a pair: a fifth
+    of the table's 8 bytes an entry on a 3x3x3 map)."""
 
     offs: torch.Tensor
     rows: torch.Tensor
@@ -188,12 +189,14 @@ def plan(table: torch.Tensor, n_in: int) -> Plan:
     assert lib is not None
     table = table.contiguous()
     n_out, k = table.shape
+    if n_in >= 2**31:
+        raise ValueError(f"native kernels take fewer than 2^31 input rows, got a table over {n_in}")
     tiles = -(-n_out // lib.mtlfw_tile_rows())
     offs = torch.zeros(tiles * k + 1, dtype=torch.long)
     nt = torch.get_num_threads()
     pairs = lib.mtlfw_plan_count(_ptr(table), n_out, k, n_in, _ptr(offs), nt)
     rows = torch.empty(max(pairs, 1), dtype=torch.uint8)
-    idx = torch.empty(max(pairs, 1), dtype=torch.long)
+    idx = torch.empty(max(pairs, 1), dtype=torch.int32)
     if lib.mtlfw_plan_fill(_ptr(table), n_out, k, n_in, _ptr(offs), _ptr(rows), _ptr(idx), nt) != 0:
         raise MemoryError(f"mtlfw native plan: allocation failed for a table of shape {tuple(table.shape)}")
     return Plan(offs, rows, idx, n_out, k, n_in)

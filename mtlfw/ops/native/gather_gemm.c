@@ -26,7 +26,7 @@ static inline void st16(float *p, vf16 v) { memcpy(p, &v, sizeof v); }
 typedef struct {
     const float *x; int64_t n_in; int64_t cin;
     /* the map as a plan (see mtlfw_plan_count): pairs grouped by (tile, offset) */
-    const int64_t *poffs; const uint8_t *prows; const int64_t *pidx; int64_t k;
+    const int64_t *poffs; const uint8_t *prows; const int32_t *pidx; int64_t k;
     const float *w; int64_t cout;
     float *out; int64_t row0, row1;
     /* weight-gradient mode */
@@ -58,7 +58,7 @@ static inline int tile_pairs(const job_t *J, int64_t t0, int64_t k, int *rows, c
     const int64_t s = J->poffs[(t0 / TILE) * J->k + k];
     const int cnt = (int)(J->poffs[(t0 / TILE) * J->k + k + 1] - s);
     const uint8_t *pr = J->prows + s;
-    const int64_t *pi = J->pidx + s;
+    const int32_t *pi = J->pidx + s;
     for (int q = 0; q < cnt; ++q) { rows[q] = pr[q]; xs[q] = J->x + pi[q] * J->cin; }
     return cnt;
 }
@@ -278,13 +278,13 @@ int mtlfw_threads_used(int nthreads, int64_t n_rows) {
  * (output row, offset, input row) pairs grouped by tile of TILE output rows, then by offset,
  * each group in ascending row order (the order the per-offset scan of the table gave, so every
  * result is bit for bit the same). offs[(t * K + k)] .. offs[t * K + k + 1] is group (t, k);
- * rows[] holds the row within the tile, idx[] the input row. Built once per map and direction
+ * rows[] holds the row within the tile, idx[] the input row (int32: the caller checks n_in < 2^31). Built once per map and direction
  * and used by every convolution through it (forward, weight gradient), in two passes over the
  * table, split over threads by tile: mtlfw_plan_count fills offs (ntiles * K + 1 entries,
  * zeroed by the caller) and returns the number of pairs; mtlfw_plan_fill writes the pairs. */
 typedef struct {
     const int64_t *table; int64_t n_out, K, n_in, tile0, tile1;
-    int64_t *offs; uint8_t *rows; int64_t *idx;
+    int64_t *offs; uint8_t *rows; int32_t *idx;
 } plan_job_t;
 
 static void *plan_count_thread(void *p) {
@@ -306,7 +306,7 @@ static void *plan_fill_thread(void *p) {
     const int64_t K = P->K > 0 ? P->K : 1;
     int64_t *cnt = (int64_t *)malloc((size_t)K * sizeof(int64_t));
     uint8_t *rr = (uint8_t *)malloc((size_t)K * TILE);
-    int64_t *ii = (int64_t *)malloc((size_t)K * TILE * sizeof(int64_t));
+    int32_t *ii = (int32_t *)malloc((size_t)K * TILE * sizeof(int32_t));
     if (!cnt || !rr || !ii) { free(cnt); free(rr); free(ii); return (void *)1; }
     for (int64_t t = P->tile0; t < P->tile1; ++t) {
         memset(cnt, 0, (size_t)K * sizeof(int64_t));
@@ -316,14 +316,14 @@ static void *plan_fill_thread(void *p) {
             for (int64_t k = 0; k < P->K; ++k) {
                 const int64_t i = row[k], c = cnt[k];
                 rr[k * TILE + c] = (uint8_t)(j - j0);
-                ii[k * TILE + c] = i;
+                ii[k * TILE + c] = (int32_t)i;
                 cnt[k] = c + (i < P->n_in);
             }
         }
         const int64_t *o = P->offs + t * P->K;
         for (int64_t k = 0; k < P->K; ++k) {
             memcpy(P->rows + o[k], rr + k * TILE, (size_t)cnt[k]);
-            memcpy(P->idx + o[k], ii + k * TILE, (size_t)cnt[k] * sizeof(int64_t));
+            memcpy(P->idx + o[k], ii + k * TILE, (size_t)cnt[k] * sizeof(int32_t));
         }
     }
     free(cnt); free(rr); free(ii);
@@ -356,13 +356,13 @@ int64_t mtlfw_plan_count(const int64_t *table, int64_t n_out, int64_t K, int64_t
 
 /* 0 on success, -1 when a thread's cursor buffer could not be allocated */
 int mtlfw_plan_fill(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in, const int64_t *offs, uint8_t *rows,
-                    int64_t *idx, int nthreads) {
+                    int32_t *idx, int nthreads) {
     plan_job_t P = {table, n_out, K, n_in, 0, 0, (int64_t *)offs, rows, idx};
     return plan_run(&P, nthreads, plan_fill_thread) ? -1 : 0;
 }
 
 void mtlfw_gather_gemm(const float *x, int64_t n_in, int64_t cin, const int64_t *poffs, const uint8_t *prows,
-                       const int64_t *pidx, int64_t n_out, int64_t k, const float *w, int64_t cout, float *out,
+                       const int32_t *pidx, int64_t n_out, int64_t k, const float *w, int64_t cout, float *out,
                        const float *bias, int relu, int nthreads) {
     job_t J = {x, n_in, cin, poffs, prows, pidx, k, w, cout, out, 0, n_out, NULL, NULL, NULL, bias, relu};
     run(&J, nthreads, n_out, fwd_thread, NULL);
@@ -370,7 +370,7 @@ void mtlfw_gather_gemm(const float *x, int64_t n_in, int64_t cin, const int64_t 
 
 /* gw_bufs: nthreads_used * k * cin * cout floats, zeroed by the caller; the caller sums them */
 void mtlfw_gather_wgrad(const float *x, int64_t n_in, int64_t cin, const int64_t *poffs, const uint8_t *prows,
-                        const int64_t *pidx, int64_t n_out, int64_t k, const float *g, int64_t cout, float *gw_bufs,
+                        const int32_t *pidx, int64_t n_out, int64_t k, const float *g, int64_t cout, float *gw_bufs,
                         int nthreads) {
     job_t J = {x, n_in, cin, poffs, prows, pidx, k, NULL, cout, NULL, 0, n_out, g, NULL, NULL, NULL, 0};
     run(&J, nthreads, n_out, wgrad_thread, gw_bufs);
