@@ -2,9 +2,11 @@
  *
  * out[j, :] = sum_k sum_c X[table[j, k], c] * W[k, c, :]     (table entries >= n_in: none)
  *
- * No im2col block is materialised and only the valid (j, k) pairs cost FLOPs. Output
+ * No im2col block is materialised and only the valid (j, k) pairs cost FLOPs. The kernels
+ * read the table as a plan (mtlfw_plan_count / mtlfw_plan_fill, below): its valid pairs
+ * grouped by tile of output rows and offset, built once per kernel map and direction. Output
  * channels are processed in register blocks of 16/32/64 so the accumulators stay in
- * vector registers; rows are split over pthreads. Results equal the pure-PyTorch path
+ * vector registers; rows are split over threads. Results equal the pure-PyTorch path
  * up to float summation order.
  */
 #include "parallel.h"
@@ -65,9 +67,9 @@ static inline int tile_pairs(const job_t *J, int64_t t0, int64_t k, int *rows, c
 
 /* Rows are processed in tiles of TILE. Within a tile the loop runs over kernel offsets
  * outermost, so the (C_in x OB) weight slice of one offset stays in L1 while every row of
- * the tile that has a neighbour at that offset is accumulated: the valid rows are
- * compacted first, then handled R at a time (R accumulator rows of OB channels in vector
- * registers, one weight load serving R rows). Only valid pairs cost FLOPs. */
+ * the tile that has a neighbour at that offset is accumulated: the plan lists those rows,
+ * handled R at a time (R accumulator rows of OB channels in vector registers, one weight
+ * load serving R rows). Only valid pairs cost FLOPs. */
 #define DEFINE_BLOCK(R, OB)                                                            \
 static void fwd_tile_##R##_##OB(const job_t *J, int64_t ob, int64_t t0, int64_t t1,   \
                                  float *buf) {                                         \
@@ -168,8 +170,8 @@ static void fwd_rows(const job_t *J) {
 }
 
 /* gw[k, c, o] += X[table[j,k], c] * g[j, o]; each thread owns its own gw buffer. Same
- * tiling as the forward: per offset, the valid rows of a tile are compacted, then a
- * (CB x OB) block of gw_k stays in registers while all of them are accumulated. */
+ * tiling as the forward: per offset, the plan's rows of a tile; a (CB x OB) block of gw_k
+ * stays in registers while all of them are accumulated. */
 #define DEFINE_WBLOCK(CB, OB)                                                          \
 static void wgrad_block_##CB##_##OB(const float **xs, const float **gs, int cnt,       \
                                      float *gwk, int64_t cout, int64_t c0, int64_t ob) {\
