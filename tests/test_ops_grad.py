@@ -122,7 +122,7 @@ def test_gradcheck_all_three_convs():
 
 
 @pytest.mark.skipif(not native.available(), reason="no C compiler for the native kernels")
-@pytest.mark.parametrize("cin,cout", [(4, 16), (16, 16), (32, 16), (12, 48), (32, 64), (64, 64), (128, 64), (7, 13), (3, 100)])
+@pytest.mark.parametrize("cin,cout", [(4, 16), (16, 16), (32, 16), (12, 48), (32, 64), (64, 64), (128, 64), (200, 64), (7, 13), (3, 100)])
 def test_native_kernels_equal_torch_path(cin, cout, monkeypatch):
     shape = (12, 30, 30)
     idx = random_sites(3000, shape, 2)

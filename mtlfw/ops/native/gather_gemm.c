@@ -22,6 +22,8 @@ static inline vf16 ld16(const float *p) { vf16 v; memcpy(&v, p, sizeof v); retur
 static inline void st16(float *p, vf16 v) { memcpy(p, &v, sizeof v); }
 
 #define R64 4
+/* input channels staged at a time in the 64-channel forward block (see DEFINE_BLOCK) */
+#define CSTAGE 128
 #define R32 4
 #define R16 8
 
@@ -69,8 +71,12 @@ static inline int tile_pairs(const job_t *J, int64_t t0, int64_t k, int *rows, c
  * outermost, so the (C_in x OB) weight slice of one offset stays in L1 while every row of
  * the tile that has a neighbour at that offset is accumulated: the plan lists those rows,
  * handled R at a time (R accumulator rows of OB channels in vector registers, one weight
- * load serving R rows). Only valid pairs cost FLOPs. */
-#define DEFINE_BLOCK(R, OB)                                                            \
+ * load serving R rows). Only valid pairs cost FLOPs. STAGE: the R rows' inputs are first
+ * copied side by side (CSTAGE channels at a time), so the broadcasts read one base pointer
+ * instead of R: the 64-channel loop otherwise runs out of general registers (row pointers
+ * spilled to mask registers and the stack, 5-7 % slower); the 32-channel one is faster
+ * without (its copy costs more than it saves). */
+#define DEFINE_BLOCK(R, OB, STAGE)                                                     \
 static void fwd_tile_##R##_##OB(const job_t *J, int64_t ob, int64_t t0, int64_t t1,   \
                                  float *buf) {                                         \
     const int64_t cin = J->cin, cout = J->cout, K = J->k;                              \
@@ -91,11 +97,27 @@ static void fwd_tile_##R##_##OB(const job_t *J, int64_t ob, int64_t t0, int64_t 
             float acc[R][OB];                                                          \
             for (int r = 0; r < R; ++r)                                                \
                 for (int o = 0; o < OB; ++o) acc[r][o] = buf[rows[p + r] * OB + o];    \
-            for (int64_t c = 0; c < cin; ++c) {                                        \
-                const float *wr = wk + c * cout;                                       \
-                for (int r = 0; r < R; ++r) {                                          \
-                    const float xv = xs[p + r][c];                                     \
-                    for (int o = 0; o < OB; ++o) acc[r][o] += xv * wr[o];              \
+            if (STAGE) {                                                               \
+                for (int64_t c0 = 0; c0 < cin; c0 += CSTAGE) {                         \
+                    const int64_t cc = cin - c0 < CSTAGE ? cin - c0 : CSTAGE;          \
+                    float xst[R][CSTAGE];                                              \
+                    for (int r = 0; r < R; ++r)                                        \
+                        memcpy(xst[r], xs[p + r] + c0, sizeof(float) * cc);            \
+                    for (int64_t c = 0; c < cc; ++c) {                                 \
+                        const float *wr = wk + (c0 + c) * cout;                        \
+                        for (int r = 0; r < R; ++r) {                                  \
+                            const float xv = xst[r][c];                                \
+                            for (int o = 0; o < OB; ++o) acc[r][o] += xv * wr[o];      \
+                        }                                                              \
+                    }                                                                  \
+                }                                                                      \
+            } else {                                                                   \
+                for (int64_t c = 0; c < cin; ++c) {                                    \
+                    const float *wr = wk + c * cout;                                   \
+                    for (int r = 0; r < R; ++r) {                                      \
+                        const float xv = xs[p + r][c];                                 \
+                        for (int o = 0; o < OB; ++o) acc[r][o] += xv * wr[o];          \
+                    }                                                                  \
                 }                                                                      \
             }                                                                          \
             for (int r = 0; r < R; ++r)                                                \
@@ -115,10 +137,10 @@ static void fwd_tile_##R##_##OB(const job_t *J, int64_t ob, int64_t t0, int64_t 
     for (int64_t j = 0; j < nt; ++j)                                                   \
         epilogue(J, J->out + (t0 + j) * cout + ob, buf + j * OB, ob, OB);              \
 }
-DEFINE_BLOCK(R64, 64)
-DEFINE_BLOCK(R32, 32)
-DEFINE_BLOCK(1, 8)
-DEFINE_BLOCK(1, 1)
+DEFINE_BLOCK(R64, 64, 1)
+DEFINE_BLOCK(R32, 32, 0)
+DEFINE_BLOCK(1, 8, 0)
+DEFINE_BLOCK(1, 1, 0)
 
 /* 16 output channels: R16 rows at once in vector registers, one weight load serving R16
  * rows, R16 independent FMA chains. */
