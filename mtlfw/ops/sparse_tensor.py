@@ -8,6 +8,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from mtlfw.ops import native
+
 
 def _as_shape(spatial_shape: Sequence[int] | Tensor, name: str = "spatial_shape") -> tuple[int, int, int]:
     shape = tuple(int(s) for s in (spatial_shape.tolist() if isinstance(spatial_shape, Tensor) else spatial_shape))
@@ -24,7 +26,9 @@ def linear_keys(indices: Tensor, spatial_shape: Sequence[int]) -> Tensor:
 
 
 def keys_to_indices(keys: Tensor, spatial_shape: Sequence[int]) -> Tensor:
-    """Inverse of :func:`linear_keys`; returns int32 (N, 4) coords (batch, z, y, x)."""
+    """Inverse of :func:`linear_keys` (keys >= 0); returns int32 (N, 4) coords (batch, z, y, x)."""
+    if keys.dtype == torch.int64 and keys.dim() == 1 and native.usable(keys):
+        return native.keys_to_coords(keys, spatial_shape)
     d, h, w = spatial_shape
     x = keys % w
     r = keys // w

@@ -108,8 +108,10 @@ def _build() -> ctypes.CDLL:
     lib.mtlfw_gather_wgrad_bf16.restype = ctypes.c_int
     lib.mtlfw_conv_table_bitmap.argtypes = [p, i64, i64, p, p, p, p, p, p, ctypes.c_int]
     lib.mtlfw_conv_table_bitmap.restype = i64
-    lib.mtlfw_conv_fill.argtypes = [p, i64, i64, i64, p]
+    lib.mtlfw_conv_fill.argtypes = [p, i64, i64, i64, p, ctypes.c_int]
     lib.mtlfw_conv_fill.restype = None
+    lib.mtlfw_keys_to_coords.argtypes = [p, i64, i64, i64, i64, p]
+    lib.mtlfw_keys_to_coords.restype = None
     lib.mtlfw_subm_table.argtypes = [p, i64, p, p, p, p, ctypes.c_int]
     lib.mtlfw_subm_table.restype = ctypes.c_int
     lib.mtlfw_conv_table.argtypes = [p, i64, p, p, p, p, p, p, p]
@@ -343,6 +345,18 @@ def subm_table(indices: torch.Tensor, spatial_shape, kernel_size) -> torch.Tenso
 BITMAP_MAX_CELLS = 1 << 33
 
 
+def keys_to_coords(keys: torch.Tensor, spatial_shape) -> torch.Tensor:
+    """(M, 4) int32 (batch, z, y, x) of non-negative int64 row-major keys on ``spatial_shape``
+    (D, H, W): :func:`mtlfw.ops.sparse_tensor.keys_to_indices` in one pass instead of seven."""
+    lib = get_lib()
+    assert lib is not None
+    keys = keys.contiguous()
+    out = torch.empty(keys.shape[0], 4, dtype=torch.int32)
+    d, h, w = (int(v) for v in spatial_shape)
+    lib.mtlfw_keys_to_coords(_ptr(keys), keys.shape[0], d, h, w, _ptr(out))
+    return out
+
+
 def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, stride, padding):
     """Strided-conv tables: (table (M, K), table_t (N, K), sorted output keys (M,)), with
     outputs numbered in key order. Built with a bitmap over the output grid (outputs ranked
@@ -363,7 +377,7 @@ def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, str
                                          torch.get_num_threads())
         if m >= 0:
             table = torch.empty(m, k, dtype=torch.long)
-            lib.mtlfw_conv_fill(_ptr(table_t), n, k, m, _ptr(table))
+            lib.mtlfw_conv_fill(_ptr(table_t), n, k, m, _ptr(table), torch.get_num_threads())
             return table, table_t, keys[:m].clone()
     args = [_i64(spatial_shape), _i64(out_shape), _i64(kernel_size), _i64(stride), _i64(padding)]
     m = lib.mtlfw_conv_table(_ptr(coords), n, *(_ptr(a) for a in args), _ptr(table_t), _ptr(keys))

@@ -201,7 +201,7 @@ int64_t mtlfw_conv_table(const int32_t *coords, int64_t n, const int64_t *in_sha
     return m;
 }
 
-void mtlfw_conv_fill(const int64_t *table_t, int64_t n, int64_t K, int64_t m, int64_t *table);
+void mtlfw_conv_fill(const int64_t *table_t, int64_t n, int64_t K, int64_t m, int64_t *table, int nthreads);
 
 /* After mtlfw_conv_table and sorting its keys: rank[id] = position of output id in key
  * order. Rewrites table_t in place (ids -> ranks, -1 -> m) and fills table (m, K) with the
@@ -209,7 +209,7 @@ void mtlfw_conv_fill(const int64_t *table_t, int64_t n, int64_t K, int64_t m, in
 void mtlfw_conv_finish(int64_t *table_t, int64_t n, int64_t K, const int64_t *rank, int64_t m,
                        int64_t *table) {
     for (int64_t q = 0; q < n * K; ++q) table_t[q] = table_t[q] < 0 ? m : rank[table_t[q]];
-    mtlfw_conv_fill(table_t, n, K, m, table);
+    mtlfw_conv_fill(table_t, n, K, m, table, 1);
 }
 
 /* Strided conv map without a hash table or a sort: a bitmap over the output grid
@@ -228,12 +228,14 @@ typedef struct {
 } bm_job_t;
 
 /* out coordinate along one axis of each of the k taps for input coordinate c (-1: none):
- * o = (c + pad - a) / stride where that divides exactly and lands inside [0, size) */
+ * o = (c + pad - a) / stride where that divides exactly and lands inside [0, size). One
+ * division per axis and row: (q, r) = divmod(c + pad, stride) is walked down tap by tap (a
+ * division per tap was 40 % of the map's marking pass). */
 static inline void bm_axis(int64_t c, int64_t pad, int64_t stride, int64_t size, int64_t k, int64_t *o) {
-    for (int64_t a = 0; a < k; ++a) {
-        const int64_t v = c + pad - a;
-        const int64_t q = v >= 0 ? v / stride : -1;
-        o[a] = v >= 0 && q * stride == v && q < size ? q : -1;
+    int64_t v = c + pad, q = v >= 0 ? v / stride : 0, r = v - q * stride;
+    for (int64_t a = 0; a < k; ++a, --v) {
+        o[a] = v >= 0 && r == 0 && q < size ? q : -1;
+        if (--r < 0) { r += stride; --q; }
     }
 }
 
@@ -312,12 +314,47 @@ int64_t mtlfw_conv_table_bitmap(const int32_t *coords, int64_t n, int64_t batch_
     return m;
 }
 
-/* table (m, K): the input row per (output, offset), n = none, from a ranked table_t. */
-void mtlfw_conv_fill(const int64_t *table_t, int64_t n, int64_t K, int64_t m, int64_t *table) {
-    for (int64_t q = 0; q < m * K; ++q) table[q] = n;
-    for (int64_t i = 0; i < n; ++i)
-        for (int64_t k = 0; k < K; ++k) {
-            const int64_t r = table_t[i * K + k];
-            if (r < m) table[r * K + k] = i;
+/* table (m, K): the input row per (output, offset), n = none, from a ranked table_t; split
+ * over threads in two passes (the none-fill by output rows, then the scatter by input rows:
+ * every (output, offset) slot is written by one input at most, so no two threads meet). */
+typedef struct { const int64_t *table_t; int64_t n, K, m; int64_t *table; int64_t a0, a1; int phase; } fill_job_t;
+
+static void *fill_thread(void *p) {
+    const fill_job_t *F = (const fill_job_t *)p;
+    if (F->phase == 0) {
+        for (int64_t q = F->a0 * F->K; q < F->a1 * F->K; ++q) F->table[q] = F->n;
+        return NULL;
+    }
+    for (int64_t i = F->a0; i < F->a1; ++i)
+        for (int64_t k = 0; k < F->K; ++k) {
+            const int64_t r = F->table_t[i * F->K + k];
+            if (r < F->m) F->table[r * F->K + k] = i;
         }
+    return NULL;
+}
+
+void mtlfw_conv_fill(const int64_t *table_t, int64_t n, int64_t K, int64_t m, int64_t *table, int nthreads) {
+    if (nthreads < 1) nthreads = 1;
+    if (nthreads > 64) nthreads = 64;
+    if (n < 4096) nthreads = 1;
+    fill_job_t jobs[64];
+    for (int phase = 0; phase < 2; ++phase) {
+        const int64_t rows = phase == 0 ? m : n;
+        for (int t = 0; t < nthreads; ++t) {
+            fill_job_t F = {table_t, n, K, m, table, rows * t / nthreads, rows * (t + 1) / nthreads, phase};
+            jobs[t] = F;
+        }
+        par_run(nthreads, fill_thread, jobs, sizeof(fill_job_t));
+    }
+}
+
+/* (batch, z, y, x) int32 rows of row-major keys on a (batch, D, H, W) grid (keys >= 0) */
+void mtlfw_keys_to_coords(const int64_t *keys, int64_t m, int64_t D, int64_t H, int64_t W, int32_t *out) {
+    for (int64_t q = 0; q < m; ++q) {
+        int64_t r = keys[q];
+        const int64_t x = r % W; r /= W;
+        const int64_t y = r % H; r /= H;
+        const int64_t z = r % D;
+        out[4 * q] = (int32_t)(r / D); out[4 * q + 1] = (int32_t)z; out[4 * q + 2] = (int32_t)y; out[4 * q + 3] = (int32_t)x;
+    }
 }
