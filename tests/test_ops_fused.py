@@ -80,7 +80,8 @@ def test_a_changed_weight_or_running_statistic_refolds(trained_unet):
 
 
 @pytest.mark.parametrize("ks,stride,pad", [((3, 3, 3), (2, 2, 2), (1, 1, 1)), ((3, 1, 1), (2, 1, 1), (0, 0, 0)),
-                                           ((2, 2, 2), (2, 2, 2), (0, 0, 0)), ((3, 3, 3), (1, 2, 2), (0, 1, 1))])
+                                           ((2, 2, 2), (2, 2, 2), (0, 0, 0)), ((3, 3, 3), (1, 2, 2), (0, 1, 1)),
+                                           ((5, 3, 4), (3, 1, 2), (2, 0, 3))])
 def test_bitmap_strided_map_equals_the_hash_and_the_torch_builders(ks, stride, pad, monkeypatch):
     if not native.available():
         pytest.skip("no native kernels")
