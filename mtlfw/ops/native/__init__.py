@@ -171,8 +171,9 @@ def _bias_arg(bias: torch.Tensor | None, cout: int):
 class Plan(NamedTuple):
     """A gather table as the fp32 kernels read it (:func:`plan`): its pairs grouped by tile of
     output rows and kernel offset. ``offs`` (tiles * K + 1) int64 bounds each group, ``rows``
-    uint8 the output row within its tile, ``idx`` int32 the input row (5 bytes a pair: a fifth
-    of the table's 8 bytes an entry on a 3x3x3 map)."""
+    uint8 the output row within its tile, ``idx`` int32 the input row: 5 bytes a valid pair,
+    where the table holds 8 for every (row, offset), valid or not (on the paper config's
+    first 3x3x3 map, 5.7 pairs a row: 28 bytes a row against 216)."""
 
     offs: torch.Tensor
     rows: torch.Tensor
@@ -184,7 +185,7 @@ class Plan(NamedTuple):
 
 def plan(table: torch.Tensor, n_in: int) -> Plan:
     """The plan of a (N_out, K) int64 gather table whose entries >= ``n_in`` mean none. Built in
-    two threaded passes over the table (a few ms for a 30k-row, 27-offset map); a kernel map
+    two threaded passes over the table (about 1 ms for a 30k-row 3x3x3 map on 2 threads); a kernel map
     keeps its plans, so every convolution through the map reads the pairs without rescanning
     the table."""
     lib = get_lib()

@@ -302,10 +302,11 @@ int mtlfw_threads_used(int nthreads, int64_t n_rows) {
  * (output row, offset, input row) pairs grouped by tile of TILE output rows, then by offset,
  * each group in ascending row order (the order the per-offset scan of the table gave, so every
  * result is bit for bit the same). offs[(t * K + k)] .. offs[t * K + k + 1] is group (t, k);
- * rows[] holds the row within the tile, idx[] the input row (int32: the caller checks n_in < 2^31). Built once per map and direction
- * and used by every convolution through it (forward, weight gradient), in two passes over the
- * table, split over threads by tile: mtlfw_plan_count fills offs (ntiles * K + 1 entries,
- * zeroed by the caller) and returns the number of pairs; mtlfw_plan_fill writes the pairs. */
+ * rows[] holds the row within the tile, idx[] the input row (int32: the caller checks that
+ * n_in < 2^31). Built once per map and direction and used by every convolution through it
+ * (forward, weight gradient), in two passes over the table, split over threads by tile:
+ * mtlfw_plan_count fills offs (ntiles * K + 1 entries, zeroed by the caller) and returns the
+ * number of pairs; mtlfw_plan_fill writes the pairs. */
 typedef struct {
     const int64_t *table; int64_t n_out, K, n_in, tile0, tile1;
     int64_t *offs; uint8_t *rows; int32_t *idx;
@@ -378,7 +379,7 @@ int64_t mtlfw_plan_count(const int64_t *table, int64_t n_out, int64_t K, int64_t
     return offs[groups];
 }
 
-/* 0 on success, -1 when a thread's cursor buffer could not be allocated */
+/* 0 on success, -1 when a thread's tile buffers could not be allocated */
 int mtlfw_plan_fill(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in, const int64_t *offs, uint8_t *rows,
                     int32_t *idx, int nthreads) {
     plan_job_t P = {table, n_out, K, n_in, 0, 0, (int64_t *)offs, rows, idx};
