@@ -83,17 +83,23 @@ def test_bf16_sparse_convs_match_fp64_within_the_bf16_tolerance(path):
     assert _rel(out, ref_out) > 1e-4
 
 
-@needs_amx
-@pytest.mark.parametrize("cin,cout,k", [(4, 16, 3), (16, 16, 3), (32, 64, 3), (64, 64, 3), (64, 128, 3), (16, 24, 1), (8, 8, (3, 1, 1))])
-def test_amx_kernels_equal_the_torch_bf16_path(cin, cout, k):
-    """Same bf16 inputs, fp32 sums in both: the results differ by the order of the fp32 sums only."""
+def _layer_case(cin, cout, k):
+    """bf16 features on 2500 random sites, their submanifold map and a (K*C_in, C_out) weight."""
     shape = (10, 30, 30)
     idx = random_sites(2500, shape, 2, torch.Generator().manual_seed(3))
     x = torch.randn(idx.shape[0], cin, generator=torch.Generator().manual_seed(4)).bfloat16()
     layer = ops.SubMConv3d(cin, cout, k, bias=False)
     km = ops.build_subm_map(idx, shape, layer.kernel_size)
     w2 = layer.weight2d().detach()
-    g = torch.randn(idx.shape[0], cout, generator=torch.Generator().manual_seed(5)).bfloat16()
+    return x, km, w2
+
+
+@needs_amx
+@pytest.mark.parametrize("cin,cout,k", [(4, 16, 3), (16, 16, 3), (32, 64, 3), (64, 64, 3), (64, 128, 3), (16, 24, 1), (8, 8, (3, 1, 1))])
+def test_amx_kernels_equal_the_torch_bf16_path(cin, cout, k):
+    """Same bf16 inputs, fp32 sums in both: the results differ by the order of the fp32 sums only."""
+    x, km, w2 = _layer_case(cin, cout, k)
+    g = torch.randn(x.shape[0], cout, generator=torch.Generator().manual_seed(5)).bfloat16()
     amx = native.gather_gemm_bf16(x, km.table, w2.view(-1, cin, cout), torch.float32)
     ref = conv_mod._gemm_rows(x.float(), km.table, w2.bfloat16().float())
     assert _rel(amx, ref) < 1e-5
@@ -110,14 +116,9 @@ def test_amx_kernels_equal_the_torch_bf16_path(cin, cout, k):
 def test_bf16_without_amx_is_the_amx_arithmetic_on_the_fp32_kernels(cin, cout, k):
     """No AMX: bf16 values, bf16-rounded weights, exact fp32 products and fp32 sums, as the torch bf16
     path reads them (up to the order of the sums); the forward rounded once to bf16."""
-    shape = (10, 30, 30)
-    idx = random_sites(2500, shape, 2, torch.Generator().manual_seed(3))
-    x = torch.randn(idx.shape[0], cin, generator=torch.Generator().manual_seed(4)).bfloat16()
-    layer = ops.SubMConv3d(cin, cout, k, bias=False)
-    km = ops.build_subm_map(idx, shape, layer.kernel_size)
-    w2 = layer.weight2d().detach()
+    x, km, w2 = _layer_case(cin, cout, k)
     shift = torch.randn(cout, generator=torch.Generator().manual_seed(6))
-    g = torch.randn(idx.shape[0], cout, generator=torch.Generator().manual_seed(5)).bfloat16()
+    g = torch.randn(x.shape[0], cout, generator=torch.Generator().manual_seed(5)).bfloat16()
     ref = torch.relu(conv_mod._gemm_rows(x.float(), km.table, w2.bfloat16().float()) + shift)
     with _without_amx():
         out = conv_mod._forward(x, km.table, w2, shift, True)
