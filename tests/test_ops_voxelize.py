@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from mtlfw.ops import Voxelizer
+from mtlfw.ops import Voxelizer, native
 
 RANGE = (0.0, -2.0, -1.0, 4.0, 2.0, 1.0)
 
@@ -79,6 +79,28 @@ def test_caps_are_deterministic_and_documented_rule():
     assert torch.equal(vox(pts).point2voxel, v.point2voxel)
 
 
+@pytest.mark.skipif(not native.available(), reason="native kernels unavailable")
+@pytest.mark.parametrize("voxel_size,max_voxels,max_points", [((0.25, 0.25, 0.25), None, None), ((0.1, 0.1, 0.1), 700, 2),
+                                                              ((0.5, 0.5, 2.0), 40, 5), ((0.05, 0.05, 0.05), None, 1)])
+def test_native_voxelizer_equals_the_torch_path_bit_for_bit(voxel_size, max_voxels, max_points, monkeypatch):
+    """Three frames interleaved, five channels, points on cell boundaries and on the range's
+    edges, NaN, +-inf and far points: every output equal with torch.equal."""
+    g = torch.Generator().manual_seed(7)
+    pts = torch.rand(6000, 5, generator=g) * torch.tensor([5.0, 5.0, 3.0, 1.0, 1.0]) - torch.tensor([0.5, 2.5, 1.5, 0, 0])
+    pts[:300, :3] = torch.round(pts[:300, :3] / 0.25) * 0.25  # on cell boundaries
+    pts[300:320, 0], pts[320:340, 0] = RANGE[0], RANGE[3]  # on the range's edges (min in, max out)
+    pts[::97, 0], pts[::89, 1], pts[::83, 2], pts[::79, 0] = float("nan"), float("inf"), -float("inf"), 1e30
+    bidx = torch.randint(0, 3, (pts.shape[0],), generator=g)
+    vox = Voxelizer(voxel_size, RANGE, max_voxels=max_voxels, max_points_per_voxel=max_points)
+    fast = vox(pts, bidx)
+    monkeypatch.setattr(native, "usable", lambda *t: False)
+    ref = vox(pts, bidx)
+    for a, b in [(fast.features, ref.features), (fast.coords, ref.coords), (fast.num_points, ref.num_points),
+                 (fast.point2voxel, ref.point2voxel)]:
+        assert a.dtype == b.dtype and torch.equal(a, b)
+    assert ref.coords.shape[0] > 10 and (ref.point2voxel == -1).any()
+
+
 def test_bad_input_errors():
     with pytest.raises(ValueError, match="max_voxels must be a positive count"):
         Voxelizer([0.1] * 3, RANGE, max_voxels=0)
@@ -91,6 +113,8 @@ def test_bad_input_errors():
         vox(torch.zeros(5, 2))
     with pytest.raises(ValueError, match="points must be a float"):
         vox(torch.zeros(5, 3, dtype=torch.int64))
+    with pytest.raises(ValueError, match="batch_idx must be >= 0, got a minimum of -1"):
+        vox(torch.zeros(3, 3), torch.tensor([0, -1, 0]))
 
 
 def test_empty_and_all_outside():

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mtlfw.ops import native
 from mtlfw.ops.sparse_tensor import SparseTensor, keys_to_indices
 
 
@@ -113,10 +114,18 @@ class Voxelizer:
                 if batch_idx.shape != (points.shape[0],):
                     raise ValueError(f"Voxelizer: batch_idx must be ({points.shape[0]},), got {tuple(batch_idx.shape)}")
                 batch_idx = batch_idx.long()
+                if batch_idx.numel() and int(batch_idx.min()) < 0:
+                    raise ValueError(f"Voxelizer: batch_idx must be >= 0, got a minimum of {int(batch_idx.min())}")
                 batch_size = int(batch_idx.max()) + 1 if batch_idx.numel() else 1
         return self._voxelize(points, batch_idx, batch_size)
 
     def _voxelize(self, points: Tensor, batch_idx: Tensor, batch_size: int) -> Voxels:
+        if points.dtype == torch.float32 and native.usable(points, batch_idx):
+            feats, vkeys, counts, point2voxel = native.voxelize(
+                points, batch_idx, batch_size, self.point_cloud_range, self.voxel_size, self.grid_size,
+                self.max_points_per_voxel, self.max_voxels)
+            return Voxels(feats, keys_to_indices(vkeys, self.spatial_shape), counts, point2voxel, self.spatial_shape,
+                          batch_size)
         device = points.device
         n = points.shape[0]
         d, h, w = self.spatial_shape

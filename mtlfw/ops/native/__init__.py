@@ -112,6 +112,8 @@ def _build() -> ctypes.CDLL:
     lib.mtlfw_conv_fill.restype = None
     lib.mtlfw_keys_to_coords.argtypes = [p, i64, i64, i64, i64, p]
     lib.mtlfw_keys_to_coords.restype = None
+    lib.mtlfw_voxelize.argtypes = [p, i64, i64, p, p, p, p, i64, i64, i64, p, p, p, p]
+    lib.mtlfw_voxelize.restype = i64
     lib.mtlfw_subm_table.argtypes = [p, i64, p, p, p, p, ctypes.c_int]
     lib.mtlfw_subm_table.restype = ctypes.c_int
     lib.mtlfw_conv_table.argtypes = [p, i64, p, p, p, p, p, p, p]
@@ -356,6 +358,30 @@ def keys_to_coords(keys: torch.Tensor, spatial_shape) -> torch.Tensor:
     d, h, w = (int(v) for v in spatial_shape)
     lib.mtlfw_keys_to_coords(_ptr(keys), keys.shape[0], d, h, w, _ptr(out))
     return out
+
+
+def voxelize(points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int, point_cloud_range, voxel_size, grid_size,
+             max_points_per_voxel: int | None, max_voxels: int | None):
+    """The native form of :class:`mtlfw.ops.Voxelizer`'s rule for float32 CPU points (N, C) with
+    int64 ``batch_idx``: (features (V, C), keys (V,) sorted, counts (V,) int32, point2voxel (N,)),
+    equal to the torch path's bit for bit (one pass with a hash table, no sort of the points)."""
+    lib = get_lib()
+    assert lib is not None
+    pts = points.contiguous()
+    bidx = batch_idx.contiguous()
+    n, c = pts.shape
+    lo = torch.tensor(point_cloud_range[:3], dtype=torch.float32)
+    vs = torch.tensor(voxel_size, dtype=torch.float32)
+    grid = _i64(grid_size)  # held here: the call reads it through a raw pointer
+    keys = torch.empty(max(n, 1), dtype=torch.long)
+    feats = torch.empty(max(n, 1), c, dtype=torch.float32)
+    counts = torch.empty(max(n, 1), dtype=torch.int32)
+    p2v = torch.empty(n, dtype=torch.long)
+    m = lib.mtlfw_voxelize(_ptr(pts), n, c, _ptr(bidx), _ptr(lo), _ptr(vs), _ptr(grid), batch_size,
+                           max_points_per_voxel or 0, max_voxels or 0, _ptr(keys), _ptr(feats), _ptr(counts), _ptr(p2v))
+    if m < 0:
+        raise MemoryError(f"mtlfw native voxelize: allocation failed for {n} points")
+    return feats[:m].clone(), keys[:m].clone(), counts[:m].clone(), p2v
 
 
 def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, stride, padding):

@@ -5,6 +5,7 @@
  * (dz, dy, dx) order, "none" written as the caller's sentinel.
  */
 #include "parallel.h"
+#include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -357,4 +358,96 @@ void mtlfw_keys_to_coords(const int64_t *keys, int64_t m, int64_t D, int64_t H, 
         const int64_t z = r % D;
         out[4 * q] = (int32_t)(r / D); out[4 * q + 1] = (int32_t)z; out[4 * q + 2] = (int32_t)y; out[4 * q + 3] = (int32_t)x;
     }
+}
+
+/* Mean voxelization, bit for bit the rule of mtlfw/ops/voxelize.py's torch path, in one pass
+ * over the points with a hash table instead of a sort of all of them. A point is in range when
+ * floor((p - lo) / vs) (float32, as torch computes it) lies in [0, grid) on every axis, its
+ * key ((b * D + z) * H + y) * W + x. Voxels are created in input order; with max_vox > 0 a
+ * frame's voxels after its first max_vox are dropped (the cells whose first point comes
+ * earliest are kept), with max_pts > 0 a voxel's points after its first max_pts are. Kept
+ * voxels are numbered in key order (an LSD radix sort of their keys); features are the
+ * float32 sums of their points in input order divided by the count, as torch's index_add_
+ * and division give them. Outputs (capacity n rows each): keys_out, feats (n x C), counts,
+ * p2v (n: the voxel row of each point or -1). Returns the voxel count, or -1 when memory
+ * could not be allocated. */
+static void radix_sort_pairs(int64_t *key, int64_t *val, int64_t *tk, int64_t *tv, int64_t m, int64_t maxkey) {
+    size_t cnt[65536];
+    for (int shift = 0; shift < 63 && (maxkey >> shift) > 0; shift += 16) {
+        memset(cnt, 0, sizeof cnt);
+        for (int64_t q = 0; q < m; ++q) ++cnt[(key[q] >> shift) & 0xffff];
+        size_t sum = 0;
+        for (int d = 0; d < 65536; ++d) { const size_t c = cnt[d]; cnt[d] = sum; sum += c; }
+        for (int64_t q = 0; q < m; ++q) {
+            const size_t o = cnt[(key[q] >> shift) & 0xffff]++;
+            tk[o] = key[q]; tv[o] = val[q];
+        }
+        memcpy(key, tk, (size_t)m * sizeof(int64_t));
+        memcpy(val, tv, (size_t)m * sizeof(int64_t));
+    }
+}
+
+int64_t mtlfw_voxelize(const float *pts, int64_t n, int64_t C, const int64_t *bidx, const float *lo, const float *vs,
+                       const int64_t *grid /* x, y, z cells */, int64_t B, int64_t max_pts, int64_t max_vox,
+                       int64_t *keys_out, float *feats, int32_t *counts_out, int64_t *p2v) {
+    const int64_t W = grid[0], H = grid[1], D = grid[2];
+    hmap_t h;
+    if (hmap_init(&h, n + 16)) return -1;
+    int64_t *vkey = (int64_t *)malloc((size_t)(n + 1) * sizeof(int64_t));
+    int64_t *vcnt = (int64_t *)calloc((size_t)(n + 1), sizeof(int64_t));
+    int64_t *fcnt = (int64_t *)calloc((size_t)(B + 1), sizeof(int64_t));
+    int64_t *tk = (int64_t *)malloc((size_t)(n + 1) * sizeof(int64_t));
+    int64_t *tv = (int64_t *)malloc((size_t)(n + 1) * sizeof(int64_t));
+    int64_t *rank = (int64_t *)malloc((size_t)(n + 1) * sizeof(int64_t));
+    int64_t *kv = (int64_t *)malloc((size_t)(n + 1) * sizeof(int64_t));
+    if (!vkey || !vcnt || !fcnt || !tk || !tv || !rank || !kv) {
+        hmap_free(&h); free(vkey); free(vcnt); free(fcnt); free(tk); free(tv); free(rank); free(kv);
+        return -1;
+    }
+    int64_t nv = 0;
+    for (int64_t i = 0; i < n; ++i) {
+        const float *p = pts + i * C;
+        const float fx = floorf((p[0] - lo[0]) / vs[0]), fy = floorf((p[1] - lo[1]) / vs[1]);
+        const float fz = floorf((p[2] - lo[2]) / vs[2]);
+        const int64_t b = bidx[i];
+        /* NaN fails every comparison; +-inf fails the bounds */
+        if (!(fx >= 0.f && fx < (float)W && fy >= 0.f && fy < (float)H && fz >= 0.f && fz < (float)D) ||
+            b < 0 || b >= B) { p2v[i] = -1; continue; }
+        const int64_t key = ((b * D + (int64_t)fz) * H + (int64_t)fy) * W + (int64_t)fx;
+        const int64_t before = nv;
+        const int64_t v = hmap_get_or_add(&h, key, &nv);
+        if (v < 0) { nv = -1; break; }
+        if (nv != before) {  /* a new cell: kept while its frame has room */
+            vkey[v] = key;
+            if (max_vox > 0 && fcnt[b] >= max_vox) vcnt[v] = -1;
+            else ++fcnt[b];
+        }
+        if (vcnt[v] < 0 || (max_pts > 0 && vcnt[v] >= max_pts)) { p2v[i] = -1; continue; }
+        ++vcnt[v];
+        p2v[i] = v;
+    }
+    int64_t m = 0;
+    if (nv >= 0) {
+        for (int64_t v = 0; v < nv; ++v)
+            if (vcnt[v] >= 0) { keys_out[m] = vkey[v]; kv[m] = v; ++m; }
+        radix_sort_pairs(keys_out, kv, tk, tv, m, B * D * H * W);
+        for (int64_t q = 0; q < m; ++q) rank[kv[q]] = q;
+        memset(feats, 0, (size_t)(m * C) * sizeof(float));
+        memset(counts_out, 0, (size_t)m * sizeof(int32_t));
+        for (int64_t i = 0; i < n; ++i) {
+            if (p2v[i] < 0) continue;
+            const int64_t o = rank[p2v[i]];
+            p2v[i] = o;
+            float *f = feats + o * C;
+            const float *p = pts + i * C;
+            for (int64_t c = 0; c < C; ++c) f[c] += p[c];
+            ++counts_out[o];
+        }
+        for (int64_t o = 0; o < m; ++o) {
+            const float cnt = (float)counts_out[o];
+            for (int64_t c = 0; c < C; ++c) feats[o * C + c] /= cnt;
+        }
+    }
+    hmap_free(&h); free(vkey); free(vcnt); free(fcnt); free(tk); free(tv); free(rank); free(kv);
+    return nv < 0 ? -1 : m;
 }
