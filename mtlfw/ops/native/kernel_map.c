@@ -371,10 +371,10 @@ void mtlfw_keys_to_coords(const int64_t *keys, int64_t m, int64_t D, int64_t H, 
  * and division give them. Outputs (capacity n rows each): keys_out, feats (n x C), counts,
  * p2v (n: the voxel row of each point or -1). Returns the voxel count, or -1 when memory
  * could not be allocated. */
-static void radix_sort_pairs(int64_t *key, int64_t *val, int64_t *tk, int64_t *tv, int64_t m, int64_t maxkey) {
-    size_t cnt[65536];
+/* cnt: 65536 counters of the caller's (not on the stack: the caller may be a thread with a small one) */
+static void radix_sort_pairs(int64_t *key, int64_t *val, int64_t *tk, int64_t *tv, int64_t m, int64_t maxkey, size_t *cnt) {
     for (int shift = 0; shift < 63 && (maxkey >> shift) > 0; shift += 16) {
-        memset(cnt, 0, sizeof cnt);
+        memset(cnt, 0, 65536 * sizeof(size_t));
         for (int64_t q = 0; q < m; ++q) ++cnt[(key[q] >> shift) & 0xffff];
         size_t sum = 0;
         for (int d = 0; d < 65536; ++d) { const size_t c = cnt[d]; cnt[d] = sum; sum += c; }
@@ -400,8 +400,9 @@ int64_t mtlfw_voxelize(const float *pts, int64_t n, int64_t C, const int64_t *bi
     int64_t *tv = (int64_t *)malloc((size_t)(n + 1) * sizeof(int64_t));
     int64_t *rank = (int64_t *)malloc((size_t)(n + 1) * sizeof(int64_t));
     int64_t *kv = (int64_t *)malloc((size_t)(n + 1) * sizeof(int64_t));
-    if (!vkey || !vcnt || !fcnt || !tk || !tv || !rank || !kv) {
-        hmap_free(&h); free(vkey); free(vcnt); free(fcnt); free(tk); free(tv); free(rank); free(kv);
+    size_t *digits = (size_t *)malloc(65536 * sizeof(size_t));
+    if (!vkey || !vcnt || !fcnt || !tk || !tv || !rank || !kv || !digits) {
+        hmap_free(&h); free(vkey); free(vcnt); free(fcnt); free(tk); free(tv); free(rank); free(kv); free(digits);
         return -1;
     }
     int64_t nv = 0;
@@ -430,7 +431,7 @@ int64_t mtlfw_voxelize(const float *pts, int64_t n, int64_t C, const int64_t *bi
     if (nv >= 0) {
         for (int64_t v = 0; v < nv; ++v)
             if (vcnt[v] >= 0) { keys_out[m] = vkey[v]; kv[m] = v; ++m; }
-        radix_sort_pairs(keys_out, kv, tk, tv, m, B * D * H * W);
+        radix_sort_pairs(keys_out, kv, tk, tv, m, B * D * H * W, digits);
         for (int64_t q = 0; q < m; ++q) rank[kv[q]] = q;
         memset(feats, 0, (size_t)(m * C) * sizeof(float));
         memset(counts_out, 0, (size_t)m * sizeof(int32_t));
@@ -448,6 +449,6 @@ int64_t mtlfw_voxelize(const float *pts, int64_t n, int64_t C, const int64_t *bi
             for (int64_t c = 0; c < C; ++c) feats[o * C + c] /= cnt;
         }
     }
-    hmap_free(&h); free(vkey); free(vcnt); free(fcnt); free(tk); free(tv); free(rank); free(kv);
+    hmap_free(&h); free(vkey); free(vcnt); free(fcnt); free(tk); free(tv); free(rank); free(kv); free(digits);
     return nv < 0 ? -1 : m;
 }
