@@ -70,13 +70,12 @@ class PolygonGrid:
         if not self.polygons:
             self.origin, self.cell, self.state = np.zeros(2), float(cell), np.zeros((1, 1), dtype=np.int8)
             return
-        verts = np.concatenate(self.polygons)
-        lo, hi = verts.min(0), verts.max(0)
+        a = np.concatenate(self.polygons)  # every edge's start vertex; b below, its end
+        lo, hi = a.min(0), a.max(0)
         cell = max(float(cell), float((hi - lo).max()) / (max_cells - 1))
         shape = np.floor((hi - lo) / cell).astype(np.int64) + 1
         self.origin, self.cell = lo, cell
         # cells an edge touches: 2 (the exact test); the others: their centre's answer (0 / 1)
-        a = np.concatenate(self.polygons)
         b = np.concatenate([np.roll(p, -1, axis=0) for p in self.polygons])
         pieces = np.maximum(np.ceil(np.linalg.norm(b - a, axis=1) / cell).astype(np.int64), 1)
         edge = np.repeat(np.arange(a.shape[0]), pieces)
