@@ -86,9 +86,9 @@ def _build() -> ctypes.CDLL:
             os.replace(tmp_so, out)  # atomic: concurrent builders agree
     lib = ctypes.CDLL(str(out))
     i64, p = ctypes.c_int64, ctypes.c_void_p
-    lib.mtlfw_gather_gemm.argtypes = [p, i64, i64, p, p, p, i64, i64, p, i64, p, p, ctypes.c_int, ctypes.c_int]
+    lib.mtlfw_gather_gemm.argtypes = [p, i64, p, p, p, i64, i64, p, i64, p, p, ctypes.c_int, ctypes.c_int]
     lib.mtlfw_gather_gemm.restype = None
-    lib.mtlfw_gather_wgrad.argtypes = [p, i64, i64, p, p, p, i64, i64, p, i64, p, ctypes.c_int]
+    lib.mtlfw_gather_wgrad.argtypes = [p, i64, p, p, p, i64, i64, p, i64, p, ctypes.c_int]
     lib.mtlfw_gather_wgrad.restype = None
     lib.mtlfw_tile_rows.argtypes = []
     lib.mtlfw_tile_rows.restype = ctypes.c_int
@@ -229,7 +229,7 @@ def gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, bias: to
     p = _plan_for(table, x.shape[0], plan)
     out = x.new_empty(n_out, w3.shape[2])
     _keep, bp = _bias_arg(bias, w3.shape[2])  # _keep holds the buffer bp points into
-    lib.mtlfw_gather_gemm(_ptr(x), x.shape[0], x.shape[1], _ptr(p.offs), _ptr(p.rows), _ptr(p.idx), n_out, k, _ptr(w3),
+    lib.mtlfw_gather_gemm(_ptr(x), x.shape[1], _ptr(p.offs), _ptr(p.rows), _ptr(p.idx), n_out, k, _ptr(w3),
                           w3.shape[2], _ptr(out), bp, int(relu), torch.get_num_threads())
     return out
 
@@ -244,7 +244,7 @@ def gather_wgrad(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor, plan: Pl
     p = _plan_for(table, x.shape[0], plan)
     nt = lib.mtlfw_threads_used(torch.get_num_threads(), n_out)
     bufs = x.new_zeros(nt, k, x.shape[1], g.shape[1])
-    lib.mtlfw_gather_wgrad(_ptr(x), x.shape[0], x.shape[1], _ptr(p.offs), _ptr(p.rows), _ptr(p.idx), n_out, k, _ptr(g),
+    lib.mtlfw_gather_wgrad(_ptr(x), x.shape[1], _ptr(p.offs), _ptr(p.rows), _ptr(p.idx), n_out, k, _ptr(g),
                            g.shape[1], _ptr(bufs), torch.get_num_threads())
     return bufs.sum(0) if nt > 1 else bufs[0]
 

@@ -28,8 +28,8 @@ static inline void st16(float *p, vf16 v) { memcpy(p, &v, sizeof v); }
 #define R16 8
 
 typedef struct {
-    const float *x; int64_t n_in; int64_t cin;
-    /* the map as a plan (see mtlfw_plan_count): pairs grouped by (tile, offset) */
+    const float *x; int64_t cin;
+    /* the map as a plan (see mtlfw_plan_count): pairs grouped by (tile, offset), only valid ones */
     const int64_t *poffs; const uint8_t *prows; const int32_t *pidx; int64_t k;
     const float *w; int64_t cout;
     float *out; int64_t row0, row1;
@@ -386,18 +386,18 @@ int mtlfw_plan_fill(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in
     return plan_run(&P, nthreads, plan_fill_thread) ? -1 : 0;
 }
 
-void mtlfw_gather_gemm(const float *x, int64_t n_in, int64_t cin, const int64_t *poffs, const uint8_t *prows,
+void mtlfw_gather_gemm(const float *x, int64_t cin, const int64_t *poffs, const uint8_t *prows,
                        const int32_t *pidx, int64_t n_out, int64_t k, const float *w, int64_t cout, float *out,
                        const float *bias, int relu, int nthreads) {
-    job_t J = {x, n_in, cin, poffs, prows, pidx, k, w, cout, out, 0, n_out, NULL, NULL, NULL, bias, relu};
+    job_t J = {x, cin, poffs, prows, pidx, k, w, cout, out, 0, n_out, NULL, NULL, NULL, bias, relu};
     run(&J, nthreads, n_out, fwd_thread, NULL);
 }
 
 /* gw_bufs: nthreads_used * k * cin * cout floats, zeroed by the caller; the caller sums them */
-void mtlfw_gather_wgrad(const float *x, int64_t n_in, int64_t cin, const int64_t *poffs, const uint8_t *prows,
+void mtlfw_gather_wgrad(const float *x, int64_t cin, const int64_t *poffs, const uint8_t *prows,
                         const int32_t *pidx, int64_t n_out, int64_t k, const float *g, int64_t cout, float *gw_bufs,
                         int nthreads) {
-    job_t J = {x, n_in, cin, poffs, prows, pidx, k, NULL, cout, NULL, 0, n_out, g, NULL, NULL, NULL, 0};
+    job_t J = {x, cin, poffs, prows, pidx, k, NULL, cout, NULL, 0, n_out, g, NULL, NULL, NULL, 0};
     run(&J, nthreads, n_out, wgrad_thread, gw_bufs);
 }
 
