@@ -153,3 +153,30 @@ def test_sparse_ops_selected_from_the_config_give_the_same_outputs():
     assert_same_sparse(y, y_ref)
     with pytest.raises(ValueError, match="sparse_ops must be 'mtlfw' or 'spconv', got 'cuda'"):
         MultiTaskModel({"name": "unet3d", "sparse_ops": "cuda"}, heads)
+
+
+@pytest.mark.parametrize("sparse_ops", ["mtlfw", "spconv"])
+def test_a_network_on_either_sparse_ops_deep_copies_and_pickles(sparse_ops):
+    """EMA and SWA copy a model with copy.deepcopy, torch.save(model) pickles it: the sparse
+    conv namespace a UNet3D was built on goes along (by name), and the copies compute the same."""
+    import copy
+    import io
+
+    net = UNet3D(4, bev=False, sparse_ops=sparse_ops).eval()
+    buf = io.BytesIO()
+    torch.save(net, buf)
+    buf.seek(0)
+    copies = [copy.deepcopy(net), torch.load(buf, weights_only=False)]
+    idx = random_sites(800, SHAPE, 1)
+    f = torch.randn(idx.shape[0], 4)
+
+    def run(m):
+        x = ops.SparseTensor(f, idx, SHAPE, 1)
+        with torch.no_grad(), single_thread():
+            return m(x).voxel.features
+
+    y = run(net)
+    for c in copies:
+        assert type(c.conv_input[0]) is type(net.conv_input[0])
+        assert c._ops is net._ops
+        assert torch.equal(run(c), y)

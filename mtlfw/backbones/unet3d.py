@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 from types import ModuleType
 
 import torch
@@ -121,7 +122,10 @@ class UNet3D(Backbone):
         super().__init__()
         self.in_channels = in_channels
         self.grid_shape = tuple(grid_shape) if grid_shape is not None else None
-        m = self._ops = resolve_sparse_ops(sparse_ops)
+        m = resolve_sparse_ops(sparse_ops)
+        # the namespace is kept by name: a module object would make the network impossible to
+        # deep-copy (EMA / SWA copies) or pickle (torch.save of the whole module)
+        self._ops_name = m.__name__
 
         def blk(cin, cout, kind, key, **kw):
             return conv_block(cin, cout, kind, key, bn_momentum=bn_momentum, m=m, **kw)
@@ -147,6 +151,11 @@ class UNet3D(Backbone):
             self.up3 = _UpBlock(64, 32, "subm3", blk(64, 32, "inverse", "spconv3"), bn_momentum, m)
             self.up2 = _UpBlock(32, 16, "subm2", blk(32, 16, "inverse", "spconv2"), bn_momentum, m)
             self.up1 = _UpBlock(16, 16, "subm1", blk(16, 16, "subm", "subm1"), bn_momentum, m)
+
+    @property
+    def _ops(self) -> ModuleType:
+        """The sparse conv namespace the network is built on (``mtlfw.ops`` or ``spconv.pytorch``)."""
+        return importlib.import_module(self._ops_name)
 
     @classmethod
     def from_config(cls, needs, **cfg) -> UNet3D:
