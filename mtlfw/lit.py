@@ -83,6 +83,19 @@ class MultiTaskLitModule(L.LightningModule):
     def forward(self, batch: Batch):
         return self.model(batch)
 
+    def on_fit_start(self) -> None:
+        bb = self.model.backbone
+        if str(getattr(bb, "_ops_name", "")).startswith("spconv"):
+            from mtlfw.backbones.unet3d import spconv_backward_error
+
+            err = spconv_backward_error(self.device)
+            if err is not None:
+                raise RuntimeError(
+                    f"model.backbone.sparse_ops=spconv cannot train on {self.device.type}: spconv runs no backward "
+                    f"pass there ({err}; spconv's CPU build computes forward passes only). Train on a GPU "
+                    "(trainer=gpu, with spconv-cu<version>) or with sparse_ops=mtlfw; the weights are the same, so "
+                    "a checkpoint trained on either runs with spconv in evaluate and predict")
+
     def on_train_epoch_start(self) -> None:
         self._epoch_t0 = time.perf_counter()
         self._voxels_seen = 0

@@ -180,3 +180,20 @@ def test_a_network_on_either_sparse_ops_deep_copies_and_pickles(sparse_ops):
         assert type(c.conv_input[0]) is type(net.conv_input[0])
         assert c._ops is net._ops
         assert torch.equal(run(c), y)
+
+
+def test_training_on_spconv_where_it_has_no_backward_says_so(tmp_path, cache_dir):
+    """spconv's CPU build computes forward passes only: training on it fails before the first
+    step with a message that says so and what to use, not deep in spconv's backward."""
+    from conftest import run_app
+
+    from mtlfw.backbones.unet3d import spconv_backward_error
+
+    if spconv_backward_error("cpu") is None:
+        pytest.skip("this spconv build runs backward passes on the CPU")
+    res = run_app(["+task=[fg]", "model.backbone.sparse_ops=spconv", "trainer.max_epochs=1", "data.train_frames=2",
+                   "data.val_frames=1", "data.beams=32", "logger.name=none", "trainer.enable_progress_bar=false",
+                   f"data.cache_dir={cache_dir}", f"hydra.run.dir={tmp_path}"], ok=False)
+    assert res.returncode != 0
+    assert "model.backbone.sparse_ops=spconv cannot train on cpu: spconv runs no backward pass there" in res.stderr
+    assert "sparse_ops=mtlfw" in res.stderr

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import io
 from types import ModuleType
 
 import torch
@@ -30,6 +32,29 @@ def resolve_sparse_ops(sparse_ops: ModuleType | str) -> ModuleType:
                               f"spconv-cu<version> for CUDA ({e})") from e
         return sp
     raise ValueError(f"sparse_ops must be 'mtlfw' or 'spconv', got {sparse_ops!r}")
+
+
+_spconv_backward_error: dict[str, str | None] = {}
+
+
+def spconv_backward_error(device: torch.device | str) -> str | None:
+    """Why spconv cannot run a backward pass on ``device``'s type, or None when it can: a one-layer
+    probe (spconv 2.x's CPU build computes forward passes only; its backward calls CUDA kernels).
+    Checked once per device type."""
+    kind = torch.device(device).type
+    if kind not in _spconv_backward_error:
+        import spconv.pytorch as sp
+
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):  # spconv prints a debug dump as it fails
+                conv = sp.SubMConv3d(1, 1, 3, bias=False).to(device)
+                idx = torch.tensor([[0, 0, 0, 0], [0, 0, 0, 1]], dtype=torch.int32, device=device)
+                x = torch.ones(2, 1, device=device, requires_grad=True)
+                conv(sp.SparseConvTensor(x, idx, [1, 1, 2], 1)).features.sum().backward()
+            _spconv_backward_error[kind] = None
+        except Exception as e:  # noqa: BLE001 - whatever spconv raises, the answer is "it cannot"
+            _spconv_backward_error[kind] = f"{type(e).__name__}: {e}"
+    return _spconv_backward_error[kind]
 
 
 def conv_block(cin: int, cout: int, kind: str, key: str, kernel=3, stride=1, padding=0,
