@@ -93,8 +93,8 @@ class MultiTaskLitModule(L.LightningModule):
                 raise RuntimeError(
                     f"model.backbone.sparse_ops=spconv cannot train on {self.device.type}: spconv runs no backward "
                     f"pass there ({err}; spconv's CPU build computes forward passes only). Train on a GPU "
-                    "(trainer=gpu, with spconv-cu<version>) or with sparse_ops=mtlfw; the weights are the same, so "
-                    "a checkpoint trained on either runs with spconv in evaluate and predict")
+                    "(trainer=gpu, with spconv-cu<version>) or with sparse_ops=mtlfw (the same weights: a checkpoint "
+                    "moves between the two)")
 
     def on_train_epoch_start(self) -> None:
         self._epoch_t0 = time.perf_counter()
