@@ -311,6 +311,9 @@ class _SparseConvBase(SparseModule):
         cache = getattr(self, "_fold_cache", None)
         if cache is None or cache[0] != key:
             w2, shift = _fold(self.weight2d(), self.bias, bn, dt)
+            # weight2d() is a transposed view of the parameter and the product keeps its strides:
+            # stored contiguous, the kernels do not copy it on every call
+            w2 = w2.contiguous()
             packed = None
             if dtype == torch.bfloat16 and native.usable_bf16(w2):
                 packed = native.pack_weight_bf16(w2.view(self.num_offsets, self.in_channels, self.out_channels))
