@@ -305,11 +305,7 @@ class GroundHeightHead(PointHead):
         o, has = to_points(outputs, batch)
         z = batch.points[:, 2:3]
         refs = torch.cat([z, o[:, k + 3:], torch.zeros_like(z)], dim=1)
-        # the softmax over the k + 2 logits taken on the transposed view: torch's CPU softmax along
-        # a short last dimension runs element by element (110k points: 12 ms forward + backward,
-        # 4.5 ms this way; the same values up to rounding)
-        blend = torch.softmax(o[:, : k + 2].t(), dim=0).t()
-        return (blend * refs).sum(dim=1) + o[:, k + 2], has
+        return (torch.softmax(o[:, : k + 2], dim=1) * refs).sum(dim=1) + o[:, k + 2], has
 
     def loss(self, outputs: Tensor, batch: Batch) -> dict[str, Tensor]:
         pred, y, _ = self.targets(outputs, batch)
