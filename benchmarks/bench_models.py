@@ -120,24 +120,80 @@ def count_gflop(model, batch) -> dict[str, float]:
     return flops
 
 
-def stage_times(model, batch, bf16: bool, reps: int) -> dict[str, float]:
-    """Median ms of each stage (backbone, each head) in an eval forward."""
+class _SplitTimer:
+    """Exclusive time in named parts of the sparse backbone, by wrapping the functions that do
+    them: building kernel maps (and their plans) and the sparse convolutions' arithmetic
+    (``mtlfw.ops.conv._forward``: the native fp32 / AMX kernels or the PyTorch path, less the
+    maps it asks for). Whatever else the backbone does (BatchNorm outside fused layers, adds,
+    concatenations, height compression, Python) is the stage's time less these."""
+
+    def __init__(self) -> None:
+        self.acc: dict[str, float] = {"kernel maps": 0.0, "sparse convs": 0.0}
+        self._stack: list[float] = []
+        self._undo: list = []
+
+    def _wrap(self, part: str, fn):
+        def timed(*a, **k):
+            t = time.perf_counter()
+            self._stack.append(0.0)
+            try:
+                return fn(*a, **k)
+            finally:
+                child, dt = self._stack.pop(), time.perf_counter() - t
+                self.acc[part] += dt - child
+                if self._stack:
+                    self._stack[-1] += dt
+        return timed
+
+    def __enter__(self):
+        from mtlfw.ops import conv
+        from mtlfw.ops.kernel_map import KernelMap
+
+        for owner, name, part in [(conv, "build_subm_map", "kernel maps"), (conv, "build_conv_map", "kernel maps"),
+                                  (KernelMap, "plan", "kernel maps"), (conv, "_forward", "sparse convs")]:
+            orig = getattr(owner, name)
+            self._undo.append((owner, name, orig))
+            setattr(owner, name, self._wrap(part, orig))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for owner, name, orig in reversed(self._undo):
+            setattr(owner, name, orig)
+        self._undo.clear()
+
+    def take(self) -> dict[str, float]:
+        out, self.acc = self.acc, dict.fromkeys(self.acc, 0.0)
+        return out
+
+
+def stage_times(model, batch, bf16: bool, reps: int) -> tuple[dict[str, float], dict[str, float]]:
+    """Median ms of each stage (backbone, each head) in an eval forward, and of the backbone's
+    parts (:class:`_SplitTimer`; "rest": the backbone's time less them), each a median over
+    the same repetitions."""
     spans: dict[str, list[float]] = {}
+    parts: dict[str, list[float]] = {}
     t0: dict[str, float] = {}
     hooks = []
+    split = _SplitTimer()
     stages = [("backbone", model.backbone)] + [(f"head {t}", h) for t, h in model.heads.items()]
     for st, mod in stages:
         hooks.append(mod.register_forward_pre_hook(lambda m, a, st=st: t0.__setitem__(st, time.perf_counter())))
         hooks.append(mod.register_forward_hook(lambda m, a, o, st=st: spans.setdefault(st, []).append(time.perf_counter() - t0[st])))
     model.eval()
     try:
-        for _ in range(reps + 1):
-            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                model(batch)
+        with split:
+            for _ in range(reps + 1):
+                with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    model(batch)
+                got = split.take()  # the heads build no maps and run no sparse convs
+                got["rest"] = spans["backbone"][-1] - sum(got.values())
+                for k, v in got.items():
+                    parts.setdefault(k, []).append(v)
     finally:
         for h in hooks:
             h.remove()
-    return {st: 1e3 * statistics.median(v[1:]) for st, v in spans.items()}
+    med = {st: 1e3 * statistics.median(v[1:]) for st, v in spans.items()}
+    return med, {k: 1e3 * statistics.median(v[1:]) for k, v in parts.items()}
 
 
 def bench(name: str, overrides: list[str], reps: int, cache_dir: str) -> dict:
@@ -174,12 +230,14 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str) -> dict:
     inf = interleaved({"fp32": lambda: infer(False), "bf16": lambda: infer(True)}, reps)
     trn = interleaved({"fp32": lambda: train_step(False), "bf16": lambda: train_step(True)}, reps)
     gflop = count_gflop(model, batch)
+    st32, parts32 = stage_times(model, batch, False, reps)
+    st16, parts16 = stage_times(model, batch, True, reps)
     return {
         "model": name, "overrides": overrides, "parameters": sum(p.numel() for p in model.parameters() if p.requires_grad),
         "voxels": int(batch.voxels.features.shape[0]), "points": int(batch.points.shape[0]),
         "inference_ms": 1e3 * inf["fp32"], "inference_bf16_ms": 1e3 * inf["bf16"],
         "train_step_ms": 1e3 * trn["fp32"], "train_step_bf16_ms": 1e3 * trn["bf16"],
-        "gflop": gflop, "stage_ms": {"fp32": stage_times(model, batch, False, reps), "bf16": stage_times(model, batch, True, reps)},
+        "gflop": gflop, "stage_ms": {"fp32": st32, "bf16": st16}, "backbone_parts_ms": {"fp32": parts32, "bf16": parts16},
     }
 
 
@@ -208,6 +266,23 @@ def stage_table(rows: list[dict], peak: dict) -> str:
     return "\n".join(lines)
 
 
+def parts_table(rows: list[dict]) -> str:
+    """Where a backbone's inference time goes: kernel maps, sparse convolutions, the rest."""
+    lines = ["| model | precision | backbone | kernel maps | sparse convs (GFLOP/s) | rest |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        for prec in ("fp32", "bf16"):
+            p = r.get("backbone_parts_ms", {}).get(prec)
+            if not p:
+                continue
+            total = r["stage_ms"][prec]["backbone"]
+            g = r["gflop"].get("backbone", 0.0)
+            conv_rate = g / (p["sparse convs"] / 1e3) if p["sparse convs"] > 0 else float("nan")
+            lines.append(f"| {r['model']} | {prec} | {total:.1f} ms | {p['kernel maps']:.1f} ms "
+                         f"({100 * p['kernel maps'] / total:.0f} %) | {p['sparse convs']:.1f} ms ({conv_rate:.0f}) | "
+                         f"{p['rest']:.1f} ms ({100 * p['rest'] / total:.0f} %) |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=5)
@@ -229,7 +304,12 @@ def main(argv=None):
             "matmul_peak_gflops": peak}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "models.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
-    md = table(rows) + "\n\n## GFLOP and achieved GFLOP/s per stage (inference forward)\n\n" + stage_table(rows, peak)
+    md = (table(rows) + "\n\n## GFLOP and achieved GFLOP/s per stage (inference forward)\n\n" + stage_table(rows, peak)
+          + "\n\n## The backbone's inference time by part\n\nKernel maps: building the gather tables (and the fp32 "
+          "kernels' plans); sparse convs: the convolutions' arithmetic (its GFLOP/s: the backbone's GFLOP over it); "
+          "rest: everything else in the stage (BatchNorm outside fused layers, adds, concatenations, height "
+          "compression, Python). Medians per part over the same repetitions, so the parts need not add up to the "
+          "median total exactly.\n\n" + parts_table(rows))
     (args.out / "models.md").write_text(f"# Detection models: parameters, GFLOP and CPU speed, fp32 and bf16\n\n"
                                         f"{json.dumps(meta)}\n\n{md}\n")
     print(md)
