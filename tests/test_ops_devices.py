@@ -213,9 +213,19 @@ def _leaves(tree, prefix=""):
             yield from _leaves(v, f"{prefix}/{i}")
 
 
-@pytest.fixture(scope="module")
-def all_tasks(cache_dir):
-    """The default +task=all model (six heads) and one small training batch."""
+#: the models of the model-level device test: the default six-head one and the detection models
+MODELS = {
+    "all-six-heads": ["+task=all"],
+    "lidarbev-od": ["+task=od", "model=lidarbev"],
+    "pointpillars-od": ["+task=od", "model=pointpillars"],
+    "unet3d-od-voxel": ["+task=od_voxel"],
+}
+
+
+@pytest.fixture(scope="module", params=sorted(MODELS))
+def model_and_batch(request, cache_dir):
+    """A model composed as ``python -m mtlfw.train`` builds it, one small training batch, and
+    its task names."""
     from hydra import compose, initialize_config_module
     from omegaconf import OmegaConf
 
@@ -224,8 +234,8 @@ def all_tasks(cache_dir):
 
     register_builtin()
     with initialize_config_module("mtlfw.conf", version_base="1.3"):
-        cfg = compose("train", overrides=["+task=all", "data.beams=32", "data.train_frames=2", "data.val_frames=1",
-                                          "data.batch_size=2", f"data.cache_dir={cache_dir}"])
+        cfg = compose("train", overrides=[*MODELS[request.param], "data.beams=32", "data.train_frames=2",
+                                          "data.val_frames=1", "data.batch_size=2", f"data.cache_dir={cache_dir}"])
     torch.manual_seed(0)
     model = MultiTaskModel(OmegaConf.to_container(cfg.model.backbone, resolve=True),
                            OmegaConf.to_container(cfg.heads, resolve=True))
@@ -241,14 +251,16 @@ def all_tasks(cache_dir):
         model.train()(batch)
     for m in bns:
         m.momentum = 0.1
-    return model, batch
+    return model, batch, set(cfg.heads)
 
 
-def test_all_six_heads_train_and_predict_as_on_the_native_cpu_path(device, all_tasks):
-    """The +task=all model on the device: every task's loss, every parameter's gradient and
-    every head's output as the native CPU path gives them (BN on running statistics, see the
-    UNet3D test), and a training-mode step (batch statistics) with finite losses and gradients."""
-    model, batch = all_tasks
+def test_models_train_and_predict_as_on_the_native_cpu_path(device, model_and_batch):
+    """A model on the device (the six-head +task=all one and the detection models: LidarBEV,
+    PointPillars, UNet3D-OD): every task's loss, every parameter's gradient and every head's
+    output as the native CPU path gives them (BN on running statistics, see the UNet3D test),
+    decoding on the device, and a training-mode step (batch statistics) with finite losses and
+    gradients."""
+    model, batch, tasks = model_and_batch
     ref = copy.deepcopy(model).eval()
     with native(True):
         losses_r = ref.losses(ref(batch), batch)
@@ -263,7 +275,7 @@ def test_all_six_heads_train_and_predict_as_on_the_native_cpu_path(device, all_t
         with torch.no_grad():
             out = dev(b)
             pred = dev.predict(b)
-    assert set(losses) == set(losses_r) == {"od", "fg", "ip", "da", "gc", "gh"}
+    assert set(losses) == set(losses_r) == tasks
     for t in losses:
         assert _rel(losses[t], losses_r[t]) < 1e-5, (t, losses[t], losses_r[t])
     grads_r = dict(ref.named_parameters())
