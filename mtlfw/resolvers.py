@@ -15,10 +15,11 @@ def grid_shape(point_cloud_range, voxel_size) -> list[int]:
 
 def cpu_precision() -> str:
     """Lightning's precision for a CPU run: ``bf16-mixed`` where the AMX bf16 sparse kernels run
-    (about twice as fast, same accuracy: see the README), else ``32-true``."""
+    on the CPU's matrix units (about twice as fast, same accuracy: see the README), else
+    ``32-true`` (also under the test-only software model of AMX, ``MTLFW_AMX_EMULATE=1``)."""
     from mtlfw.ops import native
 
-    return "bf16-mixed" if native.amx_available() else "32-true"
+    return "bf16-mixed" if native.amx_available() and not native.amx_emulated() else "32-true"
 
 
 if not OmegaConf.has_resolver("grid_shape"):

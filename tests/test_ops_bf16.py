@@ -204,3 +204,35 @@ def test_bf16_without_the_amx_kernels_still_runs_and_says_so_once(monkeypatch, c
     if native.available():
         assert "native fp32 kernels" in said[0], said
     assert out.dtype == torch.bfloat16 and torch.isfinite(dx).all()
+
+
+def _has_avx512bw_vl() -> bool:
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line for line in f if line.startswith("flags")), "").split()
+    except OSError:
+        return False
+    return "avx512bw" in flags and "avx512vl" in flags
+
+
+@pytest.mark.skipif(native.amx_available(), reason="this CPU has AMX: the AMX tests above run on it")
+def test_the_amx_kernels_on_a_software_model_of_the_tile_instructions(tmp_path):
+    """On a CPU without AMX the AMX kernels are built against amx_emulate.h (``MTLFW_AMX_EMULATE=1``)
+    and this file's AMX tests run on them in a subprocess: every one must run (none skipped) and
+    pass. (Dropping the last 32-element chunk of the two-column-tile loop fails five of them.)"""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if not native.available() or not _has_avx512bw_vl():
+        pytest.skip("the model needs the native kernels on an x86-64 CPU with AVX-512 BW/VL")
+    env = dict(os.environ, MTLFW_AMX_EMULATE="1", MTLFW_CACHE_DIR=str(tmp_path))
+    res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs", str(Path(__file__)),
+                          "-k", "amx and not software_model"], env=env, cwd=Path(__file__).parents[1],
+                         capture_output=True, text=True, timeout=900, check=False)
+    tail = res.stdout[-3000:] + res.stderr[-2000:]
+    assert res.returncode == 0, tail
+    summary = res.stdout.strip().splitlines()[-1]
+    assert "skipped" not in summary and "passed" in summary, tail
+    assert int(summary.split()[0]) >= 10, summary  # the AMX forward/weight-gradient cases, reproducibility, ...

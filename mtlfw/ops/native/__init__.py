@@ -27,7 +27,7 @@ import torch
 log = logging.getLogger(__name__)
 
 _SRCS = [Path(__file__).with_name(n) for n in ("gather_gemm.c", "kernel_map.c", "amx_bf16.c")]
-_HEADERS = [Path(__file__).with_name("parallel.h")]
+_HEADERS = [Path(__file__).with_name(n) for n in ("parallel.h", "amx_emulate.h")]
 _FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-pthread"]
 # the kernels' threads are OpenMP's, the team torch's CPU ops use (see parallel.h); a compiler
 # without OpenMP builds the pthreads version instead
@@ -61,12 +61,20 @@ def compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
 
 
+def _flags() -> list[str]:
+    """The compiler flags; ``MTLFW_AMX_EMULATE=1`` adds the software model of the AMX tile
+    instructions (amx_emulate.h): the AMX kernels then run, very slowly, on a CPU without AMX,
+    which is how the tests check them there. Not for real work."""
+    return _FLAGS + (["-DMTLFW_AMX_EMULATE"] if os.environ.get("MTLFW_AMX_EMULATE", "0") == "1" else [])
+
+
 def _build() -> ctypes.CDLL:
     cc = compiler()
     if cc is None:
         raise RuntimeError("no C compiler found (set CC)")
+    flags = _flags()
     src = b"".join(p.read_bytes() for p in _SRCS + _HEADERS)
-    tag = hashlib.sha256(src + " ".join(_FLAGS + _OPENMP).encode() + platform.machine().encode()
+    tag = hashlib.sha256(src + " ".join(flags + _OPENMP).encode() + platform.machine().encode()
                          + _cpu_id().encode()).hexdigest()[:16]
     out = _cache_dir() / f"gather_gemm_{tag}.so"
     if not out.exists():
@@ -74,7 +82,7 @@ def _build() -> ctypes.CDLL:
         with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
             tmp_so = Path(tmp) / out.name
             for extra in (_OPENMP, []):
-                res = subprocess.run([cc, *_FLAGS, *extra, *map(str, _SRCS), "-o", str(tmp_so)], check=False,
+                res = subprocess.run([cc, *flags, *extra, *map(str, _SRCS), "-o", str(tmp_so)], check=False,
                                      capture_output=True, text=True)
                 if res.returncode == 0:
                     break
@@ -102,6 +110,11 @@ def _build() -> ctypes.CDLL:
     lib.mtlfw_openmp.restype = ctypes.c_int
     lib.mtlfw_amx_available.argtypes = []
     lib.mtlfw_amx_available.restype = ctypes.c_int
+    lib.mtlfw_amx_emulated.argtypes = []
+    lib.mtlfw_amx_emulated.restype = ctypes.c_int
+    if lib.mtlfw_amx_emulated():
+        log.warning("mtlfw native kernels built with MTLFW_AMX_EMULATE=1: the AMX bf16 kernels run on a software "
+                    "model of the tile instructions (for testing them on a CPU without AMX; orders of magnitude slower)")
     lib.mtlfw_gather_gemm_bf16.argtypes = [p, i64, i64, p, i64, i64, p, i64, i64, i64, p, ctypes.c_int, p, ctypes.c_int, ctypes.c_int]
     lib.mtlfw_gather_gemm_bf16.restype = ctypes.c_int
     lib.mtlfw_gather_wgrad_bf16.argtypes = [p, i64, i64, p, i64, i64, p, i64, i64, i64, p, ctypes.c_int]
@@ -260,6 +273,12 @@ def amx_available() -> bool:
     """True when the library was built with AMX and the kernel grants this process the tile state."""
     lib = get_lib()
     return lib is not None and bool(lib.mtlfw_amx_available())
+
+
+def amx_emulated() -> bool:
+    """True when the AMX kernels run on the software model of the tile instructions (``MTLFW_AMX_EMULATE=1``)."""
+    lib = get_lib()
+    return lib is not None and bool(lib.mtlfw_amx_emulated())
 
 
 def usable_bf16(*tensors: torch.Tensor) -> bool:

@@ -24,11 +24,19 @@
 #include <stdlib.h>
 #include <string.h>
 
-#if defined(__x86_64__) && defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
+#if defined(MTLFW_AMX_EMULATE) && defined(__x86_64__) && defined(__AVX512BW__) && defined(__AVX512VL__)
+/* the tile instructions modelled in software (amx_emulate.h): to test these kernels on a CPU
+ * without AMX */
+#define MTLFW_HAVE_AMX 1
+#include "amx_emulate.h"
+#elif defined(__x86_64__) && defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
 #define MTLFW_HAVE_AMX 1
 #include <immintrin.h>
 #include <sys/syscall.h>
 #include <unistd.h>
+#endif
+
+#ifdef MTLFW_HAVE_AMX
 
 #define ARCH_REQ_XCOMP_PERM 0x1023
 #define XFEATURE_XTILEDATA 18
@@ -50,11 +58,24 @@ static void tile_config(void) {
 static int amx_state = -1; /* -1 unknown, 0 unusable, 1 usable */
 
 int mtlfw_amx_available(void) {
+#ifdef MTLFW_AMX_EMULATE
+    amx_state = 1;
+#else
     if (amx_state < 0) {
         /* the kernel hands out the tile state only on request (Linux >= 5.16) */
         amx_state = syscall(SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) == 0 ? 1 : 0;
     }
+#endif
     return amx_state;
+}
+
+/* 1 when the tile instructions are the software model (a test build), 0 otherwise */
+int mtlfw_amx_emulated(void) {
+#ifdef MTLFW_AMX_EMULATE
+    return 1;
+#else
+    return 0;
+#endif
 }
 
 static inline uint16_t f2bf(float f) {  /* round to nearest even (NaN kept NaN) */
@@ -380,6 +401,7 @@ int mtlfw_gather_wgrad_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const 
 #else /* no AMX at build time: the entry points exist and say so */
 
 int mtlfw_amx_available(void) { return 0; }
+int mtlfw_amx_emulated(void) { return 0; }
 int mtlfw_gather_gemm_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out, int64_t k,
                            const uint16_t *wp, int64_t cout, int64_t kcp, int64_t cop, void *out, int out_f32,
                            const float *bias, int relu, int nthreads) {
