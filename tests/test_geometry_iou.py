@@ -177,3 +177,43 @@ def test_points_in_boxes_equals_the_all_pairs_test_with_overlaps():
     p2[:10, 0] = float("nan")
     got_far = points_in_boxes(p2, far)
     assert (got_far[:10] == -1).all() and (got_far[10:] == 0).sum() > 10000 and not (got_far == 1).any()
+
+
+def test_native_points_in_boxes_equals_the_torch_path_bit_for_bit(monkeypatch):
+    """The C version (float32 CPU tensors) against the PyTorch path: training frames, points
+    on the boxes' faces and corners (where a fused multiply-add would flip the answer), NaN and
+    inf points, non-finite and overlapping boxes, strided point rows."""
+    from mtlfw.data.synthetic import generate_frame
+    from mtlfw.geometry.boxes import points_in_boxes
+    from mtlfw.ops import native
+
+    if not native.available():
+        pytest.skip("no native kernels (no C compiler)")
+    g = torch.Generator().manual_seed(11)
+    cases = []
+    for seed in (3, 8):
+        f = generate_frame(seed, beams=32)
+        cases.append((torch.from_numpy(f.points), torch.from_numpy(f.boxes)))
+    b = torch.cat([torch.rand(30, 2, generator=g) * 40 - 20, torch.rand(30, 1, generator=g),
+                   torch.rand(30, 3, generator=g) * 5 + 0.3, torch.rand(30, 1, generator=g) * 6.3 - 3.1], 1)
+    b[:6] = b[6:12] + 0.1
+    b[20, 3], b[21, 6] = float("nan"), float("-inf")
+    # points on faces and corners: (+-l/2, +-w/2, +-h/2) and face centres, in each box's frame
+    u = torch.tensor([[sx, sy, sz] for sx in (-0.5, 0, 0.5) for sy in (-0.5, 0, 0.5) for sz in (-0.5, 0, 0.5)])
+    loc = u[None] * b[:, None, 3:6]
+    c, s = torch.cos(b[:, 6])[:, None], torch.sin(b[:, 6])[:, None]
+    face = torch.stack([b[:, None, 0] + loc[..., 0] * c - loc[..., 1] * s, b[:, None, 1] + loc[..., 0] * s + loc[..., 1] * c,
+                        b[:, None, 2] + loc[..., 2]], -1).reshape(-1, 3)
+    rnd = torch.rand(20000, 3, generator=g) * torch.tensor([48.0, 48, 4]) - torch.tensor([24.0, 24, 1.5])
+    pts = torch.cat([face, rnd, torch.tensor([[float("nan"), 0, 0], [0, float("inf"), 0], [1, 1, float("nan")]])])
+    cases.append((pts, b))
+    wide = torch.cat([pts, torch.randn(pts.shape[0], 2, generator=g)], 1)
+    cases.append((wide[:, :3], b))  # strided rows (a view of the first three columns)
+    for p, bx in cases:
+        got = points_in_boxes(p, bx)
+        with monkeypatch.context() as mp:
+            mp.setattr(native, "usable", lambda *t: False)
+            want = points_in_boxes(p, bx)
+        assert torch.equal(got, want), int((got != want).sum())
+        assert (want >= 0).sum() > 100
+    assert (points_in_boxes(pts, b)[: face.shape[0]] >= 0).sum() > 0.5 * face.shape[0]  # faces count as inside

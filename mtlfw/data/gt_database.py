@@ -103,7 +103,7 @@ def build_database(frames, min_points: int = 5, labels: Sequence[str] | None = N
             continue
         for k, v in f.attributes.items():
             dtypes.setdefault(k, (v.dtype, v.shape[1:]))
-        idx = points_in_boxes(torch.from_numpy(np.ascontiguousarray(f.points[:, :3])), torch.from_numpy(f.boxes)).numpy()
+        idx = points_in_boxes(torch.from_numpy(np.ascontiguousarray(f.points)), torch.from_numpy(f.boxes)).numpy()
         order = np.argsort(idx, kind="stable")
         starts = np.searchsorted(idx[order], np.arange(f.boxes.shape[0] + 1))
         ground = f.labels["gc"] == 1 if "gc" in f.labels else np.zeros(f.num_points, bool)
@@ -276,7 +276,7 @@ class GTSampling:
         ids = cand[kept]
         new_boxes = db.boxes[ids].copy()
         new_boxes[:, 2] += np.asarray(shifts, np.float32)
-        inside = points_in_boxes(torch.from_numpy(np.ascontiguousarray(frame.points[:, :3])), torch.from_numpy(new_boxes)).numpy()
+        inside = points_in_boxes(torch.from_numpy(np.ascontiguousarray(frame.points)), torch.from_numpy(new_boxes)).numpy()
         keep = np.flatnonzero(inside < 0)  # rows by index: a take is ~10x a boolean mask's speed
         sl = [np.arange(self._starts[i], self._starts[i + 1]) for i in ids]
         rows = np.concatenate(sl)

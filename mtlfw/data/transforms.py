@@ -121,7 +121,7 @@ class DropEmptyBoxes:
 
         from mtlfw.geometry.boxes import points_in_boxes
 
-        idx = points_in_boxes(torch.from_numpy(np.ascontiguousarray(frame.points[:, :3])), torch.from_numpy(frame.boxes)).numpy()
+        idx = points_in_boxes(torch.from_numpy(np.ascontiguousarray(frame.points)), torch.from_numpy(frame.boxes)).numpy()
         counts = np.bincount(idx[idx >= 0], minlength=frame.boxes.shape[0])
         keep = counts >= self.min_points
         if keep.all():

@@ -26,7 +26,7 @@ import torch
 
 log = logging.getLogger(__name__)
 
-_SRCS = [Path(__file__).with_name(n) for n in ("gather_gemm.c", "kernel_map.c", "amx_bf16.c")]
+_SRCS = [Path(__file__).with_name(n) for n in ("gather_gemm.c", "kernel_map.c", "amx_bf16.c", "boxes.c")]
 _HEADERS = [Path(__file__).with_name(n) for n in ("parallel.h", "amx_emulate.h")]
 _FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-pthread"]
 # the kernels' threads are OpenMP's, the team torch's CPU ops use (see parallel.h); a compiler
@@ -133,6 +133,8 @@ def _build() -> ctypes.CDLL:
     lib.mtlfw_conv_table.restype = i64
     lib.mtlfw_conv_finish.argtypes = [p, i64, i64, p, i64, p]
     lib.mtlfw_conv_finish.restype = None
+    lib.mtlfw_points_in_boxes.argtypes = [p, i64, i64, p, p, p, p, p, i64, p]
+    lib.mtlfw_points_in_boxes.restype = ctypes.c_int
     return lib
 
 
@@ -436,3 +438,21 @@ def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, str
     table = torch.empty(m, k, dtype=torch.long)
     lib.mtlfw_conv_finish(_ptr(table_t), n, k, _ptr(rank), m, _ptr(table))
     return table, table_t, sorted_keys
+
+
+def points_in_boxes(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    """:func:`mtlfw.geometry.boxes.points_in_boxes` for float32 CPU tensors: (N, 3+) points,
+    (M, 7) boxes -> (N,) int64, the same answer bit for bit (boxes.c does the PyTorch path's
+    arithmetic; the cosines, sines and half sizes are torch's, computed here)."""
+    lib = get_lib()
+    assert lib is not None
+    pts = points if points.stride(1) == 1 else points.contiguous()
+    b = boxes.contiguous()
+    cs, sn = torch.cos(b[:, 6]).contiguous(), torch.sin(b[:, 6]).contiguous()
+    half = (b[:, 3:6] / 2).contiguous()
+    finite = torch.isfinite(b).all(dim=1).to(torch.uint8)
+    out = torch.empty(pts.shape[0], dtype=torch.long)
+    if lib.mtlfw_points_in_boxes(_ptr(pts), pts.shape[0], pts.stride(0), _ptr(b), _ptr(cs), _ptr(sn), _ptr(half),
+                                 _ptr(finite), b.shape[0], _ptr(out)) != 0:
+        raise MemoryError(f"points_in_boxes: out of memory for {pts.shape[0]} points and {b.shape[0]} boxes")
+    return out
