@@ -235,7 +235,7 @@ def model_and_batch(request, cache_dir):
     register_builtin()
     with initialize_config_module("mtlfw.conf", version_base="1.3"):
         cfg = compose("train", overrides=[*MODELS[request.param], "data.beams=32", "data.train_frames=2",
-                                          "data.val_frames=1", "data.batch_size=2", f"data.cache_dir={cache_dir}"])
+                                          "data.val_frames=1", "data.batch_size=1", f"data.cache_dir={cache_dir}"])
     torch.manual_seed(0)
     model = MultiTaskModel(OmegaConf.to_container(cfg.model.backbone, resolve=True),
                            OmegaConf.to_container(cfg.heads, resolve=True))
