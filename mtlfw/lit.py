@@ -84,17 +84,11 @@ class MultiTaskLitModule(L.LightningModule):
         return self.model(batch)
 
     def on_fit_start(self) -> None:
-        bb = self.model.backbone
-        if str(getattr(bb, "_ops_name", "")).startswith("spconv"):
-            from mtlfw.backbones.unet3d import spconv_backward_error
-
-            err = spconv_backward_error(self.device)
-            if err is not None:
-                raise RuntimeError(
-                    f"model.backbone.sparse_ops=spconv cannot train on {self.device.type}: spconv runs no backward "
-                    f"pass there ({err}; spconv's CPU build computes forward passes only). Train on a GPU "
-                    "(trainer=gpu, with spconv-cu<version>) or with sparse_ops=mtlfw (the same weights: a checkpoint "
-                    "moves between the two)")
+        # backbones registered from plugins need not derive from Backbone: no check is no error
+        check = getattr(self.model.backbone, "training_error", None)
+        err = check(self.device) if check is not None else None
+        if err is not None:
+            raise RuntimeError(err)
 
     def on_train_epoch_start(self) -> None:
         self._epoch_t0 = time.perf_counter()

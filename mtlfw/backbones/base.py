@@ -6,6 +6,7 @@ from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 from typing import Any
 
+import torch
 from torch import Tensor, nn
 
 from mtlfw.ops import SparseTensor
@@ -72,3 +73,8 @@ class Backbone(nn.Module):
 
     def output_shape(self) -> BackboneSpec:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def training_error(self, device: torch.device) -> str | None:
+        """Why this backbone cannot train on ``device``, or None (the default) when it can;
+        checked when fitting starts, before the first step."""
+        return None

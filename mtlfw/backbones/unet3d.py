@@ -182,6 +182,17 @@ class UNet3D(Backbone):
         """The sparse conv namespace the network is built on (``mtlfw.ops`` or ``spconv.pytorch``)."""
         return importlib.import_module(self._ops_name)
 
+    def training_error(self, device: torch.device) -> str | None:
+        if not self._ops_name.startswith("spconv"):
+            return None
+        err = spconv_backward_error(device)
+        if err is None:
+            return None
+        return (f"model.backbone.sparse_ops=spconv cannot train on {torch.device(device).type}: spconv runs no "
+                f"backward pass there ({err}; spconv's CPU build computes forward passes only). Train on a GPU "
+                "(trainer=gpu, with spconv-cu<version>) or with sparse_ops=mtlfw (the same weights: a checkpoint "
+                "moves between the two)")
+
     @classmethod
     def from_config(cls, needs, **cfg) -> UNet3D:
         cfg.setdefault("bev", "bev" in needs)
