@@ -52,10 +52,10 @@ def points_in_boxes(points: Tensor, boxes: Tensor, chunk: int = 1 << 20) -> Tens
     out = torch.full((n,), -1, dtype=torch.long, device=points.device)
     if n == 0 or m == 0:
         return out
-    if points.dtype == boxes.dtype == torch.float32 and points.device.type == boxes.device.type == "cpu":
+    if points.dtype == boxes.dtype == torch.float32:
         from mtlfw.ops import native
 
-        if native.usable(points, boxes):  # the same test in C, one pass over the points (~10x)
+        if native.usable(points, boxes):  # CPU tensors: the same test in C, one pass over the points
             return native.points_in_boxes(points, boxes)
     finite = torch.isfinite(boxes).all(dim=1)
     if not bool(finite.all()):  # a box with a non-finite value holds no point

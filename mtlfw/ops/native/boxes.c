@@ -67,51 +67,49 @@ int mtlfw_points_in_boxes(const float *xyz, int64_t n, int64_t stride, const flo
     const double inv = 1.0 / cell;
     free(sorted);
     const int64_t nx = (int64_t)floor((g1x - g0x) * inv) + 1, ny = (int64_t)floor((g1y - g0y) * inv) + 1;
-    /* boxes per cell, counting sort by cell (boxes visited in index order: each list ascends) */
+    /* each box's cells (x0, x1, y0, y1), then its index in every one of them by a counting sort
+     * by cell (boxes visited in index order: each cell's list ascends) */
+    int64_t *span = (int64_t *)malloc(sizeof(int64_t) * 4 * (size_t)m);
     int64_t *start = (int64_t *)calloc((size_t)(nx * ny + 1), sizeof(int64_t));
-    if (!start) { free(reach); return -1; }
+    if (!span || !start) { free(span); free(start); free(reach); return -1; }
     int64_t total = 0;
-    for (int pass = 0; pass < 2; ++pass) {
-        int32_t *lists = NULL;
-        int64_t *fill = NULL;
-        if (pass == 1) {
-            for (int64_t c = 0, s = 0; c <= nx * ny; ++c) { const int64_t k = start[c]; start[c] = s; s += k; }
-            lists = (int32_t *)malloc(sizeof(int32_t) * (size_t)(total > 0 ? total : 1));
-            fill = (int64_t *)malloc(sizeof(int64_t) * (size_t)(nx * ny));
-            if (!lists || !fill) { free(lists); free(fill); free(start); free(reach); return -1; }
-            for (int64_t c = 0; c < nx * ny; ++c) fill[c] = start[c];
-        }
-        for (int64_t j = 0; j < m; ++j) {
-            if (!finite[j]) continue;
-            const float *b = boxes + 7 * j;
-            int64_t x0 = (int64_t)floor((b[0] - reach[j] - g0x) * inv), x1 = (int64_t)floor((b[0] + reach[j] - g0x) * inv);
-            int64_t y0 = (int64_t)floor((b[1] - reach[j] - g0y) * inv), y1 = (int64_t)floor((b[1] + reach[j] - g0y) * inv);
-            if (x0 < 0) x0 = 0;
-            if (y0 < 0) y0 = 0;
-            if (x1 > nx - 1) x1 = nx - 1;
-            if (y1 > ny - 1) y1 = ny - 1;
-            for (int64_t x = x0; x <= x1; ++x)
-                for (int64_t y = y0; y <= y1; ++y) {
-                    if (pass == 0) { ++start[x * ny + y]; ++total; }
-                    else lists[fill[x * ny + y]++] = (int32_t)j;
-                }
-        }
-        if (pass == 1) {
-            for (int64_t i = 0; i < n; ++i) {
-                const float *p = xyz + i * stride;
-                if (!isfinite(p[0]) || !isfinite(p[1])) continue;
-                const double fx = floor((p[0] - g0x) * inv), fy = floor((p[1] - g0y) * inv);
-                if (fx < 0 || fy < 0 || fx >= nx || fy >= ny) continue;
-                const int64_t c = (int64_t)fx * ny + (int64_t)fy;
-                for (int64_t e = start[c]; e < start[c + 1]; ++e) {
-                    const int64_t j = lists[e];
-                    if (inside_box(p, boxes + 7 * j, cs[j], sn[j], half + 3 * j)) { out[i] = j; break; }
-                }
-            }
-            free(lists);
-            free(fill);
+    for (int64_t j = 0; j < m; ++j) {
+        int64_t *sp = span + 4 * j;
+        if (!finite[j]) { sp[0] = 0; sp[1] = -1; sp[2] = 0; sp[3] = -1; continue; }  /* no cell */
+        const float *b = boxes + 7 * j;
+        sp[0] = (int64_t)floor((b[0] - reach[j] - g0x) * inv), sp[1] = (int64_t)floor((b[0] + reach[j] - g0x) * inv);
+        sp[2] = (int64_t)floor((b[1] - reach[j] - g0y) * inv), sp[3] = (int64_t)floor((b[1] + reach[j] - g0y) * inv);
+        if (sp[0] < 0) sp[0] = 0;
+        if (sp[2] < 0) sp[2] = 0;
+        if (sp[1] > nx - 1) sp[1] = nx - 1;
+        if (sp[3] > ny - 1) sp[3] = ny - 1;
+        for (int64_t x = sp[0]; x <= sp[1]; ++x)
+            for (int64_t y = sp[2]; y <= sp[3]; ++y) { ++start[x * ny + y]; ++total; }
+    }
+    for (int64_t c = 0, s = 0; c <= nx * ny; ++c) { const int64_t k = start[c]; start[c] = s; s += k; }
+    int32_t *lists = (int32_t *)malloc(sizeof(int32_t) * (size_t)(total > 0 ? total : 1));
+    int64_t *fill = (int64_t *)malloc(sizeof(int64_t) * (size_t)(nx * ny));
+    if (!lists || !fill) { free(lists); free(fill); free(span); free(start); free(reach); return -1; }
+    for (int64_t c = 0; c < nx * ny; ++c) fill[c] = start[c];
+    for (int64_t j = 0; j < m; ++j) {
+        const int64_t *sp = span + 4 * j;
+        for (int64_t x = sp[0]; x <= sp[1]; ++x)
+            for (int64_t y = sp[2]; y <= sp[3]; ++y) lists[fill[x * ny + y]++] = (int32_t)j;
+    }
+    for (int64_t i = 0; i < n; ++i) {
+        const float *p = xyz + i * stride;
+        if (!isfinite(p[0]) || !isfinite(p[1])) continue;
+        const double fx = floor((p[0] - g0x) * inv), fy = floor((p[1] - g0y) * inv);
+        if (fx < 0 || fy < 0 || fx >= nx || fy >= ny) continue;
+        const int64_t c = (int64_t)fx * ny + (int64_t)fy;
+        for (int64_t e = start[c]; e < start[c + 1]; ++e) {
+            const int64_t j = lists[e];
+            if (inside_box(p, boxes + 7 * j, cs[j], sn[j], half + 3 * j)) { out[i] = j; break; }
         }
     }
+    free(lists);
+    free(fill);
+    free(span);
     free(start);
     free(reach);
     return 0;
