@@ -64,16 +64,14 @@ static inline void emu_tile_dpbf16ps(int c, int a, int b) {
             }
 }
 
-/* fp32 -> bf16, round to nearest even (NaN kept NaN), 16 lanes */
+static inline uint16_t f2bf(float f);  /* amx_bf16.c's rounding (nearest even, NaN kept NaN) */
+
+/* fp32 -> bf16 of 16 lanes, with that rounding */
 static inline __m256i emu_cvtneps_pbh(__m512 v) {
     float f[16];
     uint16_t h[16];
     _mm512_storeu_ps(f, v);
-    for (int i = 0; i < 16; ++i) {
-        uint32_t u;
-        memcpy(&u, &f[i], 4);
-        h[i] = (u & 0x7fffffffu) > 0x7f800000u ? (uint16_t)((u >> 16) | 0x40) : (uint16_t)((u + 0x7fffu + ((u >> 16) & 1u)) >> 16);
-    }
+    for (int i = 0; i < 16; ++i) h[i] = f2bf(f[i]);
     return _mm256_loadu_si256((const __m256i *)h);
 }
 
