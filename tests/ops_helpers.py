@@ -16,6 +16,25 @@ def random_sites(n, shape, batch_size=2, generator=None):
     return torch.unique(c, dim=0).int()
 
 
+def rel_err(a, b):
+    """Largest absolute difference over the reference's largest magnitude (on the CPU, in fp64)."""
+    a, b = a.detach().double().cpu(), b.detach().double().cpu()
+    return ((a - b).abs().max() / b.abs().max().clamp(min=1e-12)).item()
+
+
+def randomise_bn(net):
+    """Non-trivial BatchNorm1d running statistics and affine scales, so that checks cover them."""
+    from torch import nn
+
+    for mod in net.modules():
+        if isinstance(mod, nn.BatchNorm1d):
+            mod.running_mean.uniform_(-0.1, 0.1)
+            mod.running_var.uniform_(0.5, 1.5)
+            if mod.affine:
+                mod.weight.data.uniform_(0.5, 1.5)
+    return net
+
+
 def sort_by_site(indices, features, spatial_shape):
     keys = linear_keys(indices, spatial_shape)
     order = keys.argsort()

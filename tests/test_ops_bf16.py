@@ -6,7 +6,7 @@ import contextlib
 
 import pytest
 import torch
-from ops_helpers import pytorch_path, random_sites
+from ops_helpers import pytorch_path, random_sites, rel_err
 
 import mtlfw.ops.conv as conv_mod
 from mtlfw import ops
@@ -19,10 +19,6 @@ from mtlfw.ops import native
 BF16_TOL = 0.015
 
 needs_amx = pytest.mark.skipif(not native.amx_available(), reason="no AMX bf16 on this CPU (or no C compiler)")
-
-
-def _rel(a, b):
-    return ((a.double() - b.double()).abs().max() / b.double().abs().max().clamp(min=1e-12)).item()
 
 
 def _net(cin=4):
@@ -75,12 +71,12 @@ def test_bf16_sparse_convs_match_fp64_within_the_bf16_tolerance(path):
         out, dx, dw, _ = _run(net, feats, idx, shape, torch.bfloat16, g)
     assert out.dtype == torch.bfloat16 and dx.dtype == torch.float32
     assert all(w.dtype == torch.float32 for w in dw)  # fp32 parameters get fp32 gradients
-    assert _rel(out, ref_out) < BF16_TOL
-    assert _rel(dx, ref_dx) < BF16_TOL
+    assert rel_err(out, ref_out) < BF16_TOL
+    assert rel_err(dx, ref_dx) < BF16_TOL
     for a, b in zip(dw, ref_dw):
-        assert _rel(a, b) < BF16_TOL
+        assert rel_err(a, b) < BF16_TOL
     # and bf16 is not secretly fp32: the error is of bf16's size, not fp32's
-    assert _rel(out, ref_out) > 1e-4
+    assert rel_err(out, ref_out) > 1e-4
 
 
 def _layer_case(cin, cout, k):
@@ -102,10 +98,10 @@ def test_amx_kernels_equal_the_torch_bf16_path(cin, cout, k):
     g = torch.randn(x.shape[0], cout, generator=torch.Generator().manual_seed(5)).bfloat16()
     amx = native.gather_gemm_bf16(x, km.table, w2.view(-1, cin, cout), torch.float32)
     ref = conv_mod._gemm_rows(x.float(), km.table, w2.bfloat16().float())
-    assert _rel(amx, ref) < 1e-5
+    assert rel_err(amx, ref) < 1e-5
     gw = native.gather_wgrad_bf16(x, km.table, g).view(-1, cout)
     gw_ref = conv_mod._weight_grad(x.float(), km.table, g.float())
-    assert _rel(gw, gw_ref) < 1e-5
+    assert rel_err(gw, gw_ref) < 1e-5
     # bf16 output: the same fp32 sums, rounded once to nearest even
     out = native.gather_gemm_bf16(x, km.table, w2.view(-1, cin, cout))
     assert torch.equal(out, amx.bfloat16())
@@ -131,10 +127,10 @@ def test_bf16_without_amx_is_the_amx_arithmetic_on_the_fp32_kernels(cin, cout, k
     assert ((out.double() - ref.double()).abs() <= ref.double().abs() * 2.0**-8 + 1e-6).all()
     assert (out > 0).any() and (out == 0).any()  # the epilogue: shift, then ReLU
     gw_ref = conv_mod._weight_grad(x.float(), km.table, g.float())
-    assert wg.grad.dtype == torch.float32 and _rel(wg.grad, gw_ref) < 1e-5
+    assert wg.grad.dtype == torch.float32 and rel_err(wg.grad, gw_ref) < 1e-5
     w2t = w2.bfloat16().float().view(-1, cin, cout).transpose(1, 2).reshape(-1, cin)
     gx_ref = conv_mod._gemm_rows(g.float(), km.table_t, w2t)
-    assert _rel(xg.grad, gx_ref) < 2.0**-8
+    assert rel_err(xg.grad, gx_ref) < 2.0**-8
 
 
 @needs_amx

@@ -17,7 +17,7 @@ import zlib
 import pytest
 import torch
 from conftest import run_app
-from ops_helpers import assert_same_sparse, random_sites, single_thread
+from ops_helpers import assert_same_sparse, random_sites, randomise_bn, rel_err, single_thread
 from torch import nn
 
 from mtlfw import ops
@@ -52,11 +52,6 @@ def device(request, monkeypatch):
         monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
         monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
     return torch.device(request.param)
-
-
-def _rel(a, b):
-    a, b = a.detach().double().cpu(), b.detach().double().cpu()
-    return ((a - b).abs().max() / b.abs().max().clamp(min=1e-12)).item()
 
 
 def _close_grad(a, b, tol=0.02):
@@ -119,22 +114,11 @@ def test_layer_forward_and_gradients(device, name):
         (y.features * upstream.to(device)).sum().backward()
     assert_same_sparse(ops.SparseTensor(y.features.detach().cpu(), y.indices.cpu(), y.spatial_shape, 2), y_ref)
     out_d, gf, gw, gb = _dense_reference(ours, f, idx, y.indices.cpu(), upstream)
-    assert _rel(y.features, out_d) < 1e-5
-    assert _rel(fo.grad, gf) < 1e-5
-    assert _rel(ours.weight.grad, gw) < 1e-5
+    assert rel_err(y.features, out_d) < 1e-5
+    assert rel_err(fo.grad, gf) < 1e-5
+    assert rel_err(ours.weight.grad, gw) < 1e-5
     if gb is not None:
-        assert _rel(ours.bias.grad, gb) < 1e-5
-
-
-def _randomise_bn(net):
-    """Non-trivial BN running statistics and affine parameters, so that the checks cover them."""
-    for mod in net.modules():
-        if isinstance(mod, nn.BatchNorm1d):
-            mod.running_mean.uniform_(-0.1, 0.1)
-            mod.running_var.uniform_(0.5, 1.5)
-            if mod.affine:
-                mod.weight.data.uniform_(0.5, 1.5)
-    return net
+        assert rel_err(ours.bias.grad, gb) < 1e-5
 
 
 def test_unet3d_inference_matches_spconv_and_gradients_fp64(device):
@@ -146,7 +130,7 @@ def test_unet3d_inference_matches_spconv_and_gradients_fp64(device):
     shape = (21, 40, 36)
     idx = random_sites(5000, shape, 2)
     f = torch.randn(idx.shape[0], 4)
-    ref = _randomise_bn(UNet3D(4, bev=False, sparse_ops=sp)).eval()
+    ref = randomise_bn(UNet3D(4, bev=False, sparse_ops=sp)).eval()
     ours = UNet3D(4, bev=False, sparse_ops=ops).eval()
     ours.load_state_dict(ref.state_dict())
     ours.to(device)
@@ -164,7 +148,7 @@ def test_unet3d_inference_matches_spconv_and_gradients_fp64(device):
     with native(False):
         out_o = ours(ops.SparseTensor(fo, idx.to(device), shape, 2)).voxel.features
         (out_o * upstream.to(device)).sum().backward()
-    assert _rel(out_o, out_r) < 1e-5
+    assert rel_err(out_o, out_r) < 1e-5
     assert _close_grad(fo.grad, fr.grad)
     grads_r = dict(f64.named_parameters())
     for name, p in ours.named_parameters():
@@ -176,7 +160,7 @@ def test_bf16_autocast_on_the_torch_path(device):
     accumulation) and the weight gradients stay fp32; outputs and gradients are those of the
     native CPU bf16 path (the AMX kernels, or the fp32 kernels on bf16 values) within 1 %
     (measured 0.2-0.3 %; both are 3-16 % from fp32 in the first layers' gradients)."""
-    net = _randomise_bn(ops.SparseSequential(
+    net = randomise_bn(ops.SparseSequential(
         ops.SubMConv3d(4, 16, 3, indice_key="s1"), nn.BatchNorm1d(16), nn.ReLU(),
         ops.SparseConv3d(16, 32, 3, 2, 1, indice_key="d1"), nn.BatchNorm1d(32), nn.ReLU(),
         ops.SubMConv3d(32, 32, 3, indice_key="s2"), nn.BatchNorm1d(32), nn.ReLU(),
@@ -196,7 +180,7 @@ def test_bf16_autocast_on_the_torch_path(device):
 
     ref = run(copy.deepcopy(net), torch.device("cpu"), True)
     got = run(net.to(device), device, False)
-    assert _rel(got[0], ref[0]) < 0.01
+    assert rel_err(got[0], ref[0]) < 0.01
     for a, b in zip(got[1:], ref[1:]):
         assert _close_grad(a, b, 0.01)
 
@@ -277,7 +261,7 @@ def test_models_train_and_predict_as_on_the_native_cpu_path(device, model_and_ba
             pred = dev.predict(b)
     assert set(losses) == set(losses_r) == tasks
     for t in losses:
-        assert _rel(losses[t], losses_r[t]) < 1e-5, (t, losses[t], losses_r[t])
+        assert rel_err(losses[t], losses_r[t]) < 1e-5, (t, losses[t], losses_r[t])
     grads_r = dict(ref.named_parameters())
     for name, p in dev.named_parameters():
         if grads_r[name].grad is None:
@@ -291,7 +275,7 @@ def test_models_train_and_predict_as_on_the_native_cpu_path(device, model_and_ba
     for k, v in leaves.items():
         assert v.shape == leaves_r[k].shape, k
         if v.is_floating_point():
-            assert _rel(v, leaves_r[k]) < 1e-5, k
+            assert rel_err(v, leaves_r[k]) < 1e-5, k
     for k, v in _leaves(pred):  # decoding runs on the device too
         assert v.device.type in (device.type, "cpu"), k
         if v.is_floating_point():

@@ -4,8 +4,7 @@ import zlib
 
 import pytest
 import torch
-from ops_helpers import assert_same_sparse, random_sites, single_thread
-from torch import nn
+from ops_helpers import assert_same_sparse, random_sites, randomise_bn, single_thread
 
 from mtlfw import ops
 from mtlfw.backbones.unet3d import UNet3D
@@ -65,13 +64,7 @@ def test_inverse_conv_matches_spconv():
 
 
 def _unet_pair(in_ch=4):
-    ref = UNet3D(in_ch, bev=False, sparse_ops=sp).eval()
-    for mod in ref.modules():  # non-trivial BN statistics so the check covers them
-        if isinstance(mod, nn.BatchNorm1d):
-            mod.running_mean.uniform_(-0.1, 0.1)
-            mod.running_var.uniform_(0.5, 1.5)
-            if mod.affine:
-                mod.weight.data.uniform_(0.5, 1.5)
+    ref = randomise_bn(UNet3D(in_ch, bev=False, sparse_ops=sp)).eval()
     ours = UNet3D(in_ch, bev=False, sparse_ops=ops).eval()
     ours.load_state_dict(ref.state_dict())
     return ours, ref
