@@ -35,6 +35,17 @@ def randomise_bn(net):
     return net
 
 
+def read_at(dense, idx):
+    """Rows of a dense (B, C, D, H, W) grid at the (batch, z, y, x) sites ``idx``: (N, C)."""
+    i = idx.long()
+    return dense[i[:, 0], :, i[:, 1], i[:, 2], i[:, 3]]
+
+
+def dense_weight(w):
+    """A sparse conv weight in conv3d's layout: ours (C_out, kz, ky, kx, C_in) -> (C_out, C_in, kz, ky, kx)."""
+    return w.permute(0, 4, 1, 2, 3)
+
+
 def sort_by_site(indices, features, spatial_shape):
     keys = linear_keys(indices, spatial_shape)
     order = keys.argsort()

@@ -17,7 +17,15 @@ import zlib
 import pytest
 import torch
 from conftest import run_app
-from ops_helpers import assert_same_sparse, random_sites, randomise_bn, rel_err, single_thread
+from ops_helpers import (
+    assert_same_sparse,
+    dense_weight,
+    random_sites,
+    randomise_bn,
+    read_at,
+    rel_err,
+    single_thread,
+)
 from torch import nn
 
 from mtlfw import ops
@@ -85,9 +93,7 @@ def _dense_reference(layer, f, idx, sites, upstream):
     bias = None if layer.bias is None else layer.bias.detach().cpu().double().requires_grad_(True)
     dense = ops.SparseTensor(f, idx, SHAPE, 2).dense()
     pad = tuple(k // 2 for k in layer.kernel_size) if layer.subm else layer.padding
-    out = F.conv3d(dense, w.permute(0, 4, 1, 2, 3), bias, stride=layer.stride, padding=pad)
-    i = sites.long()
-    out = out[i[:, 0], :, i[:, 1], i[:, 2], i[:, 3]]
+    out = read_at(F.conv3d(dense, dense_weight(w), bias, stride=layer.stride, padding=pad), sites)
     (out * upstream.double()).sum().backward()
     return out, f.grad, w.grad, None if bias is None else bias.grad
 

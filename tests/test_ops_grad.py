@@ -4,22 +4,12 @@ path, and a small sparse network that trains on the CPU."""
 import pytest
 import torch
 import torch.nn.functional as F
-from ops_helpers import random_sites
+from ops_helpers import dense_weight, random_sites, read_at
 from torch import nn
 
 import mtlfw.ops.conv as conv_mod
 from mtlfw import ops
 from mtlfw.ops import native
-
-
-def _read_at(dense, idx):
-    i = idx.long()
-    return dense[i[:, 0], :, i[:, 1], i[:, 2], i[:, 3]]
-
-
-def _dense_weight(layer):
-    # ours: (C_out, kz, ky, kx, C_in) -> conv3d: (C_out, C_in, kz, ky, kx)
-    return layer.weight.permute(0, 4, 1, 2, 3)
 
 
 def _grads_vs_dense(layer, x_feat, idx, shape, batch, dense_fn):
@@ -32,8 +22,8 @@ def _grads_vs_dense(layer, x_feat, idx, shape, batch, dense_fn):
 
     f2 = x_feat.clone().requires_grad_(True)
     dense_in = ops.SparseTensor(f2, idx, shape, batch).dense()
-    out_dense = dense_fn(dense_in, _dense_weight(layer))
-    ref = _read_at(out_dense, y.indices)
+    out_dense = dense_fn(dense_in, dense_weight(layer.weight))
+    ref = read_at(out_dense, y.indices)
     (ref * g_out).sum().backward()
     gw_ref = layer.weight.grad.clone()
     layer.weight.grad = None
@@ -94,7 +84,7 @@ def test_inverse_conv_grads_equal_dense_transposed_conv():
     out_pad = tuple(s - ((c - 1) * 2 - 2 + 3) for s, c in zip(shape, mid.spatial_shape))
     # conv_transpose3d weight layout: (C_in, C_out, kz, ky, kx)
     fine = F.conv_transpose3d(coarse, w.permute(4, 0, 1, 2, 3), stride=2, padding=1, output_padding=out_pad)
-    ref = _read_at(fine, idx)
+    ref = read_at(fine, idx)
     (ref * g).sum().backward()
     assert torch.allclose(y.features, ref, rtol=1e-4, atol=1e-5)
     assert torch.allclose(h.grad, h2.grad, rtol=1e-4, atol=1e-5)
