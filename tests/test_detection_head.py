@@ -95,8 +95,11 @@ def test_composition_errors():
         MultiTaskModel({"name": "lidarbev", "grid_shape": [8, 400, 352]}, {"od": {"name": "od", "point_cloud_range": PCR}})
 
 
-def _fit_and_decode(model, batch, steps):
-    """Adam steps on one batch; returns the losses and the eval-mode detections of frame 0."""
+def _fit_and_decode(model, batch, steps, converged: float | None = None):
+    """Adam steps on one batch; returns the losses and the eval-mode detections of frame 0.
+    ``converged``: stop early, once the loss is below that fraction of the first step's (then
+    ``steps`` is the most that are taken), so that a test reads a fitted model, not the state
+    at a step count where a CPU's float order decides which side of a bound it lands on."""
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
     for _ in range(steps):
@@ -105,6 +108,8 @@ def _fit_and_decode(model, batch, steps):
         loss.backward()
         opt.step()
         losses.append(loss.item())
+        if converged is not None and losses[-1] < converged * losses[0]:
+            break
     model.eval()
     with torch.no_grad():
         det = model.heads["od"].decode(model(batch)["od"], batch)[0]
@@ -292,19 +297,21 @@ def test_center_head_targets_decode_back_to_their_boxes(batch, map_scale):
 
 
 def test_center_head_overfits_one_frame(batch):
-    """40 Adam steps on one frame: the heatmap + regression loss falls, decoded boxes land on
-    the ground truth and face its way (measured: 5 of 16 boxes found at BEV IoU >= 0.7, all 5
-    within 90 degrees of their heading)."""
+    """Adam steps on one frame until the heatmap + regression loss is under a twelfth of its
+    start (55-70 steps): decoded boxes land on the ground truth and face its way (measured on an
+    AMD EPYC at 1 and 2 threads: 13-16 of the 16 boxes found at BEV IoU >= 0.7, every one
+    within 90 degrees of its heading; after a fixed 40 steps the fit was still moving and 3 to 7
+    boxes passed 0.7, the fourth at 0.6998 on one host)."""
     from mtlfw.geometry import box_iou_bev
 
     torch.manual_seed(0)
     register_builtin()
     model = MultiTaskModel({"name": "lidarbev", "grid_shape": grid_shape(PCR, VOX)},
                            {"od": {"name": "od_center", "point_cloud_range": PCR, "bev_backbone": _od_head_preset("small")}})
-    losses, det = _fit_and_decode(model, batch, 40)
-    assert losses[-1] < 0.4 * losses[0], losses
+    losses, det = _fit_and_decode(model, batch, 100, converged=1 / 12)
+    assert losses[-1] < losses[0] / 12, losses
     best, j = box_iou_bev(det["boxes"], batch.boxes[0]).max(dim=0)
     found = best >= 0.7
-    assert found.sum() >= 4, best
+    assert found.sum() >= 11, best
     dyaw = torch.remainder(det["boxes"][j, 6] - batch.boxes[0][:, 6] + math.pi, 2 * math.pi) - math.pi
     assert (dyaw[found].abs() < math.pi / 2).all(), dyaw[found]

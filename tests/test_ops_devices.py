@@ -62,17 +62,22 @@ def device(request, monkeypatch):
     return torch.device(request.param)
 
 
-def _close_grad(a, b, tol=0.02):
+def _close_grad(a, b, tol=0.02, floor=0.0):
     """A gradient through a deep ReLU network against its reference, in the Frobenius norm.
     ReLU's derivative jumps at 0: where rounding puts a pre-activation on the other side of 0
     (about one in a million; on the +task=all model the native fp32 kernels flip one against
     fp64 and change 191 of 198k entries of a gradient by O(1) while the rest agree to 1e-6),
     the largest entry-wise error is O(1) while the norm moves by 6e-3 (measured). A wrong map or
-    kernel moves the norm by O(1)."""
+    kernel moves the norm by O(1).
+
+    ``floor``: an absolute allowance, for a parameter whose gradient is a near-cancelling sum
+    (a bias before a difference, as the facing head's last one: about 1e-9 where the model's
+    gradient is O(1)), which the float order of the CPU at hand decides (-5.6e-9 on an AMD
+    EPYC against -1.9e-9 on the native path); callers scale it to the whole gradient's norm."""
     a, b = a.detach().double().cpu(), b.detach().double().cpu()
-    if b.norm() < 1e-12:  # an exactly cancelling gradient (a bias before a difference)
+    if b.norm() < 1e-12 and floor == 0.0:  # an exactly cancelling gradient (a bias before a difference)
         return bool(a.abs().max() < 1e-6)
-    return ((a - b).norm() / b.norm()).item() <= tol
+    return (a - b).norm().item() <= tol * b.norm().item() + floor
 
 
 LAYERS = {
@@ -269,12 +274,17 @@ def test_models_train_and_predict_as_on_the_native_cpu_path(device, model_and_ba
     for t in losses:
         assert rel_err(losses[t], losses_r[t]) < 1e-5, (t, losses[t], losses_r[t])
     grads_r = dict(ref.named_parameters())
+    # the float order of the CPU decides a near-cancelling gradient's last digits: an allowance
+    # of 1e-9 of the whole model's gradient norm (+task=all: 2.8e-7 against a 3.7e-9 difference
+    # in heads.od.facing.2.bias, whose gradient is 1.9e-9; the smallest other gradient norm is
+    # 2.5e-4, whose 2 % bound, 5e-6, the allowance widens by 6 %; the other models' by < 0.1 %)
+    floor = 1e-9 * torch.cat([p.grad.double().flatten() for p in ref.parameters() if p.grad is not None]).norm().item()
     for name, p in dev.named_parameters():
         if grads_r[name].grad is None:
             assert p.grad is None, name
             continue
         assert p.grad.device.type == device.type
-        assert _close_grad(p.grad, grads_r[name].grad), name
+        assert _close_grad(p.grad, grads_r[name].grad, floor=floor), name
     leaves_r = dict(_leaves(out_r))
     leaves = dict(_leaves(out))
     assert leaves.keys() == leaves_r.keys()
