@@ -1,5 +1,7 @@
-"""Reading and writing checkpoints safely: a clear error for a file that is not one, and
-writes that never leave a torn file behind."""
+"""Reading and writing checkpoints safely: a checkpoint is data, never code (read with
+``torch.load(weights_only=True)`` and an allow-list of the few globals mtlfw, Lightning and
+numpy store), a clear error for a file that is not one, and writes that never leave a torn
+file behind."""
 
 from __future__ import annotations
 
@@ -22,24 +24,115 @@ class CheckpointError(ValueError):
     """A file that is not a readable mtlfw checkpoint; the message names it."""
 
 
-def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """The checkpoint dict at ``path``; a missing, empty, truncated or foreign file raises a
-    :class:`CheckpointError` naming it."""
+class UnsafeCheckpointError(CheckpointError):
+    """A checkpoint whose pickle names a global outside the allow-list: loading it could run
+    code. The message names the file and the globals."""
+
+
+def _numpy_globals() -> list[Any]:
+    """numpy arrays and scalars (a plugin's ``on_save_checkpoint`` may store them): their
+    reconstruction builds an array from bytes and a dtype, nothing else."""
+    import numpy as np
+
+    core = getattr(np, "_core", None) or np.core
+    out: list[Any] = [np.ndarray, np.dtype, core.multiarray._reconstruct, core.multiarray.scalar]
+    # pickles written under numpy 1 name numpy.core, those under numpy 2 numpy._core
+    out += [(core.multiarray._reconstruct, "numpy.core.multiarray._reconstruct"),
+            (core.multiarray.scalar, "numpy.core.multiarray.scalar")]
+    dtypes = getattr(np, "dtypes", None)
+    if dtypes is not None:  # numpy >= 1.25: one class per dtype
+        out += [c for c in vars(dtypes).values() if isinstance(c, type) and issubclass(c, np.dtype)]
+    return out
+
+
+_EXTRA_GLOBALS: list[Any] = []
+
+
+def allow_checkpoint_globals(*objects: Any) -> None:
+    """Let mtlfw's checkpoint reader accept these classes or functions in a checkpoint's pickle
+    (for a plugin that stores its own types in a checkpoint; call it where the plugin registers
+    its heads, which every app imports before it reads a checkpoint). Each one must rebuild data,
+    never run anything: a class whose ``__reduce__`` or ``__setstate__`` only sets fields."""
+    _EXTRA_GLOBALS.extend(objects)
+
+
+def _allowed_globals() -> list[Any]:
+    return _numpy_globals() + _EXTRA_GLOBALS
+
+
+def _unsafe_globals(path: Path) -> list[str]:
+    """The globals of the pickle at ``path`` that neither torch's nor mtlfw's allow-list holds."""
+    from torch.serialization import get_unsafe_globals_in_checkpoint
+
+    allowed = set()
+    for g in _allowed_globals():
+        obj, name = g if isinstance(g, tuple) else (g, f"{g.__module__}.{g.__qualname__}")
+        allowed.add(name)
+    return [g for g in get_unsafe_globals_in_checkpoint(path) if g not in allowed]
+
+
+def read_checkpoint(path: str | Path, trust: bool = False) -> dict[str, Any]:
+    """The checkpoint dict at ``path``, read as data: a pickle that names a global outside
+    torch's weights-only allow-list and mtlfw's (numpy arrays and scalars, and what plugins add
+    with :func:`allow_checkpoint_globals`) raises an :class:`UnsafeCheckpointError` naming the
+    file and the globals, before anything of it runs. ``trust``: read it with plain pickle
+    (``torch.load(weights_only=False)``: it may run code from the file), with a warning; for a
+    file from a source you trust that needs more. A missing, empty, truncated or foreign file
+    raises a :class:`CheckpointError` naming it."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} not found")
     if path.stat().st_size == 0:
         raise CheckpointError(f"{path} is empty (0 bytes): not a readable checkpoint")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, IndexError, ValueError, OSError,
-            AttributeError, ImportError) as e:
+        if trust:
+            log.warning("reading %s with trust_checkpoint=true: a plain pickle load, which runs any code the "
+                        "file holds", path)
+            ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        else:
+            with torch.serialization.safe_globals(_allowed_globals()):
+                ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        unsafe = _safe_call(_unsafe_globals, path)
+        if unsafe:
+            raise UnsafeCheckpointError(
+                f"{path} refused: its pickle names {', '.join(unsafe)}, outside the allow-list of what a checkpoint "
+                "may hold (tensors, containers, numbers, strings, numpy arrays); loading it could run code from the "
+                "file. If you trust its source, trust_checkpoint=true loads it anyway; a plugin that stores its own "
+                "types allows them with mtlfw.checkpoint.allow_checkpoint_globals") from None
+        raise CheckpointError(f"{path} is not a readable checkpoint (truncated or not written by torch.save?): "
+                              f"{type(e).__name__}: {e}") from e
+    except (RuntimeError, EOFError, zipfile.BadZipFile, IndexError, ValueError, OSError, AttributeError,
+            ImportError, TypeError) as e:
         raise CheckpointError(f"{path} is not a readable checkpoint (truncated or not written by torch.save?): "
                               f"{type(e).__name__}: {e}") from e
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
         raise CheckpointError(f"{path} is not a Lightning checkpoint (no state_dict; keys: "
                               f"{sorted(ckpt) if isinstance(ckpt, dict) else type(ckpt).__name__})")
     return ckpt
+
+
+def read_mtlfw_checkpoint(path: str | Path, trust: bool = False) -> dict[str, Any]:
+    """:func:`read_checkpoint`, and the file must be one that mtlfw wrote: a Lightning checkpoint
+    of a ``MultiTaskLitModule`` (its ``hyper_parameters`` name the model, balancer and optimiser
+    the weights belong to); another one raises a :class:`CheckpointError` saying what it lacks."""
+    ckpt = read_checkpoint(path, trust)
+    hp = ckpt.get("hyper_parameters")
+    missing = [k for k in ("model", "balancer", "optim") if not isinstance(hp, dict) or k not in hp]
+    if missing:
+        what = "no hyper_parameters" if not isinstance(hp, dict) else f"hyper_parameters without {', '.join(missing)}"
+        raise CheckpointError(f"{path} is not an mtlfw checkpoint: it has a state_dict but {what} (mtlfw writes the "
+                              "model, balancer and optimiser settings there; a bare state_dict or another program's "
+                              "checkpoint cannot be rebuilt into a model)")
+    return ckpt
+
+
+def _safe_call(fn, *args):
+    """``fn(*args)``, or None where it fails (a file torch cannot even list the globals of)."""
+    try:
+        return fn(*args)
+    except Exception:  # noqa: BLE001 - the caller reports the original error instead
+        return None
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
@@ -59,17 +152,27 @@ def atomic_torch_save(obj: Any, path: str | Path) -> None:
         raise
 
 
-class AtomicCheckpointIO(TorchCheckpointIO):
+class SafeCheckpointIO(TorchCheckpointIO):
     """Lightning's checkpoint IO, writing local files through :func:`atomic_torch_save` (a
-    temporary file in the same folder, fsynced, renamed over the old one). Lightning's own
+    temporary file in the same folder, fsynced, renamed over the old one) and reading them
+    through :func:`read_checkpoint` (data, never code; ``trust`` as there). Lightning's own
     write stages the file in the system temp folder and, when that is another file system,
     copies it over the old checkpoint, so a kill or a full disk during the copy tears it."""
+
+    def __init__(self, trust: bool = False) -> None:
+        super().__init__()
+        self.trust = trust
+
+    def load_checkpoint(self, path, map_location=None, weights_only=None) -> dict[str, Any]:
+        if "://" in str(path):
+            return super().load_checkpoint(path, map_location=map_location, weights_only=not self.trust)
+        return read_checkpoint(path, self.trust)
 
     def save_checkpoint(self, checkpoint, path, storage_options=None) -> None:
         if "://" in str(path):
             return super().save_checkpoint(checkpoint, path, storage_options)
         if storage_options is not None:
-            raise TypeError("AtomicCheckpointIO.save_checkpoint takes no storage_options")
+            raise TypeError("SafeCheckpointIO.save_checkpoint takes no storage_options")
         atomic_torch_save(checkpoint, path)
 
 

@@ -58,3 +58,14 @@ def run_app(args, module="mtlfw.train", ok=True, timeout=600, pythonpath=()):
     if ok:
         assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-5000:]
     return res
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory, cache_dir) -> Path:
+    """One real training run (FG + GH, one epoch of two small frames) through the CLI, shared by
+    the tests that need a checkpoint of mtlfw's own; copy it before changing anything in it."""
+    out = tmp_path_factory.mktemp("tiny_run") / "run"
+    run_app(["+task=[fg,gh]", "data.train_frames=2", "data.val_frames=1", "data.beams=32",
+             "data.voxel_size=[0.4,0.4,0.4]", "trainer.max_epochs=1", "trainer.enable_progress_bar=false",
+             "logger.name=none", f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"])
+    return out

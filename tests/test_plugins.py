@@ -48,6 +48,11 @@ def test_new_task_from_the_config_plugin_list_in_a_sweep(tmp_path, cache_dir):
     assert cols == ["run", "status", "overrides", "val/score", "val/fg/ap", "val/fg/iou", "val/fg/acc", "val/fg/positive_rate",
                     "val/sem/miou", "val/sem/acc", "val/sem/majority_miou", "error"]
     assert "val/sem/iou/ground" in rows[0]
+    # its checkpoint read without the plugin: the error names the plugin its run loaded
+    res = run_app([f"ckpt={sweep / '0' / 'checkpoints' / 'best.ckpt'}", f"hydra.run.dir={tmp_path / 'eval'}"],
+                  module="mtlfw.evaluate", ok=False)
+    assert res.returncode != 0 and "unknown head 'sem'" in res.stderr, res.stderr[-2000:]
+    assert "loaded plugins=['mtlfw_demo_plugin']: add plugins=[mtlfw_demo_plugin]" in res.stderr
 
 
 def test_new_task_and_backbone_from_an_entry_point_train_evaluate_predict(tmp_path, cache_dir):

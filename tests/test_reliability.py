@@ -214,9 +214,9 @@ def test_unreadable_checkpoints_are_named(tmp_path):
 
 
 def test_a_failed_checkpoint_write_leaves_the_previous_file_intact(tmp_path, monkeypatch):
-    from mtlfw.checkpoint import AtomicCheckpointIO
+    from mtlfw.checkpoint import SafeCheckpointIO
 
-    io = AtomicCheckpointIO()
+    io = SafeCheckpointIO()
     path = tmp_path / "last.ckpt"
     io.save_checkpoint({"state_dict": {"w": torch.ones(10)}, "epoch": 1}, path)
 

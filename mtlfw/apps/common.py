@@ -215,19 +215,40 @@ def _norm(v: Any) -> Any:
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
 
 
+def load_module(ckpt: str | Path, trust: bool = False):
+    """The LightningModule of an mtlfw checkpoint, in eval mode, read as data
+    (:func:`mtlfw.checkpoint.read_mtlfw_checkpoint`; ``trust``: ``trust_checkpoint=true``).
+    A checkpoint whose heads or backbone come from a plugin that is not loaded says so, naming
+    the plugins its training run's config lists."""
+    from mtlfw.checkpoint import read_mtlfw_checkpoint
+    from mtlfw.lit import MultiTaskLitModule
+    from mtlfw.registry import RegistryError
+
+    checkpoint = read_mtlfw_checkpoint(ckpt, trust)  # the file is read once
+    try:
+        return MultiTaskLitModule.from_checkpoint(checkpoint).eval()
+    except RegistryError as e:
+        run_cfg = run_config_path(Path(ckpt))
+        listed = None
+        if run_cfg.is_file():
+            listed = OmegaConf.load(run_cfg).get("plugins")
+        hint = (f"; its training run ({run_cfg}) loaded plugins={list(listed)}: add plugins=[{','.join(listed)}]"
+                if listed else "; load the plugin that registers it (plugins=[<module>] or its entry point)")
+        raise RegistryError(f"{ckpt}: {e}{hint}") from None
+
+
 def load_checkpoint(cfg: DictConfig, command: str):
     """(module in eval mode, its data module, checkpoint path) for ``cfg.ckpt``, with plugins
-    loaded; a missing or unreadable file is an error naming it."""
-    from mtlfw.checkpoint import CheckpointError, read_checkpoint
-    from mtlfw.lit import MultiTaskLitModule
+    loaded; a missing, unreadable or unsafe file is an error naming it."""
+    from mtlfw.checkpoint import CheckpointError
+    from mtlfw.registry import RegistryError
 
     startup(cfg.get("plugins") or [])
     ckpt = Path(cfg.ckpt)
     try:
-        checkpoint = read_checkpoint(ckpt)
-    except CheckpointError as e:
+        module = load_module(ckpt, bool(cfg.get("trust_checkpoint", False)))
+    except (CheckpointError, RegistryError) as e:
         raise SystemExit(f"{command}: {e}") from None
-    module = MultiTaskLitModule.from_checkpoint(checkpoint).eval()  # the file is read once
     data = _data_config(cfg, ckpt, dict(module.data_spec), command)
     dm = build_datamodule(data, module.model.label_names())
     return module, dm, ckpt

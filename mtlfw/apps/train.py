@@ -121,7 +121,7 @@ def train(cfg: DictConfig) -> float | None:
     import lightning as L
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, RichProgressBar
 
-    from mtlfw.checkpoint import AtomicCheckpointIO, FiniteModelCheckpoint
+    from mtlfw.checkpoint import FiniteModelCheckpoint, SafeCheckpointIO
 
     lightning_logs_through_root()
     startup(cfg.get("plugins") or [])
@@ -134,6 +134,7 @@ def train(cfg: DictConfig) -> float | None:
     n_params = sum(p.numel() for p in module.model.parameters())
     log.info("model: %s backbone, heads %s, %d parameters", cfg.model.backbone.name, list(cfg.heads), n_params)
     resume = cfg.get("resume")
+    trust = bool(cfg.get("trust_checkpoint", False))
     if resume is None:
         from mtlfw.apps.sweep import in_multirun
 
@@ -149,13 +150,16 @@ def train(cfg: DictConfig) -> float | None:
                            enable_version_counter=False)
     resume_step = None
     if resume is not None:
-        from mtlfw.checkpoint import read_checkpoint
+        from mtlfw.checkpoint import CheckpointError, read_mtlfw_checkpoint
 
         resume = str(out / "checkpoints" / "last.ckpt") if resume == "last" else str(resume)
         if not Path(resume).is_file():
             raise SystemExit(f"resume={cfg.get('resume')}: no checkpoint at {resume} (the run's checkpoints/last.ckpt, "
                              "or give resume=<path to a .ckpt>)")
-        resume_step = int(read_checkpoint(resume).get("global_step", 0))
+        try:
+            resume_step = int(read_mtlfw_checkpoint(resume, trust).get("global_step", 0))
+        except CheckpointError as e:
+            raise SystemExit(f"resume={cfg.get('resume')}: {e}") from None
     logger = _loggers(cfg, out, resume_step)
     callbacks: list[Any] = [ckpt, last]
     if logger:
@@ -168,7 +172,7 @@ def train(cfg: DictConfig) -> float | None:
     for cb in cfg.get("callbacks") or []:
         callbacks.append(hydra.utils.instantiate(cb))
     trainer = L.Trainer(**OmegaConf.to_container(cfg.trainer, resolve=True), logger=logger, callbacks=callbacks,
-                        default_root_dir=str(out), enable_model_summary=False, plugins=[AtomicCheckpointIO()])
+                        default_root_dir=str(out), enable_model_summary=False, plugins=[SafeCheckpointIO(trust)])
     t0 = time.perf_counter()
     trainer.fit(module, datamodule=dm, ckpt_path=resume)
     elapsed = time.perf_counter() - t0

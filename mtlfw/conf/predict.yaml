@@ -4,6 +4,10 @@ defaults:
   - _self_
 ckpt: ???
 plugins: []
+# a checkpoint is read as data (weights, numbers, strings): one whose pickle needs anything more is
+# refused, naming what. true: read it with plain pickle, which runs any code the file holds (only a
+# file from a source you trust)
+trust_checkpoint: false
 out_dir: null  # default: <ckpt dir>/predictions
 max_frames: 8
 draw: true
