@@ -86,7 +86,12 @@ def test_own_checkpoints_load_with_numpy_values_and_plugin_allowed_types(tiny_ru
     """A checkpoint of mtlfw's own loads as data; numpy arrays and scalars (as a plugin's
     ``on_save_checkpoint`` may store) are allowed; a plugin's own type only once it allows it."""
     from mtlfw.apps.common import load_module
-    from mtlfw.checkpoint import UnsafeCheckpointError, _EXTRA_GLOBALS, allow_checkpoint_globals, read_checkpoint
+    from mtlfw.checkpoint import (
+        _EXTRA_GLOBALS,
+        UnsafeCheckpointError,
+        allow_checkpoint_globals,
+        read_checkpoint,
+    )
 
     ck = read_checkpoint(tiny_run / "checkpoints" / "best.ckpt")
     module = load_module(tiny_run / "checkpoints" / "best.ckpt")
