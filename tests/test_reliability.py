@@ -385,3 +385,89 @@ def test_no_training_step_accumulates_racily_into_shared_rows(overrides, cache_d
         total.backward()
     assert torch.isfinite(total)
     assert mode.found == [], f"accumulating index_put with repeated indices into tensors of shapes {mode.found}"
+
+
+# --- one writer per run folder ---
+
+LOCK_ARGS = ["+task=[fg]", "data.train_frames=4", "data.val_frames=1", "data.beams=32", "data.voxel_size=[0.4,0.4,0.4]",
+             "trainer.enable_progress_bar=false"]
+
+
+def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120) -> None:
+    t0 = time.time()
+    while not path.exists():
+        assert proc.poll() is None, "the first run ended before the second started"
+        assert time.time() - t0 < timeout
+        time.sleep(0.05)
+
+
+def test_a_second_run_into_a_held_folder_stops_at_once_naming_the_holder(tmp_path, cache_dir):
+    """Two real trains into one folder: the second stops before writing anything (the first's
+    config files, log and metrics are its own), naming the first's PID; the first ends ok."""
+    out = tmp_path / "run"
+    first = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *LOCK_ARGS, "trainer.max_epochs=3",
+                              f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"], cwd=REPO, env=app_env(),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for(out / ".mtlfw.lock", first)
+    second = _run([*LOCK_ARGS, "trainer.max_epochs=1", "seed=7", f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"],
+                  ok=False)
+    assert second.returncode != 0
+    assert f"{out} is in use by another run: pid {first.pid} on " in second.stderr, second.stderr[-2000:]
+    assert "Traceback" not in second.stderr
+    _, err = first.communicate(timeout=600)
+    assert first.returncode == 0, err[-3000:]
+    assert "seed=7" not in (out / ".hydra" / "overrides.yaml").read_text()
+    assert "max_epochs=3" in (out / ".hydra" / "overrides.yaml").read_text()
+    rows = _csv_rows(out)
+    assert {int(float(r["epoch"])) for r in rows if r.get("epoch")} == {0, 1, 2}
+    assert json.loads((out / "metrics.json").read_text())["status"] == "ok"
+    assert not (out / ".mtlfw.lock").exists()  # released at the end
+
+
+def test_the_lock_of_a_killed_run_is_taken_over_and_said_so(tmp_path, cache_dir):
+    out = tmp_path / "run"
+    first = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *LOCK_ARGS, "trainer.max_epochs=3",
+                              f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"], cwd=REPO, env=app_env(),
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    _wait_for(out / ".mtlfw.lock", first)
+    os.killpg(first.pid, signal.SIGKILL)
+    first.wait()
+    assert json.loads((out / ".mtlfw.lock").read_text())["pid"] == first.pid  # left behind by the kill
+    res = _run([*LOCK_ARGS, "trainer.max_epochs=1", f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}",
+                "overwrite=true"])
+    assert f"took over the lock of a run that is no longer running (pid {first.pid} on " in res.stdout + res.stderr
+    assert json.loads((out / "metrics.json").read_text())["status"] == "ok"
+
+
+_TAKER = """
+import sys, time
+from mtlfw import run_lock
+try:
+    run_lock.acquire(sys.argv[1])
+except run_lock.RunFolderInUse as e:
+    print("REFUSED", e, flush=True)
+    sys.exit(3)
+print("TOOK", flush=True)
+time.sleep(1)
+"""
+
+
+def test_two_processes_taking_over_one_stale_lock_one_wins(tmp_path):
+    """A dead holder's lock (a torn one, as a kill while writing it leaves) and two processes
+    started together to take it: one holds the folder, the other is refused naming it, four
+    times over."""
+    for i in range(4):
+        folder = tmp_path / f"f{i}"
+        folder.mkdir()
+        dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+        stale = {"pid": int(dead.stdout), "host": os.uname().nodename, "since": "then"}
+        (folder / ".mtlfw.lock").write_text(json.dumps(stale) if i % 2 else '{"pid": 12')
+        procs = [subprocess.Popen([sys.executable, "-c", _TAKER, str(folder)], cwd=REPO, env=app_env(),
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+        outs = [p.communicate(timeout=60) for p in procs]
+        codes = sorted(p.returncode for p in procs)
+        assert codes == [0, 3], outs
+        winner = [p for p in procs if p.returncode == 0][0]
+        loser = [o for p, o in zip(procs, outs) if p.returncode == 3][0]
+        assert f"in use by another run: pid {winner.pid} on " in loser[0], outs
+        assert not (folder / ".mtlfw.lock").exists()  # the winner released it on exit

@@ -73,7 +73,8 @@ def _study(args):
 @pytest.fixture(scope="module")
 def pool(tmp_path_factory, cache_dir):
     """The jobs of stl_vs_mtl (FG alone, GH alone, FG+GH), trained once for the module's studies:
-    the study is killed (SIGKILL, with its multirun) once its first job has finished, and run again."""
+    the study is killed (SIGKILL of its own process) once its first job has finished, its
+    multirun dies with it, and the study is run again at once."""
     import os
     import signal
     import subprocess
@@ -89,8 +90,19 @@ def pool(tmp_path_factory, cache_dir):
     deadline = time.monotonic() + 300
     while not list((root / "jobs").glob("*/metrics.json")) and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.1)
-    os.killpg(proc.pid, signal.SIGKILL)
+    # the study alone is killed, as `kill -9 <pid>` does: its multirun must die with it, not train on
+    os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(proc.pid, 0)  # a process of the study's group still runs
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("the killed study's multirun kept running as an orphan")
     finished = sorted(p.parent.name for p in (root / "jobs").glob("*/metrics.json"))
     assert finished and not (root / "stl" / "report.json").exists()
     _run(["stl_vs_mtl", *args, f"study_dir={root / 'stl'}"], module="mtlfw.study")
@@ -241,3 +253,27 @@ def test_a_multirun_that_cannot_start_its_jobs_is_reported_with_its_message(tmp_
     assert "the multirun exited with code 1" in error and "no_such_key" in error and "multirun-" in error
     log = next((tmp_path / "jobs").glob("multirun-*.log")).read_text()
     assert "no_such_key" in log
+
+
+def test_the_pool_waits_for_a_job_another_live_process_trains(tmp_path, capsys):
+    """A job folder locked by another live process (a second study's multirun): the pool waits
+    for it, naming the holder, instead of deleting or retraining the folder under it."""
+    import subprocess
+    import sys
+
+    from conftest import REPO, app_env
+
+    from mtlfw.studies.training import Job, JobPool
+
+    pool = JobPool(tmp_path / "jobs")
+    job = Job("fg", ("+task=fg",))
+    folder = pool.folder(job)
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from mtlfw import run_lock; "
+                               "run_lock.acquire(sys.argv[1]); print('held', flush=True); time.sleep(3)", str(folder)],
+                              cwd=REPO, env=app_env(), stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    assert pool.held(job)["pid"] == holder.pid
+    pool.wait_for([job], poll_s=0.1)
+    assert holder.poll() is not None  # returned only once the holder was gone
+    assert f"job {job.name} is being trained by pid {holder.pid} on " in capsys.readouterr().out
+    assert pool.held(job) is None

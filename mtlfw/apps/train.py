@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import hydra
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 from mtlfw.apps.common import (
@@ -117,18 +118,27 @@ def _clear_earlier_checkpoints(folder: Path, overwrite: bool) -> None:
 
 
 def train(cfg: DictConfig) -> float | None:
-    """Fit, validate, write checkpoints + metrics; return ``cfg.objective``'s final value."""
-    import lightning as L
-    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, RichProgressBar
-
-    from mtlfw.checkpoint import FiniteModelCheckpoint, SafeCheckpointIO
+    """Fit, validate, write checkpoints + metrics; return ``cfg.objective``'s final value. The
+    run folder (``cfg.output_dir``) is locked for the run: another live run holding it raises
+    :class:`mtlfw.run_lock.RunFolderInUse`."""
+    from mtlfw.run_lock import locked
 
     lightning_logs_through_root()
     startup(cfg.get("plugins") or [])
     if not cfg.heads:
         raise SystemExit("no task selected: add +task=all (or +task=fg, +task=[fg,gh], ...)")
-    L.seed_everything(cfg.seed, workers=True)
     out = Path(cfg.output_dir)
+    with locked(out):  # one writer per run folder (a no-op where the Hydra callback holds it already)
+        return _train(cfg, out)
+
+
+def _train(cfg: DictConfig, out: Path) -> float | None:
+    import lightning as L
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, RichProgressBar
+
+    from mtlfw.checkpoint import FiniteModelCheckpoint, SafeCheckpointIO
+
+    L.seed_everything(cfg.seed, workers=True)
     out.mkdir(parents=True, exist_ok=True)
     module, dm = build_module(cfg)
     n_params = sum(p.numel() for p in module.model.parameters())
@@ -199,14 +209,41 @@ def train(cfg: DictConfig) -> float | None:
     return None if value is None else float(value)
 
 
+class RunFolderLock(Callback):
+    """Locks a single run's folder (``hydra.run.dir``) before Hydra writes its config files and
+    log there (:mod:`mtlfw.run_lock`): a second run into it stops at once, naming the holder,
+    and leaves the first one's files as they were. A sweep's jobs are locked by ``train``."""
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        from mtlfw import run_lock
+
+        folder = Path(str(config.hydra.run.dir)).absolute()
+        try:
+            run_lock.acquire(folder)  # released at the run's end, or at exit
+        except run_lock.RunFolderInUse as e:
+            raise SystemExit(f"train: {e}") from None
+
+    def on_run_end(self, config: DictConfig, **kwargs: Any) -> None:
+        from mtlfw import run_lock
+
+        run_lock.release(Path(str(config.hydra.run.dir)).absolute())
+
+
 @hydra.main(version_base="1.3", config_path="../conf", config_name="train")
 def _main(cfg: DictConfig) -> float | None:
     from mtlfw.apps.sweep import in_multirun, record_failure
+    from mtlfw.run_lock import RunFolderInUse
 
     if not in_multirun():
-        return train(cfg)
+        try:
+            return train(cfg)
+        except RunFolderInUse as e:
+            raise SystemExit(f"train: {e}") from None
     try:
         return train(cfg)
+    except RunFolderInUse as e:  # another process trains this job: its folder is left to it
+        log.error("this sweep job was not run: %s", e)
+        return float("nan")
     except Exception as e:  # one failed job of a sweep: recorded for the summary, the sweep goes on
         log.exception("this sweep job failed")
         record_failure(Path(cfg.output_dir), e)

@@ -49,3 +49,6 @@ hydra:
   callbacks:
     sweep_summary:
       _target_: mtlfw.apps.sweep.SweepSummary
+    # one writer per run folder: a second run into hydra.run.dir stops before Hydra writes there
+    run_folder_lock:
+      _target_: mtlfw.apps.train.RunFolderLock

@@ -72,9 +72,34 @@ class JobPool:
             return f"did not finish: {self.last_failure}"
         return "did not finish (killed, or the multirun stopped before it; see its train.log)"
 
+    def held(self, job: Job) -> dict | None:
+        """The lock record of the live process that trains ``job`` now (another study, or an
+        earlier one's multirun), or None (:mod:`mtlfw.run_lock`)."""
+        from mtlfw.run_lock import holder_alive, read_holder
+
+        rec = read_holder(self.folder(job))
+        return rec if rec and holder_alive(rec) else None
+
+    def wait_for(self, jobs: Sequence[Job], poll_s: float = 2.0) -> None:
+        """Wait until no live process holds any of ``jobs``' folders, saying which and by whom."""
+        import time
+
+        from mtlfw.run_lock import describe
+
+        busy = {j: rec for j in jobs if (rec := self.held(j))}
+        for j, rec in busy.items():
+            print(f"study: job {j.name} is being trained by {describe(rec)}: waiting for it", flush=True)
+        while busy:
+            time.sleep(poll_s)
+            busy = {j: rec for j, rec in busy.items() if self.held(j)}
+
     def run(self, jobs: Sequence[Job]) -> list[Job]:
-        """Train the jobs that have not finished, as one multirun; return those launched."""
-        todo = [j for j in dict.fromkeys(jobs) if not self.finished(j)]
+        """Train the jobs that have not finished, as one multirun; return those launched. A job
+        another live process trains (its folder locked) is waited for first, then counted as
+        that process left it."""
+        jobs = list(dict.fromkeys(jobs))
+        self.wait_for(jobs)
+        todo = [j for j in jobs if not self.finished(j)]
         if not todo:
             return []
         self.root.mkdir(parents=True, exist_ok=True)
@@ -97,7 +122,7 @@ class JobPool:
         tail: list[str] = []
         try:  # the multirun's output goes to the console and to its log; failed jobs are recorded per job
             with log_path.open("w") as log, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                                             text=True, bufsize=1) as proc:
+                                                             text=True, bufsize=1, preexec_fn=_die_with_parent) as proc:
                 for line in proc.stdout:
                     sys.stdout.write(line)
                     log.write(line)
@@ -110,6 +135,21 @@ class JobPool:
             said = [t for t in tail if t and not t.startswith(("Set the environment variable", "[", " "))]
             self.last_failure = f"the multirun exited with code {rc} ({said[-1] if said else 'no message'}; {log_path})"
         return todo
+
+
+def _die_with_parent() -> None:
+    """In the multirun's process, before it starts: the kernel sends it SIGKILL when the study
+    that started it dies (Linux ``PR_SET_PDEATHSIG``), so that a killed study (``kill -9``) leaves
+    no job training on as an orphan; a rerun then resumes that job from its last checkpoint. Where
+    the call is not there (not Linux), a rerun still waits for a job's live process (its lock)."""
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
 
 
 def aggregate(per_seed: Sequence[Mapping[str, Mapping[str, float]]]) -> dict[str, dict[str, dict[str, float]]]:
