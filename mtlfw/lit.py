@@ -19,6 +19,11 @@ from mtlfw.registry.builtins import register_builtin
 CHECKPOINT_FORMAT = 2
 
 
+class NonFiniteLoss(FloatingPointError):
+    """A training step's loss became NaN or infinite; the message names the step, the task and
+    the loss part."""
+
+
 class ResumableOneCycleLR(torch.optim.lr_scheduler.OneCycleLR):
     """One-cycle whose length is the run's: restored from a checkpoint of a run with another
     number of steps (``resume=last trainer.max_epochs=<more>``), it keeps this run's total and
@@ -37,10 +42,16 @@ class MultiTaskLitModule(L.LightningModule):
     optimise it)."""
 
     def __init__(self, model: Mapping[str, Any], balancer: Mapping[str, Any], optim: Mapping[str, Any],
-                 data_spec: Mapping[str, Any] | None = None) -> None:
+                 data_spec: Mapping[str, Any] | None = None, nonfinite_loss: str = "stop") -> None:
         """``data_spec``: the data settings the model is defined by (voxel size, range, ...),
-        kept in the checkpoint so that evaluate and predict voxelize as training did."""
+        kept in the checkpoint so that evaluate and predict voxelize as training did.
+        ``nonfinite_loss``: what a step whose loss is NaN or infinite does: ``stop`` the run
+        (:class:`NonFiniteLoss`) or ``skip`` the step."""
         super().__init__()
+        if nonfinite_loss not in ("stop", "skip"):
+            raise ValueError(f"nonfinite_loss must be 'stop' or 'skip', got {nonfinite_loss!r}")
+        self.nonfinite_loss = nonfinite_loss
+        self.skipped_steps = 0
         register_builtin()
         self.save_hyperparameters()
         self.data_spec = dict(data_spec or {})
@@ -119,10 +130,18 @@ class MultiTaskLitModule(L.LightningModule):
         self._voxels_seen = getattr(self, "_voxels_seen", 0) + n
         if n == 0:
             return None  # every frame of this batch is empty in range: nothing to learn from
+        # a step that may be skipped must leave no trace: the forward pass moves BatchNorm's
+        # running statistics, so they are kept to be put back (a few thousand numbers)
+        kept = [(b, b.clone()) for b in self.model.buffers()] if self.nonfinite_loss == "skip" else None
         outputs = self.model(batch)
         parts = self.model.loss_parts(outputs, batch)
         losses = {t: self.model.heads[t].total_loss(p) for t, p in parts.items()}
         total = self.balancer.combine(losses)
+        if self._nonfinite(total, parts, losses):
+            with torch.no_grad():
+                for b, v in kept or ():
+                    b.copy_(v)
+            return None  # skipped: no backward, no optimizer step
         bs = batch.batch_size
         for t, v in losses.items():
             self.log(f"train/loss_{t}", v.detach(), batch_size=bs)
@@ -136,6 +155,30 @@ class MultiTaskLitModule(L.LightningModule):
                 self.log(f"train/log_var_{t}", s, batch_size=bs)
         self.log("train/loss", total.detach(), prog_bar=True, batch_size=bs)
         return total
+
+    def _nonfinite(self, total: torch.Tensor, parts: dict, losses: dict) -> bool:
+        """Whether this step's objective is NaN or infinite (on any rank); then stop, naming the
+        step, task and loss part, or (``nonfinite_loss=skip``) say so and skip the step."""
+        bad = not bool(torch.isfinite(total.detach()))
+        if self.trainer.world_size > 1:  # every rank skips, or stops, together
+            bad = self.trainer.strategy.reduce_boolean_decision(bad, all=False)
+        if not bad:
+            return False
+        found = []
+        for t, ps in parts.items():
+            bad_parts = [f"task {t}, loss part {part} = {float(v):g}" for part, v in ps.items()
+                         if not torch.isfinite(v.detach())]
+            found += bad_parts or ([f"task {t}'s loss = {float(losses[t]):g}"] if not torch.isfinite(losses[t].detach())
+                                   else [])
+        what = ", ".join(found) or f"the balanced sum ({type(self.balancer).__name__}) = {float(total):g}"
+        msg = f"training step {self.global_step} (epoch {self.current_epoch}): the loss is not finite: {what}"
+        if self.nonfinite_loss == "stop":
+            raise NonFiniteLoss(msg + " (nonfinite_loss=skip skips such steps instead; the last good checkpoint is kept)")
+        self.skipped_steps += 1
+        import logging
+
+        logging.getLogger("mtlfw.train").warning("%s: step skipped (%d so far)", msg, self.skipped_steps)
+        return True
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
         if batch.voxels.features.shape[0] == 0:

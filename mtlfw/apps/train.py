@@ -97,7 +97,8 @@ def build_module(cfg: DictConfig):
     data_cfg = OmegaConf.to_container(cfg.data, resolve=True)
     module = MultiTaskLitModule(model_cfg, OmegaConf.to_container(cfg.balancer, resolve=True),
                                 OmegaConf.to_container(cfg.optim, resolve=True),
-                                data_spec={k: data_cfg[k] for k in MODEL_DATA_KEYS if k in data_cfg})
+                                data_spec={k: data_cfg[k] for k in MODEL_DATA_KEYS if k in data_cfg},
+                                nonfinite_loss=str(cfg.get("nonfinite_loss", "stop")))
     return module, build_datamodule(cfg, module.model.label_names())
 
 
@@ -141,6 +142,8 @@ def _train(cfg: DictConfig, out: Path) -> float | None:
     L.seed_everything(cfg.seed, workers=True)
     out.mkdir(parents=True, exist_ok=True)
     module, dm = build_module(cfg)
+    if hasattr(dm, "check_fit"):  # a plugin's data module need not have it
+        dm.check_fit()
     n_params = sum(p.numel() for p in module.model.parameters())
     log.info("model: %s backbone, heads %s, %d parameters", cfg.model.backbone.name, list(cfg.heads), n_params)
     resume = cfg.get("resume")
@@ -234,10 +237,15 @@ def _main(cfg: DictConfig) -> float | None:
     from mtlfw.apps.sweep import in_multirun, record_failure
     from mtlfw.run_lock import RunFolderInUse
 
+    from mtlfw.lit import NonFiniteLoss
+
     if not in_multirun():
         try:
             return train(cfg)
         except RunFolderInUse as e:
+            raise SystemExit(f"train: {e}") from None
+        except NonFiniteLoss as e:  # the run's record says so; its last good checkpoint stays
+            record_failure(Path(cfg.output_dir), e)
             raise SystemExit(f"train: {e}") from None
     try:
         return train(cfg)

@@ -31,6 +31,9 @@ all_od_map_scale: 1
 all_od_head_channels: 64
 # +task=all's IP loss weight (experiment=detection_cpu: the paper's 10)
 all_ip_weight: 6.0
+# a training step whose loss is NaN or infinite: stop (the run ends with an error naming the step,
+# the task and the loss part) or skip (that step is not taken, a warning says so; the run goes on)
+nonfinite_loss: stop
 # resume from a checkpoint path (or "last" for output_dir/checkpoints/last.ckpt)
 resume: null
 # a checkpoint is read as data (weights, numbers, strings): one whose pickle needs anything more is

@@ -209,9 +209,15 @@ class AV2Dataset:
         if hit.size == 0:
             raise ValueError(f"Argoverse 2: {log / 'city_SE3_egovehicle.feather'} has no pose for timestamp {ts}")
         i = hit[0]
+        q = np.array([poses[k][i] for k in ("qw", "qx", "qy", "qz")], dtype=np.float64)
+        t = np.array([poses[k][i] for k in ("tx_m", "ty_m", "tz_m")], dtype=np.float64)
+        if not (np.isfinite(q).all() and np.isfinite(t).all()) or abs(np.linalg.norm(q) - 1.0) > 1e-3:
+            raise ValueError(f"Argoverse 2: {log / 'city_SE3_egovehicle.feather'}: the pose of timestamp {ts} is not a "
+                             f"rigid transform (qw, qx, qy, qz = {q.tolist()}, tx_m, ty_m, tz_m = {t.tolist()}; expected "
+                             "finite values and a unit quaternion): every label derived through it would be wrong")
         m = np.eye(4)
-        m[:3, :3] = quat_to_matrix(poses["qw"][i], poses["qx"][i], poses["qy"][i], poses["qz"][i])
-        m[:3, 3] = [poses["tx_m"][i], poses["ty_m"][i], poses["tz_m"][i]]
+        m[:3, :3] = quat_to_matrix(*q)
+        m[:3, 3] = t
         return m
 
     def _cache_path(self, log: Path, ts: int) -> Path | None:

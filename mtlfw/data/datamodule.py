@@ -80,9 +80,11 @@ class FrameDataModule(L.LightningDataModule):
                  voxel_size: Sequence[float] = (0.1, 0.1, 0.1), point_cloud_range: Sequence[float] = FRONT_VIEW_RANGE,
                  max_voxels: int | None = None, max_points_per_voxel: int | None = None, augment: dict | bool = True,
                  seed: int = 0, labels: Sequence[str] = (), name: str = "data set", gt_sampling: dict | None = None,
-                 min_box_points: int = 1, test_set=None, density: dict | None = None) -> None:
+                 min_box_points: int = 1, test_set=None, density: dict | None = None, frames_setting: str = "") -> None:
+        """``frames_setting``: the settings that give a split its frames, for messages."""
         super().__init__()
         self.name = name
+        self.frames_setting = frames_setting
         self.train_set, self.val_set, self.test_set = train_set, val_set, test_set
         self.batch_size = batch_size
         self.val_batch_size = val_batch_size or batch_size
@@ -102,6 +104,15 @@ class FrameDataModule(L.LightningDataModule):
         self._val = TransformedFrames(val_set, self.val_tf, seed, False, labels)
         self._test = TransformedFrames(test_set, self.val_tf, seed, False, labels) if test_set is not None else None
         self._train_sampler = EpochSampler(len(self._train), seed, shuffle=True)
+
+    def check_fit(self) -> None:
+        """Training needs training frames and validation frames (the checkpoint is chosen on
+        them): none of either is an error naming the settings that give them."""
+        hint = f" ({self.frames_setting})" if self.frames_setting else ""
+        if len(self._train) == 0:
+            raise ValueError(f"{self.description}: no training frame, nothing to train on{hint}")
+        if len(self._val) == 0:
+            raise ValueError(f"{self.description}: no validation frame, and the checkpoints are chosen on them{hint}")
 
     def request_labels(self, labels: Sequence[str]) -> None:
         """Derive these labels where a data set lacks them (the labels the model's heads read)."""
@@ -181,7 +192,7 @@ def synthetic_datamodule(train_frames: int = 16, val_frames: int = 4, seed: int 
     return FrameDataModule(
         SyntheticDataset(train_frames, "train", seed, beams, cache_dir, world),
         SyntheticDataset(val_frames, "val", seed, beams, cache_dir, world),
-        seed=seed, name="the synthetic data set",
+        seed=seed, name="the synthetic data set", frames_setting="data.train_frames and data.val_frames set how many",
         test_set=SyntheticDataset(test_frames, "test", seed, beams, cache_dir, world) if test_frames else None, **kwargs,
     )
 
@@ -204,5 +215,7 @@ def av2_datamodule(root: str, train_split: str | None = "val", val_split: str | 
 
     return FrameDataModule(limit(AV2Dataset(root, train_split, class_map, cache_dir), train_frames),
                            limit(AV2Dataset(root, val_split, class_map, cache_dir), val_frames), name=f"Argoverse 2 at {root}",
+                           frames_setting="data.train_split / data.val_split name the splits, data.train_frames / "
+                                          "data.val_frames limit them",
                            test_set=limit(AV2Dataset(root, test_split, class_map, cache_dir), test_frames) if test_split else None,
                            **kwargs)

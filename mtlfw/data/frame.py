@@ -53,6 +53,16 @@ class Frame:
             raise ValueError(f"{src}: box_labels must be ({self.boxes.shape[0]},), got {self.box_labels.shape}")
         if self.boxes.shape[0] and (self.box_labels.min() < 0 or self.box_labels.max() >= len(self.class_names)):
             raise ValueError(f"{src}: box_labels must index class_names {self.class_names}")
+        if self.boxes.shape[0]:
+            bad = ~(np.isfinite(self.boxes).all(axis=1) & (self.boxes[:, 3:6] > 0).all(axis=1))
+            if bad.any():
+                i = np.flatnonzero(bad)
+                raise ValueError(f"{self._where()}: {i.size} of {self.boxes.shape[0]} boxes are not finite boxes with "
+                                 f"positive sizes (rows {i[:5].tolist()}{' ...' if i.size > 5 else ''}: "
+                                 f"{self.boxes[i[0]].tolist()} as x, y, z, l, w, h, yaw); fix or drop them in the data")
+        if self.pose is not None and not (np.shape(self.pose) == (4, 4) and np.isfinite(self.pose).all()):
+            raise ValueError(f"{self._where()}: pose must be a finite (4, 4) world_SE3_ego matrix, got "
+                             f"{np.asarray(self.pose).tolist()}")
         for k, v in self.labels.items():
             if k not in LABELS:
                 raise ValueError(f"{src}: unknown label {k!r}; registered labels: {', '.join(LABELS.names())} "
@@ -62,6 +72,12 @@ class Frame:
             if not isinstance(v, np.ndarray) or v.ndim not in (1, 2) or v.shape[0] != n:
                 raise ValueError(f"{src}: point attribute {k!r} must be an (N,) or (N, k) array with N = {n}, "
                                  f"got shape {getattr(v, 'shape', None)}")
+
+    def _where(self) -> str:
+        """The frame for messages: its source and, where known, its file, log and timestamp."""
+        m = self.meta
+        parts = [str(m.get(k)) for k in ("sweep", "log", "timestamp_ns", "seed") if m.get(k) is not None]
+        return f"{m.get('source', 'frame')} ({', '.join(parts)})" if parts else str(m.get("source", "frame"))
 
     @property
     def num_points(self) -> int:

@@ -55,7 +55,9 @@ class RandomFlipX:
     """Mirror about the x axis (y -> -y) with probability ``p``."""
 
     def __init__(self, p: float = 0.5) -> None:
-        self.p = p
+        if not 0.0 <= float(p) <= 1.0:
+            raise ValueError(f"augment.flip must be a probability in [0, 1], got {p}")
+        self.p = float(p)
 
     def __call__(self, frame: Frame, rng: np.random.Generator) -> Frame:
         if rng.random() >= self.p:
@@ -73,7 +75,9 @@ class GlobalRotation:
     """Rotate about z by an angle uniform in ``[-max_angle, max_angle]`` radians."""
 
     def __init__(self, max_angle: float = np.pi / 4) -> None:
-        self.max_angle = max_angle
+        if not (np.isfinite(max_angle) and 0.0 <= float(max_angle) <= np.pi):
+            raise ValueError(f"augment.rotation must be the largest turn in radians, in [0, pi], got {max_angle}")
+        self.max_angle = float(max_angle)
 
     def __call__(self, frame: Frame, rng: np.random.Generator) -> Frame:
         a = rng.uniform(-self.max_angle, self.max_angle)
@@ -92,7 +96,9 @@ class GlobalScaling:
     """Scale the scene by a factor uniform in ``[lo, hi]``; heights and sizes scale with it."""
 
     def __init__(self, lo: float = 0.95, hi: float = 1.05) -> None:
-        self.lo, self.hi = lo, hi
+        if not (np.isfinite([lo, hi]).all() and 0.0 < float(lo) <= float(hi)):
+            raise ValueError(f"augment.scaling must be [low, high] factors with 0 < low <= high, got [{lo}, {hi}]")
+        self.lo, self.hi = float(lo), float(hi)
 
     def __call__(self, frame: Frame, rng: np.random.Generator) -> Frame:
         f = np.float32(rng.uniform(self.lo, self.hi))
@@ -189,12 +195,17 @@ def build_transforms(point_cloud_range: Sequence[float], augment: bool, flip: fl
         if density.get("beams") is not None or float(density.get("drop") or 0.0) > 0:
             ts.append(Sparsify(density.get("beams"), float(density.get("drop") or 0.0)))
     if augment:
-        if flip > 0:
-            ts.append(RandomFlipX(flip))
-        if rotation > 0:
-            ts.append(GlobalRotation(rotation))
-        if scaling is not None and tuple(scaling) != (1.0, 1.0):
-            ts.append(GlobalScaling(*scaling))
+        flip_t, rot_t = RandomFlipX(flip), GlobalRotation(rotation)  # checked whether used or not
+        if flip_t.p > 0:
+            ts.append(flip_t)
+        if rot_t.max_angle > 0:
+            ts.append(rot_t)
+        if scaling is not None:
+            if isinstance(scaling, (str, bytes)) or len(scaling) != 2:
+                raise ValueError(f"augment.scaling must be [low, high] (two factors), got {scaling!r}")
+            scale_t = GlobalScaling(*scaling)
+            if (scale_t.lo, scale_t.hi) != (1.0, 1.0):
+                ts.append(scale_t)
     ts.append(RangeCrop(point_cloud_range))
     if min_box_points > 0:
         ts.append(DropEmptyBoxes(min_box_points))

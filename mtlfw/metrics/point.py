@@ -76,7 +76,10 @@ class BinnedErrors(Metric):
         self.add_state("n", default=torch.zeros(k, dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, pred: Tensor, target: Tensor, ranges: Tensor) -> None:  # type: ignore[override]
-        """pred/target (N,) or (N, D) (errors summed over D as separate samples); ranges (N,) metres."""
+        """pred/target (N,) or (N, D) (errors summed over D as separate samples); ranges (N,) metres.
+        N = 0 (a frame without objects, for a foreground subset) adds nothing."""
+        if pred.shape[0] == 0:
+            return
         err = (pred.double() - target.double()).reshape(pred.shape[0], -1)
         ok = torch.isfinite(err).all(dim=1)
         err, r = err[ok], ranges[ok].double()
@@ -152,6 +155,8 @@ class PartLocationMetrics(Metric):
         self.add_state("y_n", default=torch.zeros(k, dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, pred: Tensor, target: Tensor, ranges: Tensor) -> None:  # type: ignore[override]
+        if target.shape[0] == 0:  # a frame without objects
+            return
         self.err.update(pred, target, ranges)
         self.const.update(torch.full_like(target, 0.5), target, ranges)
         y = target.double().reshape(target.shape[0], -1)

@@ -62,3 +62,17 @@ class FillDisk(Callback):
         free = os.statvfs(self.path).f_bavail * os.statvfs(self.path).f_frsize
         with open(self.path / "filler.bin", "wb") as f:
             f.write(b"\0" * max(free - self.leave, 0))
+
+
+class CorruptInputAt(Callback):
+    """Makes the voxel features of the given training batches (counted from 0 over the run) NaN,
+    as a corrupt sweep would (for the tests of non-finite losses)."""
+
+    def __init__(self, batches: list[int]) -> None:
+        self.batches = {int(b) for b in batches}
+        self.seen = 0
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        if self.seen in self.batches:
+            batch.voxels.features.fill_(float("nan"))
+        self.seen += 1
