@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import pickle
 import zipfile
 from pathlib import Path
@@ -138,18 +137,10 @@ def _safe_call(fn, *args):
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
     """``torch.save`` to a temporary file beside ``path``, flushed to disk, then renamed over it:
     an interrupted or failed write (disk full, killed process) leaves the previous file intact."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    from mtlfw.files import atomic_path
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        torch.save(obj, f)
 
 
 class SafeCheckpointIO(TorchCheckpointIO):

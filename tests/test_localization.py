@@ -195,3 +195,10 @@ def test_localize_command_with_ground_truth_and_predicted_labels(tmp_path, cache
         cfg = compose("localize", overrides=["ckpt=/nonexistent.ckpt", f"out_dir={out}"])
     with pytest.raises(SystemExit, match="nonexistent.ckpt"):
         run(cfg)
+
+
+def test_zero_trajectories_is_refused_before_anything_runs(tmp_path):
+    res = _run(["trajectories=0", f"out_dir={tmp_path / 'out'}", f"hydra.run.dir={tmp_path / 'h'}"], module="mtlfw.localize",
+               ok=False)
+    assert res.returncode != 0 and "localize: trajectories=0: expected 1 or more" in res.stderr, res.stderr[-2000:]
+    assert not (tmp_path / "out").exists()

@@ -179,6 +179,88 @@ def test_corrupt_cached_frames_are_regenerated_and_stale_temporaries_removed(tmp
     assert np.load(files[0])["points"].shape == fresh[0].points.shape  # rewritten whole
 
 
+def test_anything_found_in_the_cache_folder_is_moved_aside_and_the_frame_made_again(tmp_path, caplog):
+    """A folder, a dangling link or a pipe where a cache file should be (it crashed the cache's
+    own recovery with IsADirectoryError): moved aside with a warning, the frame made again."""
+    from mtlfw.data.synthetic.dataset import SyntheticDataset
+
+    ds = SyntheticDataset(3, "val", seed=9, beams=32, cache_dir=tmp_path)
+    ds.cache_dir.mkdir(parents=True, exist_ok=True)
+    paths = [ds.cache_dir / f"{ds.frame_seed(i)}.npz" for i in range(3)]
+    (paths[0] / "inside").mkdir(parents=True)
+    paths[1].symlink_to(tmp_path / "nowhere")
+    os.mkfifo(paths[2])
+    with caplog.at_level(logging.WARNING, logger="mtlfw.cache"):
+        frames = [ds[i] for i in range(3)]
+    assert sum("was not a cache file" in r.getMessage() for r in caplog.records) == 3
+    for p, f in zip(paths, frames):
+        assert p.is_file() and np.array_equal(np.load(p)["points"], f.points)
+    assert len(list(ds.cache_dir.glob("*.invalid-*"))) == 3  # kept, out of the way
+
+
+def _small_tmpfs(tmp_path: Path, mb: int = 16, options: str = "") -> Path:
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    opts = f"size={mb}m" + (f",{options}" if options else "")
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(mnt)], capture_output=True, check=False).returncode:
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    return mnt
+
+
+def _fill(mnt: Path, leave_bytes: int) -> None:
+    st = os.statvfs(mnt)
+    free = st.f_bavail * st.f_frsize
+    with open(mnt / "filler", "wb") as f:
+        f.write(b"\0" * max(0, free - leave_bytes))
+
+
+@pytest.mark.parametrize("kind", ["full", "read-only"])
+def test_a_full_or_read_only_cache_runs_uncached_with_one_warning(tmp_path, caplog, kind):
+    from mtlfw.data.synthetic.dataset import SyntheticDataset
+
+    mnt = _small_tmpfs(tmp_path, options="ro" if kind == "read-only" else "")
+    try:
+        if kind == "full":
+            _fill(mnt, 4096)
+        ds = SyntheticDataset(3, "val", seed=9, beams=32, cache_dir=mnt)
+        with caplog.at_level(logging.WARNING, logger="mtlfw.cache"):
+            frames = [ds[i] for i in range(3)]
+        said = [r.getMessage() for r in caplog.records if "cannot write the frame cache" in r.getMessage()]
+        assert len(said) == 1, said
+        ref = SyntheticDataset(3, "val", seed=9, beams=32, cache_dir=None)
+        assert all(np.array_equal(f.points, ref[i].points) for i, f in enumerate(frames))
+        assert not [p for p in mnt.rglob("*") if ".tmp" in p.name]
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
+
+
+def test_predict_on_a_full_disk_stops_naming_the_folder_and_leaves_no_torn_file(tmp_path, tiny_run):
+    """A real full tmpfs under predict's output folder: it stops with a message naming the
+    folder; every file it left is whole (before, a torn .npz stayed behind)."""
+    mnt = _small_tmpfs(tmp_path)
+    try:
+        out = mnt / "pred"
+        out.mkdir()
+        _fill(mnt, 400_000)  # about one frame's files
+        res = _run([f"ckpt={tiny_run / 'checkpoints' / 'best.ckpt'}", f"out_dir={out}", "max_frames=4",
+                    f"hydra.run.dir={tmp_path / 'p'}", "data.val_frames=4"], module="mtlfw.predict", ok=False)
+        assert res.returncode != 0
+        assert f"predict: no space left on the device of {out} while writing frame " in res.stderr, res.stderr[-2000:]
+        files = sorted(out.iterdir())
+        assert not [p for p in files if ".tmp" in p.name]
+        from PIL import Image
+
+        for p in files:
+            if p.suffix == ".npz":
+                assert np.load(p)["points"].shape[1] == 4
+            elif p.suffix == ".json":
+                json.loads(p.read_text())
+            else:
+                Image.open(p).load()
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
+
+
 def test_two_processes_generating_the_same_frames_at_once_give_identical_valid_files(tmp_path):
     code = ("import sys; from mtlfw.data.synthetic.dataset import SyntheticDataset; "
             "ds = SyntheticDataset(4, 'train', seed=21, beams=32, cache_dir=sys.argv[1]); [ds[i] for i in range(4)]")
@@ -247,7 +329,7 @@ def test_a_full_disk_during_training_keeps_the_last_good_checkpoint(tmp_path, ca
                    ok=False)
         assert res.returncode != 0 and "No space left on device" in res.stderr
         assert _state(out / "checkpoints" / "last.ckpt")["epoch"] == 0
-        assert not [p for p in (out / "checkpoints").iterdir() if p.name.endswith(".tmp")]
+        assert not [p for p in (out / "checkpoints").iterdir() if ".tmp" in p.name]
     finally:
         subprocess.run(["umount", str(mnt)], check=False)
 

@@ -244,10 +244,13 @@ def test_job_list_sweeper_rejects_bad_job_files(tmp_path):
 
 
 def test_a_multirun_that_cannot_start_its_jobs_is_reported_with_its_message(tmp_path, cache_dir):
-    # a job whose config does not compose stops the whole multirun before any job runs
-    _study(["name=stl_vs_mtl", *TINY, "tasks=[gh]", "+single.gh=['no_such_key=1']", f"data.cache_dir={cache_dir}",
-            f"jobs_dir={tmp_path / 'jobs'}", f"study_dir={tmp_path / 'out'}"])
+    # a job whose config does not compose stops the whole multirun before any job runs; the
+    # command writes its report, then exits non-zero naming the failed job (it had exited 0)
+    res = _run(["stl_vs_mtl", *TINY, "tasks=[gh]", "+single.gh=['no_such_key=1']", f"data.cache_dir={cache_dir}",
+                f"jobs_dir={tmp_path / 'jobs'}", f"study_dir={tmp_path / 'out'}"], module="mtlfw.study", ok=False)
     report = _report(tmp_path / "out")
+    assert res.returncode != 0
+    assert f"study stl_vs_mtl: 1 job(s) failed: {report['failed'][0]['job']}" in res.stderr, res.stderr[-2000:]
     assert [f["network"] for f in report["failed"]] == ["STL GH"]
     error = report["failed"][0]["error"]
     assert "the multirun exited with code 1" in error and "no_such_key" in error and "multirun-" in error

@@ -173,6 +173,8 @@ def _plot(path: Path, tracks: dict[str, list[Track]], names: list[str], errors: 
 
 
 def run(cfg: DictConfig) -> dict:
+    if int(cfg.trajectories) < 1:
+        raise SystemExit(f"localize: trajectories={cfg.trajectories}: expected 1 or more (the drives localized)")
     startup(cfg.get("plugins") or [])
     reg = RegistrationConfig(**OmegaConf.to_container(cfg.registration, resolve=True))
     noise = Noise(**OmegaConf.to_container(cfg.noise, resolve=True))

@@ -21,6 +21,7 @@ import torch
 from omegaconf import DictConfig
 
 from mtlfw.apps.common import autocast, inference_precision, load_checkpoint, run_hydra
+from mtlfw.files import atomic_path, is_disk_full, write_text
 from mtlfw.viz import BoxLayer, render_bev
 
 
@@ -49,14 +50,30 @@ def predict(cfg: DictConfig) -> Path:
                 record[task] = ex.record
             point_layers += ex.points
             box_layers += ex.boxes
-        np.savez_compressed(out_dir / f"frame_{i:05d}.npz", **arrays)
-        (out_dir / f"frame_{i:05d}.json").write_text(json.dumps(record, indent=1))
+        img = None
         if cfg.draw:
             img = render_bev(frame.points, point_layers, box_layers, bounds=(pcr[0], pcr[1], pcr[3], pcr[4]),
                              px_per_m=float(cfg.get("px_per_m", 6.0)))
-            img.save(out_dir / f"frame_{i:05d}.png")
+        try:
+            _write_frame(out_dir / f"frame_{i:05d}", arrays, record, img)
+        except OSError as e:
+            if not is_disk_full(e):
+                raise
+            raise SystemExit(f"predict: no space left on the device of {out_dir} while writing frame {i}: frames "
+                             f"0..{i - 1} of {n} are written (each file whole), frame {i} and later are not") from None
     print(f"wrote predictions for {n} frames to {out_dir}")
     return out_dir
+
+
+def _write_frame(stem: Path, arrays: dict[str, np.ndarray], record: dict, img) -> None:
+    """A frame's ``.npz``, ``.json`` and (``img``) ``.png``, each written whole or not at all
+    (:func:`mtlfw.files.atomic_path`): a kill or a full disk never leaves a torn file."""
+    with atomic_path(stem.with_suffix(".npz")) as tmp:
+        np.savez_compressed(tmp, **arrays)
+    write_text(stem.with_suffix(".json"), json.dumps(record, indent=1))
+    if img is not None:
+        with atomic_path(stem.with_suffix(".png")) as tmp:
+            img.save(tmp)
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="predict")

@@ -32,7 +32,11 @@ def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="study")
 def _main(cfg: DictConfig) -> None:
-    run(cfg)
+    report = run(cfg)
+    failed = report.get("failed") or []
+    if failed:  # the report is written and counts the others; the command says it is not whole
+        raise SystemExit(f"study {cfg.name}: {len(failed)} job(s) failed: {', '.join(f['job'] for f in failed)} "
+                         "(each with its error in the report)")
 
 
 def main() -> None:

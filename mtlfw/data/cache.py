@@ -4,7 +4,9 @@ of killed writers removed. Used by the synthetic world and the Argoverse 2 reade
 from __future__ import annotations
 
 import json
+import logging
 import os
+import time
 import zipfile
 from pathlib import Path
 
@@ -13,6 +15,11 @@ import numpy as np
 from mtlfw.data.frame import DEFAULT_CLASSES, Frame
 
 LOAD_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile)
+
+log = logging.getLogger("mtlfw.cache")
+
+#: cache folders that could not be written (read-only, full): said once, then run uncached
+_UNWRITABLE: set[Path] = set()
 
 
 def cache_root() -> Path:
@@ -25,15 +32,46 @@ def cached(path: Path | None, make) -> Frame:
     corrupt file is made again; stale temporaries of killed writers are removed first."""
     if path is None:
         return make()
-    if path.exists():
+    if path.is_file():
         try:
             return load_frame(path)
         except LOAD_ERRORS:
-            path.unlink(missing_ok=True)
-    remove_stale_temporaries(path.parent) if path.parent.exists() else None
+            _discard(path)
+    elif path.exists() or path.is_symlink():  # a folder, a dangling link, a pipe: not ours to read
+        _move_aside(path)
     frame = make()
-    save_frame(frame, path)
+    if path.parent in _UNWRITABLE:
+        return frame
+    try:
+        remove_stale_temporaries(path.parent) if path.parent.exists() else None
+        save_frame(frame, path)
+    except OSError as e:  # a read-only or full cache: the run goes on uncached, said once
+        _UNWRITABLE.add(path.parent)
+        log.warning("cannot write the frame cache %s (%s: %s): frames are derived again each time they are read",
+                    path.parent, type(e).__name__, e.strerror or e)
     return frame
+
+
+def _discard(path: Path) -> None:
+    """A torn or corrupt cache file: removed, so that it is made again."""
+    try:
+        path.unlink(missing_ok=True)
+    except OSError:
+        _move_aside(path)
+
+
+def _move_aside(path: Path) -> None:
+    """Something in the cache folder that is not a cache file: renamed out of the way (kept, in
+    case it is someone's) and said so; where even that fails, the frame is made uncached."""
+    aside = path.with_name(f"{path.name}.invalid-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}")
+    try:
+        path.rename(aside)
+    except OSError as e:
+        log.warning("cache entry %s is not a readable file and cannot be moved aside (%s): deriving it uncached",
+                    path, e.strerror or e)
+        return
+    log.warning("cache entry %s was not a cache file (%s): moved to %s; the frame is derived again", path,
+                "a folder" if aside.is_dir() else "not a regular file", aside.name)
 
 
 def _pid_alive(pid: int) -> bool:

@@ -304,8 +304,10 @@ class TrainingStudy(Study):
     def write_training_report(self, report: dict, markdown: str, networks: Mapping[str, Sequence[Job]]) -> None:
         """Add the jobs, the failed ones by name and what this run launched, then write."""
         failed = list({f["job"]: f for f in self.failures(networks)}.values())
-        report = {**report, "seeds": self.seeds, "split": self.split, "jobs_dir": str(self.pool.root),
-                  "networks_jobs": self.job_info(networks), "failed": failed, "launched": [j.name for j in self.launched]}
+        # in place: the study returns the report it wrote, failed jobs included
+        report.update({"seeds": self.seeds, "split": self.split, "jobs_dir": str(self.pool.root),
+                       "networks_jobs": self.job_info(networks), "failed": failed,
+                       "launched": [j.name for j in self.launched]})
         unique = {j.name for jobs in networks.values() for j in jobs}
         spread = "" if self.seeds == 1 else ", mean ± std"
         tail = [(f"\nJobs: {len(unique)} in {self.pool.root} ({self.seeds} seed(s) per network{spread}); trained by this "
