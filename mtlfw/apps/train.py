@@ -235,9 +235,8 @@ class RunFolderLock(Callback):
 @hydra.main(version_base="1.3", config_path="../conf", config_name="train")
 def _main(cfg: DictConfig) -> float | None:
     from mtlfw.apps.sweep import in_multirun, record_failure
-    from mtlfw.run_lock import RunFolderInUse
-
     from mtlfw.lit import NonFiniteLoss
+    from mtlfw.run_lock import RunFolderInUse
 
     if not in_multirun():
         try:
