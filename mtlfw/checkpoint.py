@@ -65,8 +65,7 @@ def _unsafe_globals(path: Path) -> list[str]:
 
     allowed = set()
     for g in _allowed_globals():
-        obj, name = g if isinstance(g, tuple) else (g, f"{g.__module__}.{g.__qualname__}")
-        allowed.add(name)
+        allowed.add(g[1] if isinstance(g, tuple) else f"{g.__module__}.{g.__qualname__}")
     return [g for g in get_unsafe_globals_in_checkpoint(path) if g not in allowed]
 
 

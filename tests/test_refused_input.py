@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.feather as feather
 import pytest
 import torch
 from conftest import run_app
+from pyarrow import feather
 
 SMALL = ["data.beams=32", "data.voxel_size=[0.4,0.4,0.4]", "trainer.enable_progress_bar=false", "logger.name=none"]
 
@@ -64,12 +64,12 @@ def test_boxes_that_are_not_boxes_are_refused_naming_the_sweep(av2_log, tmp_path
     from mtlfw.data.av2 import AV2Dataset
 
     ann = feather.read_table(av2_log / "annotations.feather")
-    ts0 = sorted(int(p.stem) for p in (av2_log / "sensors" / "lidar").glob("*.feather"))[0]
+    ts0 = min(int(p.stem) for p in (av2_log / "sensors" / "lidar").glob("*.feather"))
     row = int(np.flatnonzero((ann.column("timestamp_ns").to_numpy() == ts0)
                              & (ann.column("category").to_numpy().astype(str) == "REGULAR_VEHICLE"))[0])
     root = _av2_copy(av2_log, tmp_path, annotations=lambda t: _set_column(t, "length_m", row, value))
     ds = AV2Dataset(root, "val", cache_dir=None)
-    i = [k for k, (_, ts) in enumerate(ds.items) if ts == ts0][0]
+    i = next(k for k, (_, ts) in enumerate(ds.items) if ts == ts0)
     with pytest.raises(ValueError, match=rf"av2 \(.*{ts0}.feather.*\): 1 of \d+ boxes are not finite boxes with positive sizes"):
         ds[i]
 

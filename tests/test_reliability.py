@@ -541,7 +541,8 @@ def test_two_processes_taking_over_one_stale_lock_one_wins(tmp_path):
     for i in range(4):
         folder = tmp_path / f"f{i}"
         folder.mkdir()
-        dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+        dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                              check=True)
         stale = {"pid": int(dead.stdout), "host": os.uname().nodename, "since": "then"}
         (folder / ".mtlfw.lock").write_text(json.dumps(stale) if i % 2 else '{"pid": 12')
         procs = [subprocess.Popen([sys.executable, "-c", _TAKER, str(folder)], cwd=REPO, env=app_env(),
@@ -549,7 +550,7 @@ def test_two_processes_taking_over_one_stale_lock_one_wins(tmp_path):
         outs = [p.communicate(timeout=60) for p in procs]
         codes = sorted(p.returncode for p in procs)
         assert codes == [0, 3], outs
-        winner = [p for p in procs if p.returncode == 0][0]
-        loser = [o for p, o in zip(procs, outs) if p.returncode == 3][0]
+        winner = next(p for p in procs if p.returncode == 0)
+        loser = next(o for p, o in zip(procs, outs) if p.returncode == 3)
         assert f"in use by another run: pid {winner.pid} on " in loser[0], outs
         assert not (folder / ".mtlfw.lock").exists()  # the winner released it on exit

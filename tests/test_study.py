@@ -271,9 +271,10 @@ def test_the_pool_waits_for_a_job_another_live_process_trains(tmp_path, capsys):
     pool = JobPool(tmp_path / "jobs")
     job = Job("fg", ("+task=fg",))
     folder = pool.folder(job)
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from mtlfw import run_lock; "
-                               "run_lock.acquire(sys.argv[1]); print('held', flush=True); time.sleep(3)", str(folder)],
-                              cwd=REPO, env=app_env(), stdout=subprocess.PIPE, text=True)
+    code = ("import sys, time; from mtlfw import run_lock; "
+            "run_lock.acquire(sys.argv[1]); print('held', flush=True); time.sleep(3)")
+    holder = subprocess.Popen([sys.executable, "-c", code, str(folder)], cwd=REPO, env=app_env(), stdout=subprocess.PIPE,
+                              text=True)
     assert holder.stdout.readline().strip() == "held"
     assert pool.held(job)["pid"] == holder.pid
     pool.wait_for([job], poll_s=0.1)

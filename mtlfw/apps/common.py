@@ -25,6 +25,38 @@ def startup(plugins: Iterable[str] | None = ()) -> None:
     load_plugins(list(plugins or []))
 
 
+#: set by a process in the environment of a child that must not outlive it (its PID)
+PARENT_ENV = "MTLFW_DIE_WITH_PARENT"
+
+
+def child_env() -> dict[str, str]:
+    """The environment of a child process (the studies' multirun) that must die with this one."""
+    import os
+
+    return {**os.environ, PARENT_ENV: str(os.getpid())}
+
+
+def die_with_parent() -> None:
+    """In a child started with :func:`child_env`: ask the kernel to send this process SIGKILL
+    when its parent dies (Linux ``PR_SET_PDEATHSIG``), so that a killed study (``kill -9``)
+    leaves no job training on as an orphan; a rerun resumes that job from its last checkpoint.
+    Where the parent is already gone, exit now. Elsewhere (not Linux) a rerun still waits for a
+    job's live process (its lock). Called first thing in ``train``'s entry point."""
+    import ctypes
+    import os
+    import signal
+
+    parent = os.environ.pop(PARENT_ENV, None)
+    if parent is None:
+        return
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(parent):  # died before the request was in place
+        os._exit(1)
+
+
 def lightning_logs_through_root() -> None:
     """Where the root logger has handlers (Hydra's console and job-log file), Lightning's own
     console handlers are taken off its loggers, which then hand their records to the root's:

@@ -15,6 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 from mtlfw.apps.common import (
     MODEL_DATA_KEYS,
     build_datamodule,
+    die_with_parent,
     lightning_logs_through_root,
     register_builtin,
     run_hydra,
@@ -258,6 +259,7 @@ def _main(cfg: DictConfig) -> float | None:
 
 
 def main() -> float | None:
+    die_with_parent()  # a study's multirun: dies with the study
     return run_hydra(_main)
 
 

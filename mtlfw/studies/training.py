@@ -24,6 +24,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from mtlfw.apps.common import child_env
 from mtlfw.heads.base import Headline
 from mtlfw.studies.base import Study
 
@@ -122,7 +123,7 @@ class JobPool:
         tail: list[str] = []
         try:  # the multirun's output goes to the console and to its log; failed jobs are recorded per job
             with log_path.open("w") as log, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                                             text=True, bufsize=1, preexec_fn=_die_with_parent) as proc:
+                                                             text=True, bufsize=1, env=child_env()) as proc:
                 for line in proc.stdout:
                     sys.stdout.write(line)
                     log.write(line)
@@ -135,21 +136,6 @@ class JobPool:
             said = [t for t in tail if t and not t.startswith(("Set the environment variable", "[", " "))]
             self.last_failure = f"the multirun exited with code {rc} ({said[-1] if said else 'no message'}; {log_path})"
         return todo
-
-
-def _die_with_parent() -> None:
-    """In the multirun's process, before it starts: the kernel sends it SIGKILL when the study
-    that started it dies (Linux ``PR_SET_PDEATHSIG``), so that a killed study (``kill -9``) leaves
-    no job training on as an orphan; a rerun then resumes that job from its last checkpoint. Where
-    the call is not there (not Linux), a rerun still waits for a job's live process (its lock)."""
-    import ctypes
-    import signal
-
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
-    except (OSError, AttributeError):
-        pass
 
 
 def aggregate(per_seed: Sequence[Mapping[str, Mapping[str, float]]]) -> dict[str, dict[str, dict[str, float]]]:
