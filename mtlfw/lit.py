@@ -11,8 +11,8 @@ import torch
 from torch import nn
 
 from mtlfw.data.batch import Batch
-from mtlfw.model import MultiTaskModel, _plain
-from mtlfw.registry import BALANCERS
+from mtlfw.model import MultiTaskModel
+from mtlfw.registry import BALANCERS, config_dict
 from mtlfw.registry.builtins import register_builtin
 
 #: the checkpoint format this version writes; older formats (no ``mtlfw_format`` key: 1) load
@@ -55,10 +55,10 @@ class MultiTaskLitModule(L.LightningModule):
         register_builtin()
         self.save_hyperparameters()
         self.data_spec = dict(data_spec or {})
-        self.model = MultiTaskModel(**_plain(model))
+        self.model = MultiTaskModel(**config_dict(model))
         tasks = list(self.model.heads)
-        self.balancer = BALANCERS.build(_plain(balancer), tasks=tasks)
-        self.optim_cfg = _plain(optim)
+        self.balancer = BALANCERS.build(config_dict(balancer), tasks=tasks)
+        self.optim_cfg = config_dict(optim)
         self.val_metrics = nn.ModuleDict({t: h.metrics() for t, h in self.model.heads.items()})
         self.final_metrics: dict[str, float] = {}
         #: per task, its metrics of the last validation epoch (unprefixed keys)
@@ -66,6 +66,8 @@ class MultiTaskLitModule(L.LightningModule):
         #: wall-clock seconds spent in training epochs so far (validation excluded), carried
         #: through checkpoints; logged as ``time/train_s`` at every epoch end
         self.train_seconds = 0.0
+        self._epoch_t0 = time.perf_counter()  # the running epoch's start
+        self._voxels_seen = 0  # voxels of the running epoch's batches (on this rank)
 
     def use_exact_metrics(self, exact: bool = True) -> None:
         """Rebuild the validation metrics (``exact``: AP from every score, for evaluation)."""
@@ -95,9 +97,7 @@ class MultiTaskLitModule(L.LightningModule):
         return self.model(batch)
 
     def on_fit_start(self) -> None:
-        # backbones registered from plugins need not derive from Backbone: no check is no error
-        check = getattr(self.model.backbone, "training_error", None)
-        err = check(self.device) if check is not None else None
+        err = self.model.backbone.training_error(self.device)  # every backbone is a Backbone (model.py)
         if err is not None:
             raise RuntimeError(err)
 
@@ -110,9 +110,9 @@ class MultiTaskLitModule(L.LightningModule):
             dm.set_epoch(self.current_epoch)
 
     def on_train_epoch_end(self) -> None:
-        self.train_seconds += time.perf_counter() - getattr(self, "_epoch_t0", time.perf_counter())
+        self.train_seconds += time.perf_counter() - self._epoch_t0
         self.log("time/train_s", self.train_seconds, sync_dist=False)
-        seen = torch.tensor(float(getattr(self, "_voxels_seen", 0)), device=self.device)
+        seen = torch.tensor(float(self._voxels_seen), device=self.device)
         if self.trainer.world_size > 1:
             seen = self.trainer.strategy.reduce(seen, reduce_op="sum")
         if float(seen) == 0 and self.trainer.num_training_batches > 0:
@@ -127,7 +127,7 @@ class MultiTaskLitModule(L.LightningModule):
 
     def training_step(self, batch: Batch, batch_idx: int):
         n = batch.voxels.features.shape[0]
-        self._voxels_seen = getattr(self, "_voxels_seen", 0) + n
+        self._voxels_seen += n
         if n == 0:
             return None  # every frame of this batch is empty in range: nothing to learn from
         # a step that may be skipped must leave no trace: the forward pass moves BatchNorm's

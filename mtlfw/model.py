@@ -11,23 +11,12 @@ from torch import Tensor, nn
 from mtlfw.backbones.base import Backbone, BackboneSpec, Features
 from mtlfw.data.batch import Batch
 from mtlfw.heads.base import Head
-from mtlfw.registry import BACKBONES, HEADS, RegistryError
-
-
-def _plain(cfg: Any) -> dict:
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(cfg, DictConfig):
-            return dict(OmegaConf.to_container(cfg, resolve=True))  # type: ignore[arg-type]
-    except ImportError:  # pragma: no cover
-        pass
-    return dict(cfg)
+from mtlfw.registry import BACKBONES, HEADS, RegistryError, config_dict
 
 
 def build_backbone(cfg: Mapping[str, Any], needs: set[str]) -> Backbone:
     """The backbone of ``cfg`` (``{name: ..., **kwargs}``), built for heads that need ``needs``."""
-    cfg = _plain(cfg)
+    cfg = config_dict(cfg)
     if "name" not in cfg:
         raise RegistryError(f"backbone config needs a 'name'; registered backbones: {', '.join(BACKBONES.names())}")
     name = cfg.pop("name")
@@ -66,7 +55,7 @@ class MultiTaskModel(nn.Module):
         super().__init__()
         if not heads:
             raise ValueError("MultiTaskModel needs at least one head; pick tasks with +task=all, +task=fg, +task=[fg,gh], ...")
-        heads = {t: _plain(h) for t, h in heads.items()}
+        heads = {t: config_dict(h) for t, h in heads.items()}
         classes: dict[str, type[Head]] = {}
         for task, hcfg in heads.items():
             if "name" not in hcfg:
@@ -78,7 +67,7 @@ class MultiTaskModel(nn.Module):
         needs = {t: classes[t].required_features(**{k: v for k, v in h.items() if k != "name"}) for t, h in heads.items()}
         self.backbone = build_backbone(backbone, {kind for kinds in needs.values() for kind in kinds})
         self.spec: BackboneSpec = self.backbone.output_shape()
-        bname = _plain(backbone).get("name")
+        bname = config_dict(backbone).get("name")
         self.heads = nn.ModuleDict()
         for task, hcfg in heads.items():
             cls = classes[task]

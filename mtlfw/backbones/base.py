@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from abc import ABCMeta, abstractmethod
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 from typing import Any
@@ -60,19 +61,27 @@ class BackboneSpec:
         return tuple(k for k in FEATURE_KINDS if getattr(self, k) is not None)
 
 
-class Backbone(nn.Module):
+class Backbone(nn.Module, metaclass=ABCMeta):
     """``forward(batch) -> Features``; ``output_shape() -> BackboneSpec``.
 
-    ``from_config(needs, **cfg)`` builds it for heads that need the feature kinds ``needs``
-    (a backbone with optional branches builds only those); the default ignores ``needs``.
+    A subclass must write (abstract) :meth:`forward` and :meth:`output_shape`. Optional hooks:
+    :meth:`from_config` (``from_config(needs, **cfg)`` builds it for heads that need the feature
+    kinds ``needs``, so a backbone with optional branches builds only those; the default ignores
+    ``needs``) and :meth:`training_error`.
     """
 
     @classmethod
     def from_config(cls, needs: AbstractSet[str], **cfg: Any) -> Backbone:
         return cls(**cfg)
 
-    def output_shape(self) -> BackboneSpec:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def forward(self, batch: Any) -> Features:
+        """The features of a :class:`~mtlfw.data.batch.Batch`, as :meth:`output_shape` declares them."""
+
+    @abstractmethod
+    def output_shape(self) -> BackboneSpec:
+        """What this backbone outputs (channels and stride of each feature it provides): heads are
+        built from it."""
 
     def training_error(self, device: torch.device) -> str | None:
         """Why this backbone cannot train on ``device``, or None (the default) when it can;

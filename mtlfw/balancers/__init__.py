@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+from abc import ABCMeta, abstractmethod
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -14,14 +15,18 @@ from mtlfw.registry import BALANCERS
 log = logging.getLogger("mtlfw.balancers")
 
 
-class Balancer(nn.Module):
-    """``combine(losses) -> Tensor``; ``weights()`` gives the effective weight per task (for logging)."""
+class Balancer(nn.Module, metaclass=ABCMeta):
+    """How per-task losses become one. A subclass must write (abstract) :meth:`combine` and
+    :meth:`weights`; learnable weights are parameters of the module, so they reach the optimizer
+    and DDP. Optional: ``log_variances()`` (logged as ``train/log_var_<task>`` where present)."""
 
-    def combine(self, losses: Mapping[str, Tensor]) -> Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def combine(self, losses: Mapping[str, Tensor]) -> Tensor:
+        """One loss from the per-task ones."""
 
-    def weights(self) -> dict[str, float]:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def weights(self) -> dict[str, float]:
+        """The effective weight of each task now (for logging)."""
 
 
 def _check_tasks(weights: Mapping[str, float], tasks: Sequence[str], kind: str) -> dict[str, float]:

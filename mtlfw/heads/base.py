@@ -10,6 +10,7 @@ writes for it (``export``). The apps name no task: what a task reports, its head
 from __future__ import annotations
 
 import math
+from abc import ABCMeta, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -70,7 +71,7 @@ def fmt(v: float | None, scale: float = 1.0, digits: int = 2) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v * scale:.{digits}f}"
 
 
-class Head(nn.Module):
+class Head(nn.Module, metaclass=ABCMeta):
     """A task: its layers, loss, target encoding, decoding, metrics and reports.
 
     ``task``: the label key it learns from (``batch.labels[task]``); ``extra_labels``: labels it
@@ -78,6 +79,13 @@ class Head(nn.Module):
     ("voxel" or "bev"), its ``in_channels``; a head whose config makes it read more declares
     them in :meth:`required_features`. Building a model whose backbone does not declare one
     fails naming both. ``primary``: the metric its :meth:`primary_score` reads.
+
+    A subclass must write (abstract): :meth:`forward`, :meth:`loss`, :meth:`decode`,
+    :meth:`metrics` and :meth:`update_metrics`, and set ``task`` and ``primary``. Optional
+    hooks, with defaults that fit most tasks: :meth:`total_loss` (the parts' sum),
+    :meth:`primary_score`, ``headline`` and :meth:`table_rows` (the metrics table),
+    :meth:`columns` (a study's table), :meth:`report` (the evaluate report), :meth:`export`
+    (what predict writes), :meth:`required_features`, :meth:`label_names`, :meth:`has_labels`.
     """
 
     task: str = ""
@@ -109,25 +117,33 @@ class Head(nn.Module):
         """Whether this batch carries this head's labels (a task without them is skipped)."""
         return batch.has(self.task)
 
-    def forward(self, features: Features) -> Any:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def forward(self, features: Features) -> Any:
+        """The head's raw outputs from the backbone's features (what :meth:`loss` and
+        :meth:`decode` read)."""
 
-    def loss(self, outputs: Any, batch: Batch) -> dict[str, Tensor]:  # pragma: no cover - abstract
-        """The task's loss as named parts (logged as ``train/loss_<task>_<part>``)."""
-        raise NotImplementedError
+    @abstractmethod
+    def loss(self, outputs: Any, batch: Batch) -> dict[str, Tensor]:
+        """The task's loss as named parts (logged as ``train/loss_<task>_<part>``); a batch
+        with nothing to learn from gives :func:`zero_loss` parts, connected to the graph."""
 
     def total_loss(self, parts: Mapping[str, Tensor]) -> Tensor:
         """The task's loss from its parts: their sum, unless the head weighs them."""
         return sum(parts.values())  # type: ignore[return-value]
 
-    def decode(self, outputs: Any, batch: Batch) -> Any:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def decode(self, outputs: Any, batch: Batch) -> Any:
+        """Predictions from the raw outputs: per point (aligned with ``batch.points``) or per
+        frame (e.g. a list of box dicts)."""
 
-    def metrics(self, exact: bool = False):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def metrics(self, exact: bool = False):
+        """A fresh torchmetrics ``Metric`` (or collection) whose ``compute()`` gives a dict of
+        named values; ``exact``: exact AP (every score kept) for evaluation."""
 
-    def update_metrics(self, metrics, outputs: Any, batch: Batch) -> None:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def update_metrics(self, metrics, outputs: Any, batch: Batch) -> None:
+        """Feed one batch's outputs and labels to ``metrics`` (the object :meth:`metrics` built)."""
 
     def primary_score(self, metrics: Mapping[str, float]) -> float:
         """The task's headline on a 0..1 scale, higher is better (for ``val/score``): the
@@ -165,6 +181,13 @@ class Head(nn.Module):
         sel = batch.frame_points(i)
         v = prediction[sel].cpu().numpy()
         return Export(arrays={f"pred_{name}": v}, points=[point_layer(f"{name.upper()} predicted", v)])
+
+
+def zero_loss(outputs: Tensor) -> Tensor:
+    """A loss of 0 that still depends on ``outputs`` (their sum times 0), for a batch with
+    nothing to learn from: backward then reaches every parameter with a zero gradient, as DDP
+    needs (a bare constant would leave them out of the graph)."""
+    return outputs.sum() * 0.0
 
 
 def to_points(voxel_values: Tensor, batch: Batch) -> tuple[Tensor, Tensor]:

@@ -19,6 +19,7 @@ from torch import Tensor, nn
 from mtlfw.backbones.base import Features
 from mtlfw.backbones.bev2d import BEVBackbone2D
 from mtlfw.data.batch import Batch
+from mtlfw.heads.base import zero_loss
 from mtlfw.heads.detection import DEFAULT_SIZES, DetectionHead
 from mtlfw.ops.dense import FoldingSequential
 from mtlfw.registry import HEADS
@@ -214,7 +215,7 @@ class CenterDetectionHead(DetectionHead):
                 pred = reg[i].reshape(8, h * w).index_select(1, cells).T
                 reg_l.append(F.l1_loss(pred, target, reduction="sum") / cells.numel())
                 facing_l.append(F.softplus(-self.facing_score(outputs["shared"][i], objects)).mean())
-        zero = reg.sum() * 0.0
+        zero = zero_loss(reg)
         return {"heatmap": sum(heat_l) / bsz, "reg": (sum(reg_l) if reg_l else zero) / bsz,
                 "facing": (sum(facing_l) if facing_l else zero) / bsz}
 

@@ -28,6 +28,7 @@ from mtlfw.heads.base import (
     ReportTable,
     fmt,
     sigmoid_focal_loss,
+    zero_loss,
 )
 from mtlfw.metrics import RANGE_BINS, DetectionAP
 from mtlfw.metrics.detection import DEFAULT_IOU
@@ -248,7 +249,7 @@ class AnchorDetectionHead(DetectionHead):
                 box_l.append(F.smooth_l1_loss(torch.cat([pb[:, :6], p_r], 1), torch.cat([tb[:, :6], t_r], 1),
                                               beta=1 / 9, reduction="sum") / npos)
                 dir_l.append(F.cross_entropy(outputs["dir"][i][pos], t.dir_bins[pos], reduction="sum") / npos)
-        zero = outputs["box"].sum() * 0.0
+        zero = zero_loss(outputs["box"])
         n = batch.batch_size
         return {"cls": sum(cls_l) / n, "box": (sum(box_l) if box_l else zero) / n, "dir": (sum(dir_l) if dir_l else zero) / n}
 
@@ -328,7 +329,7 @@ class VoxelDetectionHead(DetectionHead):
         pos = cls >= 0
         npos = pos.sum().clamp(min=1).float()
         onehot = F.one_hot(cls.clamp(min=0), len(self.class_names)).float() * pos[:, None]
-        parts = {"cls": sigmoid_focal_loss(outputs["cls"], onehot).sum() / npos, "box": outputs["reg"].sum() * 0.0}
+        parts = {"cls": sigmoid_focal_loss(outputs["cls"], onehot).sum() / npos, "box": zero_loss(outputs["reg"])}
         if bool(pos.any()):
             p, _ = self._reference(batch)
             b = boxes[pos]

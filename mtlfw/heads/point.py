@@ -22,6 +22,7 @@ from mtlfw.heads.base import (
     fmt,
     sigmoid_focal_loss,
     to_points,
+    zero_loss,
 )
 from mtlfw.metrics import BinarySegmentationMetrics, GroundHeightMetrics, PartLocationMetrics
 from mtlfw.metrics.point import bin_names
@@ -106,7 +107,7 @@ class _BCEPointHead(BinaryPointHead):
     def loss(self, outputs: Tensor, batch: Batch) -> dict[str, Tensor]:
         logits, y = self._targets(outputs, batch)
         if y.numel() == 0:
-            return {"bce": outputs.sum() * 0.0}
+            return {"bce": zero_loss(outputs)}
         return {"bce": F.binary_cross_entropy_with_logits(logits, y)}
 
 
@@ -210,7 +211,7 @@ class PartLocationHead(PointHead):
     def loss(self, outputs: Tensor, batch: Batch) -> dict[str, Tensor]:
         logits, y, _ = self.targets(outputs, batch)
         if y.numel() == 0:
-            return {"bce": outputs.sum() * 0.0}
+            return {"bce": zero_loss(outputs)}
         return {"bce": F.binary_cross_entropy_with_logits(logits, y)}
 
     def decode(self, outputs: Tensor, batch: Batch) -> Tensor:
@@ -310,7 +311,7 @@ class GroundHeightHead(PointHead):
     def loss(self, outputs: Tensor, batch: Batch) -> dict[str, Tensor]:
         pred, y, _ = self.targets(outputs, batch)
         if y.numel() == 0:
-            return {"l1": outputs.sum() * 0.0}
+            return {"l1": zero_loss(outputs)}
         return {"l1": F.l1_loss(pred, y)}
 
     def decode(self, outputs: Tensor, batch: Batch) -> Tensor:

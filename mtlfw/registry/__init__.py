@@ -1,7 +1,7 @@
 """Registries for every pluggable part of mtlfw, and plugin discovery."""
 
 from mtlfw.registry.plugins import ENTRY_POINT_GROUP, PluginError, load_plugins
-from mtlfw.registry.registry import Registry, RegistryError
+from mtlfw.registry.registry import Registry, RegistryError, config_dict
 
 BACKBONES = Registry("backbone")
 HEADS = Registry("head")
@@ -21,5 +21,6 @@ __all__ = [
     "PluginError",
     "Registry",
     "RegistryError",
+    "config_dict",
     "load_plugins",
 ]

@@ -81,7 +81,7 @@ class Registry:
 
     def build(self, cfg: Mapping[str, Any] | Any, **extra: Any) -> Any:
         """Instantiate from ``{name: ..., **kwargs}``; ``extra`` kwargs are added (and win)."""
-        kwargs = _to_dict(cfg)
+        kwargs = config_dict(cfg)
         if "name" not in kwargs:
             raise RegistryError(
                 f"{self.kind} config needs a 'name' key naming one of: {', '.join(self.names())}; "
@@ -115,7 +115,9 @@ class Registry:
         self._entries.pop(name, None)
 
 
-def _to_dict(cfg: Any) -> dict[str, Any]:
+def config_dict(cfg: Any) -> dict[str, Any]:
+    """A config as a plain ``dict``: an OmegaConf ``DictConfig`` resolved, a mapping copied, a
+    bare string as ``{"name": ...}``; anything else is an error naming its type."""
     try:
         from omegaconf import DictConfig, OmegaConf
 

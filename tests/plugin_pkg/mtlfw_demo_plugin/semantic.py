@@ -16,7 +16,7 @@ from torchmetrics import Metric
 from torchmetrics.classification import MulticlassConfusionMatrix
 
 from mtlfw.data.labels import LabelSpec, register_label
-from mtlfw.heads.base import Export, Headline, PointHead, ReportTable, fmt
+from mtlfw.heads.base import Export, Headline, PointHead, ReportTable, fmt, zero_loss
 from mtlfw.registry import HEADS
 from mtlfw.viz import point_layer
 
@@ -75,7 +75,7 @@ class SemanticHead(PointHead):
     def loss(self, outputs: Tensor, batch) -> dict[str, Tensor]:
         logits, y, _ = self.targets(outputs, batch)
         if y.numel() == 0:
-            return {"ce": outputs.sum() * 0.0}
+            return {"ce": zero_loss(outputs)}
         return {"ce": F.cross_entropy(logits, y)}
 
     def decode(self, outputs: Tensor, batch) -> Tensor:
