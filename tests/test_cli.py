@@ -180,6 +180,27 @@ def test_params_command_reports_unet3d_and_lidarmtl_counts():
     assert report(paper)["total"] == 6_522_346
 
 
+def test_the_mtlfw_command_runs_each_app_as_python_m_does():
+    """The console script (``mtlfw APP ARGS``, installed by pip) lists the apps and hands an
+    app its overrides; an unknown app is named."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from conftest import REPO, app_env
+
+    script = shutil.which("mtlfw", path=str(Path(sys.executable).parent)) or shutil.which("mtlfw")
+    cmd = [script] if script else [sys.executable, "-m", "mtlfw.cli"]
+    res = subprocess.run([*cmd, "--help"], cwd=REPO, env=app_env(), capture_output=True, text=True, check=True)
+    assert "usage: mtlfw APP" in res.stdout and "  train " in res.stdout and "  study " in res.stdout
+    res = subprocess.run([*cmd, "params", "+task=[fg]"], cwd=REPO, env=app_env(), capture_output=True, text=True,
+                         check=True)
+    assert "1,897,952" in res.stdout or "1897952" in res.stdout, res.stdout[-2000:]
+    res = subprocess.run([*cmd, "trian"], cwd=REPO, env=app_env(), capture_output=True, text=True, check=False)
+    assert res.returncode != 0 and "mtlfw: unknown app 'trian'" in res.stderr
+
+
 @pytest.mark.av2
 def test_cli_trains_on_argoverse2(tmp_path, av2_log):
     out = tmp_path / "av2"

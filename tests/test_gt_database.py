@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from mtlfw.data.gt_database import (
+from mtlfw.gt_database import (
     OBJECT_ATTRIBUTE,
     GTSampling,
     build_database,
@@ -127,13 +127,13 @@ def test_training_frames_get_pasted_objects_and_validation_frames_do_not(cache_d
 
 
 def test_database_command_and_a_training_run_that_samples_from_it(tmp_path, cache_dir):
-    """`python -m mtlfw.data.gt_database` builds the database where `data.gt_sampling` reads
+    """`python -m mtlfw.gt_database` builds the database where `data.gt_sampling` reads
     it; a training run with `data.gt_sampling.sample` then reads it (it is not built again)."""
     from conftest import run_app
 
     db = tmp_path / "db.npz"
     common = ["data.train_frames=3", "data.val_frames=1", "data.beams=32", f"data.cache_dir={cache_dir}"]
-    res = run_app([*common, f"data.gt_sampling={{min_points:5,database:{db}}}"], module="mtlfw.data.gt_database")
+    res = run_app([*common, f"data.gt_sampling={{min_points:5,database:{db}}}"], module="mtlfw.gt_database")
     assert db.exists() and f"wrote {db}" in res.stdout
     assert "VEHICLE:" in res.stdout and "PEDESTRIAN:" in res.stdout, res.stdout
     n_objects = load_database(db).boxes.shape[0]

@@ -1,7 +1,7 @@
 """The ground-truth sampling database of a data set's training split:
 
-    python -m mtlfw.data.gt_database data=synthetic
-    python -m mtlfw.data.gt_database data=av2 data.root=/data/av2 +rebuild=true
+    python -m mtlfw.gt_database data=synthetic
+    python -m mtlfw.gt_database data=av2 data.root=/data/av2 +rebuild=true
 
 Cuts every object with at least ``data.gt_sampling.min_points`` points (default 5) out of the
 training frames, with its points' labels, and caches it where training with
@@ -19,7 +19,7 @@ from mtlfw.apps.common import build_datamodule, run_hydra, startup
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="train")
 def _main(cfg: DictConfig) -> None:
-    from mtlfw.data.gt_database import database_for
+    from mtlfw.gt_database import database_for
 
     startup(cfg.get("plugins") or [])
     data = OmegaConf.to_container(cfg.data, resolve=True)

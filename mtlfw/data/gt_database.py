@@ -4,7 +4,7 @@ the training frames, pasted into other training frames.
 The database is itself a :class:`~mtlfw.data.frame.Frame`: the points of every object with at
 least ``min_points`` points, object after object, with their per-point labels and attributes,
 the objects' boxes as its boxes and the ``gt_object`` attribute naming each point's box. It is
-built once per data set and cached beside the frames (``python -m mtlfw.data.gt_database
+built once per data set and cached beside the frames (``python -m mtlfw.gt_database
 data=...``, or on first use), atomically, like a frame.
 
 :class:`GTSampling` pastes objects at the pose they were recorded in, into a frame where they
@@ -295,9 +295,3 @@ class GTSampling:
         return replace(frame, points=np.concatenate([frame.points.take(keep, axis=0), pts.astype(frame.points.dtype, copy=False)]),
                        boxes=np.concatenate([frame.boxes, new_boxes]).astype(np.float32),
                        box_labels=np.concatenate([frame.box_labels, db.box_labels[ids]]), labels=labels, attributes=attributes)
-
-
-if __name__ == "__main__":  # python -m mtlfw.data.gt_database data=...
-    from mtlfw.apps.gt_database import main
-
-    main()

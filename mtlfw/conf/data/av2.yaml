@@ -16,7 +16,7 @@ num_workers: 0
 voxel_size: [0.1, 0.1, 0.1]
 point_cloud_range: [0.0, -40.0, -1.5, 70.4, 40.0, 4.0]
 augment: {flip: 0.5, rotation: 0.3927, scaling: [0.95, 1.05]}
-# ground-truth sampling (python -m mtlfw.data.gt_database): null, or {sample: {VEHICLE: 15, PEDESTRIAN: 10},
+# ground-truth sampling (python -m mtlfw.gt_database): null, or {sample: {VEHICLE: 15, PEDESTRIAN: 10},
 # min_points: 5, database: default}; pasted into training frames only
 gt_sampling: null
 # boxes with fewer LiDAR points are dropped (not trained on, not scored: AV2, nuScenes and Waymo

@@ -17,7 +17,7 @@ point_cloud_range: [0.0, -40.0, -1.5, 70.4, 40.0, 4.0]
 augment: {flip: 0.5, rotation: 0.3927, scaling: [0.95, 1.05]}
 # ground-truth sampling: objects of the training frames (those with >= min_points points) pasted
 # into training frames, up to `sample` per class (OpenPCDet's SECOND); the database is built on
-# first use and cached (python -m mtlfw.data.gt_database); null: off. On by default here: the
+# first use and cached (python -m mtlfw.gt_database); null: off. On by default here: the
 # 12-epoch default run reached mAP_BEV 0.56 with it against 0.27 without
 gt_sampling: {sample: {VEHICLE: 15, PEDESTRIAN: 10}, min_points: 5, database: default, ground_radius: 2.0, ground_label: gh}
 # boxes with fewer LiDAR points are dropped (not trained on, not scored: AV2, nuScenes and Waymo
