@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from mtlfw.gt_database import (
+from mtlfw.data.gt_database import (
     OBJECT_ATTRIBUTE,
     GTSampling,
     build_database,
