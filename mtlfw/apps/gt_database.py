@@ -19,7 +19,7 @@ from mtlfw.apps.common import build_datamodule, run_hydra, startup
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="train")
 def _main(cfg: DictConfig) -> None:
-    from mtlfw.gt_database import database_for
+    from mtlfw.data.gt_database import database_for
 
     startup(cfg.get("plugins") or [])
     data = OmegaConf.to_container(cfg.data, resolve=True)
