@@ -166,3 +166,17 @@ def test_detection_overfits_the_two_sweeps_and_boxes_land_on_the_annotations(ds,
             img.save(tmp_path / "av2_overfit.png")
     assert total >= 5
     assert found >= 0.8 * total, (found, total)
+
+
+def test_data_av2_without_a_root_says_how_to_give_one(monkeypatch):
+    from hydra import compose, initialize_config_module
+
+    from mtlfw.apps.common import build_datamodule
+    from mtlfw.registry.builtins import register_builtin
+
+    register_builtin()
+    monkeypatch.delenv("MTLFW_AV2_ROOT", raising=False)
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        cfg = compose("train", overrides=["+task=fg", "data=av2"])
+    with pytest.raises(ValueError, match="data=av2 needs the folder of your Argoverse 2 sensor logs.*data.root=.*MTLFW_AV2_ROOT"):
+        build_datamodule(cfg)

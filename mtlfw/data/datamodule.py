@@ -198,7 +198,7 @@ def synthetic_datamodule(train_frames: int = 16, val_frames: int = 4, seed: int 
 
 
 @DATASETS.register("av2")
-def av2_datamodule(root: str, train_split: str | None = "val", val_split: str | None = "val",
+def av2_datamodule(root: str | None = None, train_split: str | None = "val", val_split: str | None = "val",
                    class_map: dict | None = None, train_frames: int | None = None, val_frames: int | None = None,
                    cache_dir: str | None = "default", test_split: str | None = None, test_frames: int | None = None,
                    **kwargs) -> FrameDataModule:
@@ -209,6 +209,10 @@ def av2_datamodule(root: str, train_split: str | None = "val", val_split: str | 
     from torch.utils.data import Subset
 
     from mtlfw.data.av2 import AV2Dataset
+
+    if root in (None, "", "???"):
+        raise ValueError("data=av2 needs the folder of your Argoverse 2 sensor logs (sensor/<split>/<log_id>/, or one "
+                         "log folder): data.root=/path/to/av2, or set MTLFW_AV2_ROOT")
 
     def limit(ds, n):
         return ds if n is None or n >= len(ds) else Subset(ds, range(n))

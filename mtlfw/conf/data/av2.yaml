@@ -1,6 +1,6 @@
 # Argoverse 2 sensor logs: root holds sensor/<split>/<log_id>/ (or point it at one log folder)
 name: av2
-root: ${oc.env:MTLFW_AV2_ROOT,../shared/data/av2}
+root: ${oc.env:MTLFW_AV2_ROOT,null}  # data.root=... or MTLFW_AV2_ROOT: where your logs are
 train_split: val
 val_split: val
 # the first that many sweeps of each split (null: all)
