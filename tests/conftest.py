@@ -30,7 +30,8 @@ def _seed():
     torch.manual_seed(0)
 
 
-PLUGIN_DIR = REPO / "tests" / "plugin_pkg"
+PLUGIN_DIR = REPO / "examples" / "mtlfw_example_plugin"
+HELPERS_DIR = REPO / "tests" / "helpers"
 
 
 @pytest.fixture(scope="session")
@@ -40,11 +41,13 @@ def cache_dir(tmp_path_factory) -> str:
 
 
 def app_env(pythonpath=()) -> dict:
-    """The environment of an app subprocess: full Hydra errors, the demo plugins importable."""
+    """The environment of an app subprocess: full Hydra errors, the example plugin and the test
+    callbacks importable."""
     import os
 
     env = dict(os.environ, HYDRA_FULL_ERROR="1")
-    env["PYTHONPATH"] = os.pathsep.join([str(PLUGIN_DIR), *map(str, pythonpath), env.get("PYTHONPATH", "")])
+    env["PYTHONPATH"] = os.pathsep.join([str(PLUGIN_DIR), str(HELPERS_DIR), *map(str, pythonpath),
+                                         env.get("PYTHONPATH", "")])
     return env
 
 

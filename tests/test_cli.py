@@ -119,7 +119,7 @@ def test_ddp_two_cpu_processes_keep_balancer_and_metrics_in_sync(tmp_path, cache
     _run(["+task=[fg,gh]", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}", "trainer=ddp",
           "trainer.accelerator=cpu", "trainer.devices=2", "trainer.max_epochs=2", "trainer.limit_train_batches=2",
           "trainer.limit_val_batches=1", "data.train_frames=4", "data.val_frames=2", "balancer=kendall",
-          f"hydra.run.dir={tmp_path / 'run'}", f"+callbacks=[{{_target_: mtlfw_demo_plugin.RankDump, out_dir: '{dump}'}}]"],
+          f"hydra.run.dir={tmp_path / 'run'}", f"+callbacks=[{{_target_: mtlfw_test_callbacks.RankDump, out_dir: '{dump}'}}]"],
          timeout=900)
     r0 = json.loads((dump / "rank0.json").read_text())
     r1 = json.loads((dump / "rank1.json").read_text())

@@ -21,10 +21,10 @@ SMALL = ["data.train_frames=4", "data.val_frames=2", "data.beams=32", "data.voxe
 
 def _entry_point_dist(root: Path) -> Path:
     """A temporary installed distribution whose entry point names the demo plugin."""
-    d = root / "mtlfw_demo_plugin-0.1.dist-info"
+    d = root / "mtlfw_example_plugin-0.1.dist-info"
     d.mkdir(parents=True)
-    (d / "METADATA").write_text("Metadata-Version: 2.1\nName: mtlfw-demo-plugin\nVersion: 0.1\n")
-    (d / "entry_points.txt").write_text("[mtlfw.plugins]\ndemo = mtlfw_demo_plugin\n")
+    (d / "METADATA").write_text("Metadata-Version: 2.1\nName: mtlfw-example-plugin\nVersion: 0.1\n")
+    (d / "entry_points.txt").write_text("[mtlfw.plugins]\nexample = mtlfw_example_plugin\n")
     return root
 
 
@@ -32,7 +32,7 @@ def test_new_task_from_the_config_plugin_list_in_a_sweep(tmp_path, cache_dir):
     """+task=[fg,sem] with plugins=[...]: the plugin's own task config is found, its metric is in
     the metrics table, val/score and the multirun summary."""
     sweep = tmp_path / "sweep"
-    res = run_app(["-m", "plugins=[mtlfw_demo_plugin]", "+task=[fg,sem]", "experiment=quick", *SMALL,
+    res = run_app(["-m", "plugins=[mtlfw_example_plugin]", "+task=[fg,sem]", "experiment=quick", *SMALL,
                 f"data.cache_dir={cache_dir}", "balancer.weights.sem=1,2", f"hydra.sweep.dir={sweep}"])
     assert "| sem | mIoU |" in res.stdout
     rows = json.loads((sweep / "summary.json").read_text())
@@ -52,7 +52,7 @@ def test_new_task_from_the_config_plugin_list_in_a_sweep(tmp_path, cache_dir):
     res = run_app([f"ckpt={sweep / '0' / 'checkpoints' / 'best.ckpt'}", f"hydra.run.dir={tmp_path / 'eval'}"],
                   module="mtlfw.evaluate", ok=False)
     assert res.returncode != 0 and "unknown head 'sem'" in res.stderr, res.stderr[-2000:]
-    assert "loaded plugins=['mtlfw_demo_plugin']: add plugins=[mtlfw_demo_plugin]" in res.stderr
+    assert "loaded plugins=['mtlfw_example_plugin']: add plugins=[mtlfw_example_plugin]" in res.stderr
 
 
 def test_new_task_and_backbone_from_an_entry_point_train_evaluate_predict(tmp_path, cache_dir):
@@ -90,7 +90,7 @@ def test_new_task_and_backbone_from_an_entry_point_train_evaluate_predict(tmp_pa
 
 def test_semantic_metrics_against_a_hand_computed_confusion_matrix():
     sys.path.insert(0, str(PLUGIN_DIR))
-    from mtlfw_demo_plugin.semantic import SemanticMetrics
+    from mtlfw_example_plugin.semantic import SemanticMetrics
 
     m = SemanticMetrics(3)
     m.update(torch.tensor([0, 0, 1, 1, 2, 0]), torch.tensor([0, 0, 1, 2, 2, 1]))
@@ -143,7 +143,7 @@ def test_a_registered_label_travels_through_validation_transforms_and_collate(no
 
 def test_a_label_derived_from_point_attributes():
     sys.path.insert(0, str(PLUGIN_DIR))
-    import mtlfw_demo_plugin  # noqa: F401  (registers "sem")
+    import mtlfw_example_plugin  # noqa: F401  (registers "sem")
 
     from mtlfw.data.synthetic import MATERIALS, generate_frame
 

@@ -94,7 +94,7 @@ def test_a_non_finite_training_loss_stops_the_run_naming_step_task_and_part(tmp_
     out = tmp_path / "run"
     res = run_app(["+task=[fg,gh]", *SMALL, "data.train_frames=4", "data.val_frames=1", "data.batch_size=1",
                    "trainer.max_epochs=2", f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}",
-                   "+callbacks=[{_target_: mtlfw_demo_plugin.CorruptInputAt, batches: [6]}]"], ok=False)
+                   "+callbacks=[{_target_: mtlfw_test_callbacks.CorruptInputAt, batches: [6]}]"], ok=False)
     assert res.returncode != 0
     assert "training step 6 (epoch 1): the loss is not finite: task fg, loss part" in res.stderr, res.stderr[-3000:]
     assert "task gh" in res.stderr and "Traceback" not in res.stderr
@@ -107,7 +107,7 @@ def test_nonfinite_loss_skip_skips_the_step_and_trains_on(tmp_path, cache_dir):
     out = tmp_path / "run"
     res = run_app(["+task=[fg,gh]", *SMALL, "data.train_frames=4", "data.val_frames=1", "data.batch_size=1",
                    "trainer.max_epochs=2", f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}", "nonfinite_loss=skip",
-                   "+callbacks=[{_target_: mtlfw_demo_plugin.CorruptInputAt, batches: [2]}]"])
+                   "+callbacks=[{_target_: mtlfw_test_callbacks.CorruptInputAt, batches: [2]}]"])
     assert "the loss is not finite: task fg, loss part" in res.stdout + res.stderr
     assert "step skipped (1 so far)" in res.stdout + res.stderr
     ck = torch.load(out / "checkpoints" / "last.ckpt", weights_only=True)

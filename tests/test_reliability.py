@@ -325,7 +325,7 @@ def test_a_full_disk_during_training_keeps_the_last_good_checkpoint(tmp_path, ca
     try:
         out = mnt / "run"
         res = _run(["+task=[fg]", *SMALL, "trainer.max_epochs=3", f"data.cache_dir={cache_dir}", "logger.name=none",
-                    f"hydra.run.dir={out}", f"+callbacks=[{{_target_: mtlfw_demo_plugin.FillDisk, path: '{mnt}', leave_mb: 4}}]"],
+                    f"hydra.run.dir={out}", f"+callbacks=[{{_target_: mtlfw_test_callbacks.FillDisk, path: '{mnt}', leave_mb: 4}}]"],
                    ok=False)
         assert res.returncode != 0 and "No space left on device" in res.stderr
         assert _state(out / "checkpoints" / "last.ckpt")["epoch"] == 0

@@ -1,12 +1,6 @@
-"""A third-party plugin as a user would write it, from outside mtlfw: a new task with its own
-label (``sem``, per-point semantic classes: :mod:`.semantic`), a backbone (``tiny_sparse``:
-:mod:`.backbone`), a variant of a built-in head (``mlp_fg``), and config groups of its own
-(``conf/task/sem.yaml``, ``conf/model/tiny_sparse.yaml``), which the apps find on Hydra's
-search path.
-
-Found through the ``mtlfw.plugins`` entry point (see tests/test_plugins.py, which installs a
-temporary distribution declaring it) or a ``plugins: [mtlfw_demo_plugin]`` config list.
-"""
+"""Lightning callbacks the tests hand to real runs (``+callbacks=[{_target_: mtlfw_test_callbacks.X, ...}]``)
+to make things go wrong the way they do: a full disk, a corrupt batch; and to read each DDP
+rank's state. Importable through the tests' PYTHONPATH (``tests/helpers``)."""
 
 import json
 import os
@@ -14,23 +8,6 @@ from pathlib import Path
 
 import torch
 from lightning.pytorch.callbacks import Callback
-from torch import nn
-
-from mtlfw.heads.point import ForegroundHead
-from mtlfw.registry import HEADS
-from mtlfw_demo_plugin import backbone, semantic  # noqa: F401  (register sem and tiny_sparse)
-
-
-@HEADS.register("mlp_fg")
-class MLPForegroundHead(ForegroundHead):
-    """Foreground from a two-layer MLP instead of a single linear layer."""
-
-    def __init__(self, in_channels: int = 16, hidden: int = 32) -> None:
-        super().__init__(in_channels)
-        self.mlp = nn.Sequential(nn.Linear(in_channels, hidden), nn.ReLU(), nn.Linear(hidden, 1))
-
-    def forward(self, features):
-        return self.mlp(features.voxel.features)
 
 
 class RankDump(Callback):

@@ -16,9 +16,8 @@ from torchmetrics import Metric
 from torchmetrics.classification import MulticlassConfusionMatrix
 
 from mtlfw.data.labels import LabelSpec, register_label
-from mtlfw.heads.base import Export, Headline, PointHead, ReportTable, fmt, zero_loss
+from mtlfw.heads.base import Headline, PointHead, ReportTable, fmt, zero_loss
 from mtlfw.registry import HEADS
-from mtlfw.viz import point_layer
 
 CLASSES = ("ground", "vehicle", "pedestrian", "building", "vegetation", "pole")
 # synthetic materials: ground, curb, building, pole, trunk, crown, vehicle, pedestrian
@@ -96,6 +95,3 @@ class SemanticHead(PointHead):
                             [["predicted", fmt(metrics.get("miou"), 100), *(fmt(metrics.get(f"iou/{c}"), 100) for c in CLASSES)],
                              ["most frequent class", fmt(metrics.get("majority_miou"), 100), *[""] * len(CLASSES)]])]
 
-    def export(self, prediction: Tensor, batch, i: int, name: str) -> Export:
-        v = prediction[batch.frame_points(i)].cpu().numpy()
-        return Export(arrays={f"pred_{name}": v}, points=[point_layer(f"{name.upper()} predicted", v)])
