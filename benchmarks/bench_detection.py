@@ -2,7 +2,7 @@
 
     python benchmarks/bench_detection.py [--epochs 25] [--runs lidarbev,lidarmtl,pointpillars] [--head od] [--parallel 2]
 
-Each run trains with ``experiment=detection_cpu`` (``--epochs`` overrides its 25) through the
+Each run trains with ``experiment=detection_cpu`` (``experiment=lidarmtl_cpu`` for ``+task=all``) (``--epochs`` overrides its 25) through the
 train command, in a subprocess, on the same machine: LidarBEV (``+task=od model=lidarbev``),
 LidarMTL (``+task=lidarmtl``, the paper's composition, or with ``--head od_center``
 ``+task=all``, the main command's) and PointPillars (``+task=od model=pointpillars``);
@@ -97,8 +97,10 @@ def main(argv=None):
                 key = pending.pop(0)
                 label, overrides = RUNS[key]
                 run_dir = Path(tmp) / key
-                cmd = [sys.executable, "-m", "mtlfw.train", *(o.format(od=args.head, mtl=MTL[args.head]) for o in overrides),
-                       "experiment=detection_cpu", f"trainer.max_epochs={args.epochs}", "trainer.enable_progress_bar=false",
+                ovs = [o.format(od=args.head, mtl=MTL[args.head]) for o in overrides]
+                # all six tasks on the CPU detection schedule is its own experiment (finer centre maps, IP at 10)
+                ovs = ["experiment=lidarmtl_cpu"] if ovs == ["+task=all"] else [*ovs, "experiment=detection_cpu"]
+                cmd = [sys.executable, "-m", "mtlfw.train", *ovs, f"trainer.max_epochs={args.epochs}", "trainer.enable_progress_bar=false",
                        f"hydra.run.dir={run_dir}", *args.extra]
                 print("$", " ".join(cmd[2:]), flush=True)
                 running[key] = (subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL), time.perf_counter(), cmd, run_dir)

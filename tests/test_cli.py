@@ -142,28 +142,30 @@ def test_paper_experiment_and_grid_compose():
 
 
 def test_the_mirror_flip_follows_the_schedule_with_task_all():
-    """+task=all trains without the flip on the default schedule; experiment=detection_cpu turns
-    it back on although the task config is applied after the experiment; other tasks keep the
-    data set's flip, and a command-line value wins over both."""
+    """+task=all trains without the flip on the default schedule, experiment=lidarmtl_cpu (all
+    six tasks on the 25-epoch schedule) with it; other tasks keep the data set's flip, and a
+    command-line value wins."""
     with initialize_config_module("mtlfw.conf", version_base="1.3"):
         flip = {tuple(ov): compose("train", overrides=ov).data.augment.flip for ov in (
-            ["+task=all"], ["+task=all", "experiment=detection_cpu"], ["+task=od", "experiment=detection_cpu"],
-            ["+task=lidarmtl"], ["+task=all", "data.augment.flip=0.3"])}
-    assert list(flip.values()) == [0.0, 0.5, 0.5, 0.5, 0.3]
+            ["+task=all"], ["experiment=lidarmtl_cpu"], ["+task=od", "experiment=detection_cpu"],
+            ["+task=lidarmtl"], ["+task=all", "data.augment.flip=0.3"], ["experiment=lidarmtl_cpu", "data.augment.flip=0.2"])}
+    assert list(flip.values()) == [0.0, 0.5, 0.5, 0.5, 0.3, 0.2]
 
 
-def test_detection_cpu_makes_the_centre_maps_of_task_all_finer():
-    """experiment=detection_cpu gives +task=all's centre head maps twice as fine (and a head half
-    as wide) and IP the paper's loss weight; the default schedule and a bare +task=od_center keep
-    the od_head's resolution."""
+def test_lidarmtl_cpu_is_task_all_on_the_detection_schedule_with_finer_centre_maps():
+    """experiment=lidarmtl_cpu: +task=all's six heads, detection_cpu's schedule, the centre head's
+    maps twice as fine (and a head half as wide) and IP at the paper's loss weight; the default
+    schedule and a bare +task=od_center keep the od_head's resolution."""
     with initialize_config_module("mtlfw.conf", version_base="1.3"):
-        od = {tuple(ov): compose("train", overrides=ov).heads.od for ov in (
-            ["+task=all"], ["+task=all", "experiment=detection_cpu"], ["+task=od_center", "experiment=detection_cpu"],
-            ["+task=all", "experiment=detection_cpu", "all_od_map_scale=4"])}
-    assert [(o.map_scale, o.head_channels) for o in od.values()] == [(1, 64), (2, 32), (1, 64), (4, 32)]
-    with initialize_config_module("mtlfw.conf", version_base="1.3"):
-        ip = [compose("train", overrides=ov).balancer.weights.ip for ov in (["+task=all"], ["+task=all", "experiment=detection_cpu"])]
-    assert ip == [6.0, 10.0]
+        cfgs = {tuple(ov): compose("train", overrides=ov) for ov in (
+            ["+task=all"], ["experiment=lidarmtl_cpu"], ["+task=od_center", "experiment=detection_cpu"],
+            ["experiment=lidarmtl_cpu", "heads.od.map_scale=4"])}
+    od = [c.heads.od for c in cfgs.values()]
+    assert [(o.map_scale, o.head_channels) for o in od] == [(1, 64), (2, 32), (1, 64), (4, 32)]
+    all_, cpu = cfgs[("+task=all",)], cfgs[("experiment=lidarmtl_cpu",)]
+    assert list(cpu.heads) == list(all_.heads) == ["fg", "ip", "da", "gc", "gh", "od"]
+    assert (all_.balancer.weights.ip, cpu.balancer.weights.ip) == (6.0, 10.0)
+    assert (cpu.trainer.max_epochs, cpu.optim.lr, cpu.optim.scheduler.name) == (25, 0.003, "onecycle")
 
 
 def test_params_command_reports_unet3d_and_lidarmtl_counts():

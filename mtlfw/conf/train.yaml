@@ -22,15 +22,6 @@ heads: {}
 objective: val/score
 objective_mode: max
 seed: 0
-# the mirror-flip probability +task=all trains with (conf/task/all.yaml turns the flip off for the
-# short default schedule; an experiment, which is applied before +task=..., sets this instead)
-all_flip: 0.0
-# the centre maps of +task=all's detection head: od_center's map_scale and head_channels
-# (experiment=detection_cpu sets 2 and 32: 0.4 m cells, for the pedestrians)
-all_od_map_scale: 1
-all_od_head_channels: 64
-# +task=all's IP loss weight (experiment=detection_cpu: the paper's 10)
-all_ip_weight: 6.0
 # a training step whose loss is NaN or infinite: stop (the run ends with an error naming the step,
 # the task and the loss part) or skip (that step is not taken, a warning says so; the run goes on)
 nonfinite_loss: stop
