@@ -1,13 +1,11 @@
 # @package _global_
 # 3D object detection with a centre-heatmap head (CenterPoint) on the same BEV map as the anchor
 # head: per-class Gaussian peaks at box centres, box regressed at the peak
+defaults:
+  - /detection@heads.od: bev
 heads:
   od:
     name: od_center
-    point_cloud_range: ${data.point_cloud_range}
-    class_names: [VEHICLE, PEDESTRIAN]
-    anchors: ${anchors.classes}  # the class size priors: sizes are regressed relative to them
-    bev_backbone: ${od_head}
     head_channels: 64
     # the maps map_scale times finer than od_head's output (its upsampling strides x map_scale, its
     # upsampling widths / map_scale): 2 on the CPU preset gives 0.4 m cells at 0.2 m voxels
@@ -18,8 +16,3 @@ heads:
     reg_radius: 1  # the box is regressed at the centre cell and its 8 neighbours (0: the centre alone)
     loss_weights: [1.0, 1.0, 1.0]  # heatmap, box regression, facing
     facing_samples: 4  # BEV features read at 4 points along a box's axis tell which way it faces
-    score_threshold: {VEHICLE: 0.1, PEDESTRIAN: 0.1}
-    nms_iou: 0.1
-    max_boxes: 500
-    center_margin: [10.0, 10.0, 5.0]
-    size_factor: 3.0
