@@ -1,9 +1,6 @@
 # the embedded synthetic LiDAR world (generated on first use, cached under ~/.cache/mtlfw)
 name: synthetic
-# 96 worlds: at the same number of steps (6 epochs of 96 against 12 of 48) every task generalises
-# better; on 32 held-out worlds, two seeds: VEHICLE AP_BEV@0.5 0.63 -> 0.84 / 0.85, mAP_BEV 0.14 ->
-# 0.23 / 0.31, IP RMSE x100 25.3 -> 23.9 / 23.5 (more objects, and GT sampling draws from them)
-train_frames: 96
+train_frames: 96  # distinct worlds (why 96: docs/results.md)
 val_frames: 4
 # held out from both, for reports that select on val (python -m mtlfw.evaluate split=test, the studies)
 test_frames: 4
@@ -17,8 +14,7 @@ point_cloud_range: [0.0, -40.0, -1.5, 70.4, 40.0, 4.0]
 augment: {flip: 0.5, rotation: 0.3927, scaling: [0.95, 1.05]}
 # ground-truth sampling: objects of the training frames (those with >= min_points points) pasted
 # into training frames, up to `sample` per class (OpenPCDet's SECOND); the database is built on
-# first use and cached (python -m mtlfw.gt_database); null: off. On by default here: the
-# 12-epoch default run reached mAP_BEV 0.56 with it against 0.27 without
+# first use and cached (python -m mtlfw.gt_database); null: off
 gt_sampling: {sample: {VEHICLE: 15, PEDESTRIAN: 10}, min_points: 5, database: default, ground_radius: 2.0, ground_label: gh}
 # boxes with fewer LiDAR points are dropped (not trained on, not scored: AV2, nuScenes and Waymo
 # score only boxes with a point); 0 keeps all
