@@ -160,3 +160,21 @@ def test_a_label_derived_from_point_attributes():
     assert not (obj & ~fg).any() and (fg & ~obj).sum() < 0.03 * fg.sum() and (sem[fg & ~obj] == 0).all()
     # a frame without the attribute gets no label (its task is skipped there), not a wrong one
     assert "sem" not in derive_labels(Frame(points=f.points), ["sem"]).labels
+
+
+def test_the_search_path_plugin_adds_plugin_configs_to_mtlfw_apps_only(monkeypatch):
+    """Hydra's search-path plugin (hydra_plugins.mtlfw_searchpath): the conf/ folder of a plugin
+    named by plugins=[...] follows mtlfw's configs; another Hydra app's search path is left alone."""
+    from hydra._internal.config_search_path_impl import ConfigSearchPathImpl
+    from hydra_plugins.mtlfw_searchpath import MtlfwPluginSearchPath
+
+    monkeypatch.syspath_prepend(str(PLUGIN_DIR))
+    monkeypatch.setattr(sys, "argv", ["mtlfw train", "plugins=[mtlfw_example_plugin]", "+task=[fg,sem]"])
+    ours, theirs = ConfigSearchPathImpl(), ConfigSearchPathImpl()
+    ours.append("main", "pkg://mtlfw/conf")
+    theirs.append("main", "pkg://other_app/conf")
+    for sp in (ours, theirs):
+        MtlfwPluginSearchPath().manipulate_search_path(sp)
+    assert [e.path for e in ours.get_path()] == [
+        "pkg://mtlfw/conf", f"file://{PLUGIN_DIR / 'mtlfw_example_plugin' / 'conf'}"]
+    assert [e.path for e in theirs.get_path()] == ["pkg://other_app/conf"]

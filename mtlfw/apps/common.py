@@ -3,18 +3,14 @@ module, and loading a checkpoint with its own data settings."""
 
 from __future__ import annotations
 
-import importlib.util
-import re
-import sys
 from collections.abc import Iterable, Sequence
-from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
 import mtlfw.resolvers  # noqa: F401  (registers ${grid_shape:...})
-from mtlfw.registry import ENTRY_POINT_GROUP, load_plugins
+from mtlfw.registry import load_plugins
 from mtlfw.registry.builtins import register_builtin
 
 
@@ -74,56 +70,6 @@ def lightning_logs_through_root() -> None:
             if type(h) is logging.StreamHandler:
                 lg.removeHandler(h)
         lg.propagate = True
-
-
-def plugin_conf_dirs(modules: Iterable[str]) -> list[Path]:
-    """The ``conf/`` folders of plugin packages (found without importing them): a plugin ships
-    config groups (``conf/task/<name>.yaml``, ``conf/model/...``) there, and the apps add them
-    to Hydra's search path."""
-    dirs = []
-    for mod in modules:
-        try:
-            spec = importlib.util.find_spec(mod)
-        except (ImportError, ValueError):
-            continue
-        for loc in (spec.submodule_search_locations or []) if spec else []:
-            conf = Path(loc) / "conf"
-            if conf.is_dir() and conf not in dirs:
-                dirs.append(conf)
-    return dirs
-
-
-def _listed_plugins(argv: Sequence[str]) -> list[str]:
-    """Plugin modules named by a ``plugins=...`` override on the command line."""
-    out = []
-    for a in argv:
-        m = re.fullmatch(r"\+*plugins=\[?([^\]]*)\]?", a)
-        if m:
-            out += [p.strip().strip("'\"") for p in m.group(1).split(",") if p.strip()]
-    return out
-
-
-def with_plugin_search_path(argv: list[str]) -> list[str]:
-    """``argv`` with the plugins' config folders appended to ``hydra.searchpath`` (entry-point
-    plugins and those of a ``plugins=[...]`` override), merged with one the user gave."""
-    modules = [ep.value.split(":")[0] for ep in entry_points(group=ENTRY_POINT_GROUP)] + _listed_plugins(argv)
-    dirs = [f"file://{d}" for d in plugin_conf_dirs(modules)]
-    if not dirs:
-        return argv
-    argv = list(argv)
-    for i, a in enumerate(argv):
-        m = re.fullmatch(r"hydra\.searchpath=\[(.*)\]", a)
-        if m:
-            given = [p.strip() for p in m.group(1).split(",") if p.strip()]
-            argv[i] = "hydra.searchpath=[" + ",".join(given + [f"'{d}'" for d in dirs]) + "]"
-            return argv
-    return argv + ["hydra.searchpath=[" + ",".join(f"'{d}'" for d in dirs) + "]"]
-
-
-def run_hydra(main) -> Any:
-    """Run a ``@hydra.main`` function with the plugins' config folders on the search path."""
-    sys.argv = [sys.argv[0], *with_plugin_search_path(sys.argv[1:])]
-    return main()
 
 
 def build_datamodule(cfg: DictConfig | dict, labels: Sequence[str] = ()):

@@ -18,7 +18,7 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig
 
-from mtlfw.apps.common import PRECISIONS, inference_precision, load_checkpoint, run_hydra
+from mtlfw.apps.common import PRECISIONS, inference_precision, load_checkpoint
 from mtlfw.heads.base import ReportTable
 
 
@@ -146,7 +146,7 @@ def _main(cfg: DictConfig) -> None:
 
 
 def main() -> None:
-    run_hydra(_main)
+    _main()
 
 
 if __name__ == "__main__":

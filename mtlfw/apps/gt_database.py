@@ -14,7 +14,7 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from mtlfw.apps.common import build_datamodule, run_hydra, startup
+from mtlfw.apps.common import build_datamodule, startup
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="train")
@@ -40,7 +40,7 @@ def _main(cfg: DictConfig) -> None:
 
 
 def main() -> None:
-    run_hydra(_main)
+    _main()
 
 
 if __name__ == "__main__":

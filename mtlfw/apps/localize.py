@@ -32,7 +32,6 @@ from mtlfw.apps.common import (
     inference_precision,
     load_checkpoint,
     output_dir,
-    run_hydra,
     startup,
 )
 from mtlfw.data.frame import Frame
@@ -231,7 +230,7 @@ def _main(cfg: DictConfig) -> None:
 
 
 def main() -> None:
-    run_hydra(_main)
+    _main()
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from mtlfw.apps.common import run_hydra, startup
+from mtlfw.apps.common import startup
 
 
 def count(module) -> int:
@@ -37,7 +37,7 @@ def _main(cfg: DictConfig) -> None:
 
 
 def main() -> None:
-    run_hydra(_main)
+    _main()
 
 
 if __name__ == "__main__":

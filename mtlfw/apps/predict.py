@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from mtlfw.apps.common import autocast, inference_precision, load_checkpoint, run_hydra
+from mtlfw.apps.common import autocast, inference_precision, load_checkpoint
 from mtlfw.files import atomic_path, is_disk_full, write_text
 from mtlfw.viz import BoxLayer, render_bev
 
@@ -82,7 +82,7 @@ def _main(cfg: DictConfig) -> None:
 
 
 def main() -> None:
-    run_hydra(_main)
+    _main()
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from mtlfw.apps.common import build_datamodule, hydra_overrides, run_hydra, startup
+from mtlfw.apps.common import build_datamodule, hydra_overrides, startup
 from mtlfw.data.statistics import box_statistics
 
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf" / "anchors"
@@ -43,7 +43,7 @@ def _main(cfg: DictConfig) -> None:
 
 
 def main() -> None:
-    run_hydra(_main)
+    _main()
 
 
 if __name__ == "__main__":

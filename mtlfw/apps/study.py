@@ -15,7 +15,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from mtlfw.apps.common import hydra_overrides, output_dir, run_hydra, startup
+from mtlfw.apps.common import hydra_overrides, output_dir, startup
 
 
 def run(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
@@ -43,7 +43,7 @@ def main() -> None:
     # `python -m mtlfw.study NAME ...`: the study's name may come first, bare
     if len(sys.argv) > 1 and "=" not in sys.argv[1] and not sys.argv[1].startswith("-"):
         sys.argv[1] = f"name={sys.argv[1]}"
-    run_hydra(_main)
+    _main()
 
 
 if __name__ == "__main__":

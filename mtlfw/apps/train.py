@@ -18,7 +18,6 @@ from mtlfw.apps.common import (
     die_with_parent,
     lightning_logs_through_root,
     register_builtin,
-    run_hydra,
     startup,
 )
 
@@ -260,7 +259,7 @@ def _main(cfg: DictConfig) -> float | None:
 
 def main() -> float | None:
     die_with_parent()  # a study's multirun: dies with the study
-    return run_hydra(_main)
+    return _main()
 
 
 if __name__ == "__main__":

@@ -14,9 +14,12 @@ time. Two ways to have one imported:
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import logging
-from collections.abc import Iterable
+import re
+from collections.abc import Iterable, Sequence
 from importlib.metadata import entry_points
+from pathlib import Path
 
 log = logging.getLogger(__name__)
 
@@ -54,3 +57,35 @@ def load_plugins(modules: Iterable[str] | None = None) -> None:
     load_entry_point_plugins()
     for m in modules or ():
         import_plugin(str(m))
+
+
+def entry_point_modules() -> list[str]:
+    """The modules the ``mtlfw.plugins`` entry-point group names (none imported)."""
+    return [ep.value.split(":")[0] for ep in entry_points(group=ENTRY_POINT_GROUP)]
+
+
+def listed_plugins(overrides: Sequence[str]) -> list[str]:
+    """The modules a ``plugins=[...]`` override names, among a command's overrides."""
+    out = []
+    for a in overrides:
+        m = re.fullmatch(r"\+*plugins=\[?([^\]]*)\]?", a)
+        if m:
+            out += [p.strip().strip("'\"") for p in m.group(1).split(",") if p.strip()]
+    return out
+
+
+def plugin_conf_dirs(modules: Iterable[str]) -> list[Path]:
+    """The ``conf/`` folders of plugin packages (found without importing them): a plugin ships
+    config groups (``conf/task/<name>.yaml``, ``conf/model/...``) there, and Hydra finds them
+    through ``hydra_plugins.mtlfw_searchpath``."""
+    dirs: list[Path] = []
+    for mod in modules:
+        try:
+            spec = importlib.util.find_spec(mod)
+        except (ImportError, ValueError):
+            continue
+        for loc in (spec.submodule_search_locations or []) if spec else []:
+            conf = Path(loc) / "conf"
+            if conf.is_dir() and conf not in dirs:
+                dirs.append(conf)
+    return dirs
