@@ -166,6 +166,7 @@ def test_the_search_path_plugin_adds_plugin_configs_to_mtlfw_apps_only(monkeypat
     """Hydra's search-path plugin (hydra_plugins.mtlfw_searchpath): the conf/ folder of a plugin
     named by plugins=[...] follows mtlfw's configs; another Hydra app's search path is left alone."""
     from hydra._internal.config_search_path_impl import ConfigSearchPathImpl
+
     from hydra_plugins.mtlfw_searchpath import MtlfwPluginSearchPath
 
     monkeypatch.syspath_prepend(str(PLUGIN_DIR))
