@@ -13,6 +13,7 @@ SMALL = [
 ]
 
 
+@pytest.mark.slow
 def test_training_improves_fg_ap_gh_and_ip_rmse(tmp_path, cache_dir):
     """FG AP, GH RMSE and IP RMSE improve on held-out worlds, and GH and IP beat the baselines
     that learn nothing there (GH: the ego ground plane; IP: the constant 0.5 and the per-axis
@@ -46,6 +47,7 @@ def test_training_improves_fg_ap_gh_and_ip_rmse(tmp_path, cache_dir):
     assert ip["rmse_all"] < before["val/ip/rmse_all"] and ip["rmse_all"] < min(ip["const_rmse_all"], ip["mean_rmse_all"]), ip
 
 
+@pytest.mark.slow
 def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
     out = tmp_path / "run"
     args = ["+task=[fg,da]", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"]
@@ -102,6 +104,7 @@ def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
         MultiTaskLitModule.load_from_checkpoint(tmp_path / "future.ckpt", map_location="cpu")
 
 
+@pytest.mark.slow
 def test_multirun_over_two_weights_writes_summary(tmp_path, cache_dir):
     sweep = tmp_path / "sweep"
     _run(["-m", "+task=[fg,gh]", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}",
@@ -114,6 +117,7 @@ def test_multirun_over_two_weights_writes_summary(tmp_path, cache_dir):
     assert "| run | status | overrides |" in (sweep / "summary.md").read_text()
 
 
+@pytest.mark.slow
 def test_ddp_two_cpu_processes_keep_balancer_and_metrics_in_sync(tmp_path, cache_dir):
     dump = tmp_path / "ranks"
     _run(["+task=[fg,gh]", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}", "trainer=ddp",
@@ -182,6 +186,7 @@ def test_params_command_reports_unet3d_and_lidarmtl_counts():
     assert report(paper)["total"] == 6_522_346
 
 
+@pytest.mark.slow
 def test_the_mtlfw_command_runs_each_app_as_python_m_does():
     """The console script (``mtlfw APP ARGS``, installed by pip) lists the apps and hands an
     app its overrides; an unknown app is named."""
@@ -203,6 +208,7 @@ def test_the_mtlfw_command_runs_each_app_as_python_m_does():
     assert res.returncode != 0 and "mtlfw: unknown app 'trian'" in res.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.av2
 def test_cli_trains_on_argoverse2(tmp_path, av2_log):
     out = tmp_path / "av2"
@@ -212,6 +218,7 @@ def test_cli_trains_on_argoverse2(tmp_path, av2_log):
     assert {"val/fg/ap", "val/gc/ap", "val/gh/rmse", "val/da/ap", "val/ip/rmse", "val/od/map_bev"} <= set(m)
 
 
+@pytest.mark.slow
 def test_predict_writes_per_frame_outputs_and_pictures(tmp_path, cache_dir):
     out = tmp_path / "run"
     _run(["+task=[fg,gh,od]", "experiment=quick", *SMALL, "data.voxel_size=[0.2,0.2,0.2]", f"data.cache_dir={cache_dir}",
@@ -227,6 +234,7 @@ def test_predict_writes_per_frame_outputs_and_pictures(tmp_path, cache_dir):
     assert (pred_dir / "frame_00000.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_bf16_mixed_precision_trains_and_keeps_fp32_checkpoints(tmp_path, cache_dir):
     out = tmp_path / "bf16"
     _run(["+task=[fg,gh,od]", "experiment=quick", *SMALL, "data.voxel_size=[0.2,0.2,0.2]", "trainer.precision=bf16-mixed",

@@ -112,6 +112,7 @@ def test_derived_sweeps_are_cached_and_read_back_equal(av2_log, tmp_path, monkey
     assert len(list(tmp_path.glob("*.npz"))) == 2
 
 
+@pytest.mark.slow
 def test_detection_overfits_the_two_sweeps_and_boxes_land_on_the_annotations(ds, tmp_path):
     """The AV2 box convention holds end to end (reader -> targets -> decoding): the centre
     head, trained 60 steps on the log's two sweeps (front view, 0.2 m voxels), decodes boxes on

@@ -125,6 +125,7 @@ def _od_head_preset(name: str) -> dict:
     return OmegaConf.to_container(OmegaConf.load(files("mtlfw") / "conf" / "od_head" / f"{name}.yaml"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", ["paper", "small"])
 def test_head_overfits_one_frame(batch, preset):
     """The whole detection path learns: 40 Adam steps on one frame bring the loss down and
@@ -143,6 +144,7 @@ def test_head_overfits_one_frame(batch, preset):
     assert (best >= 0.5).sum() >= 2, best
 
 
+@pytest.mark.slow
 def test_pointpillars_and_voxel_head_train_and_decode(batch):
     """PointPillars (pillar PointNet + scatter + 2D backbone) with the anchor head, and the
     anchor-free per-voxel UNet3D-OD head: both run, learn on one frame and decode boxes."""
@@ -296,6 +298,7 @@ def test_center_head_targets_decode_back_to_their_boxes(batch, map_scale):
     assert (dyaw[~vehicle].abs() - math.pi / 2).abs().min() > math.pi / 2 - 1e-4  # the pedestrians' axis
 
 
+@pytest.mark.slow
 def test_center_head_overfits_one_frame(batch):
     """Adam steps on one frame until the heatmap + regression loss is under a twelfth of its
     start (55-70 steps): decoded boxes land on the ground truth and face its way (measured on an

@@ -126,6 +126,7 @@ def test_training_frames_get_pasted_objects_and_validation_frames_do_not(cache_d
     assert val.boxes.shape[0] == synthetic_datamodule(3, 1, seed=5, beams=32, cache_dir=cache_dir).dataset("val")[0].boxes.shape[0]
 
 
+@pytest.mark.slow
 def test_database_command_and_a_training_run_that_samples_from_it(tmp_path, cache_dir):
     """`python -m mtlfw.gt_database` builds the database where `data.gt_sampling` reads
     it; a training run with `data.gt_sampling.sample` then reads it (it is not built again)."""

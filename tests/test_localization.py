@@ -135,6 +135,7 @@ def test_registration_recovers_a_known_perturbation_against_its_own_map(method):
         RegistrationConfig(method="ndt2")
 
 
+@pytest.mark.slow
 def test_removing_fg_and_da_beats_the_raw_scan_on_a_changed_street():
     """Map drive (session 0) and localization drive (session 1) differ by every vehicle and
     pedestrian, on a busy street (90 % of the parking slots taken, 3-6 moving vehicles per
@@ -166,6 +167,7 @@ def test_removing_fg_and_da_beats_the_raw_scan_on_a_changed_street():
     assert clean["points_per_scan"] < 0.6 * raw["points_per_scan"], msg
 
 
+@pytest.mark.slow
 def test_localize_command_with_ground_truth_and_predicted_labels(tmp_path, cache_dir):
     run = tmp_path / "run"
     _run(["+task=[fg,da]", "experiment=quick", "data.train_frames=4", "data.val_frames=1", "data.beams=32",

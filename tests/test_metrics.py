@@ -211,6 +211,7 @@ def _random_frames(rng, n):
     return frames
 
 
+@pytest.mark.slow
 def test_metrics_merged_over_two_ddp_ranks_equal_the_whole_set():
     rng = np.random.default_rng(5)
     frames = _random_frames(rng, 9)  # uneven split: 5 and 4 frames

@@ -211,6 +211,7 @@ def _has_avx512bw_vl() -> bool:
     return "avx512bw" in flags and "avx512vl" in flags
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(native.amx_available(), reason="this CPU has AMX: the AMX tests above run on it")
 def test_the_amx_kernels_on_a_software_model_of_the_tile_instructions(tmp_path):
     """On a CPU without AMX the AMX kernels are built against amx_emulate.h (``MTLFW_AMX_EMULATE=1``)

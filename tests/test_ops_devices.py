@@ -249,6 +249,7 @@ def model_and_batch(request, cache_dir):
     return model, batch, set(cfg.heads)
 
 
+@pytest.mark.slow
 def test_models_train_and_predict_as_on_the_native_cpu_path(device, model_and_batch):
     """A model on the device (the six-head +task=all one and the detection models: LidarBEV,
     PointPillars, UNet3D-OD): every task's loss, every parameter's gradient and every head's
@@ -305,6 +306,7 @@ def test_models_train_and_predict_as_on_the_native_cpu_path(device, model_and_ba
     assert all(torch.isfinite(p.grad).all() for p in dev.parameters() if p.grad is not None)
 
 
+@pytest.mark.slow
 def test_train_and_evaluate_commands_run_on_the_device(device, tmp_path, cache_dir, monkeypatch):
     """``python -m mtlfw.train`` and ``mtlfw.evaluate`` on the device (Lightning's accelerator),
     and on the CPU without the native library (a machine without a C compiler)."""

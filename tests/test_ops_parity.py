@@ -175,6 +175,7 @@ def test_a_network_on_either_sparse_ops_deep_copies_and_pickles(sparse_ops):
         assert torch.equal(run(c), y)
 
 
+@pytest.mark.slow
 def test_training_on_spconv_where_it_has_no_backward_says_so(tmp_path, cache_dir):
     """spconv's CPU build computes forward passes only: training on it fails before the first
     step with a message that says so and what to use, not deep in spconv's backward."""

@@ -28,6 +28,7 @@ def _entry_point_dist(root: Path) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_new_task_from_the_config_plugin_list_in_a_sweep(tmp_path, cache_dir):
     """+task=[fg,sem] with plugins=[...]: the plugin's own task config is found, its metric is in
     the metrics table, val/score and the multirun summary."""
@@ -55,6 +56,7 @@ def test_new_task_from_the_config_plugin_list_in_a_sweep(tmp_path, cache_dir):
     assert "loaded plugins=['mtlfw_example_plugin']: add plugins=[mtlfw_example_plugin]" in res.stderr
 
 
+@pytest.mark.slow
 def test_new_task_and_backbone_from_an_entry_point_train_evaluate_predict(tmp_path, cache_dir):
     """Installed through the entry point (no mention of the module anywhere): the plugin's task
     and backbone config groups, a plugin head variant for FG; the evaluate report and the predict

@@ -35,6 +35,7 @@ def _set_column(table: pa.Table, name: str, row: int, value) -> pa.Table:
     return table.set_column(table.schema.get_field_index(name), name, pa.array(col))
 
 
+@pytest.mark.slow
 def test_a_sweep_without_any_box_trains_and_validates(av2_log, tmp_path):
     """An Argoverse 2 log with no annotated object (a frame without objects is normal): every
     metric accepts it; the foreground subsets have nothing to score (NaN), the rest is scored."""
@@ -87,6 +88,7 @@ def test_a_frame_checks_its_boxes_and_pose():
         Frame(pts, pose=np.full((4, 4), np.nan))
 
 
+@pytest.mark.slow
 def test_a_non_finite_training_loss_stops_the_run_naming_step_task_and_part(tmp_path, cache_dir):
     """NaN inputs at the third training batch (a corrupt sweep): the run stops with an error
     naming the step, the task and the loss part, and its record says it failed; it had said
@@ -103,6 +105,7 @@ def test_a_non_finite_training_loss_stops_the_run_naming_step_task_and_part(tmp_
     assert torch.load(out / "checkpoints" / "last.ckpt", weights_only=True)["epoch"] == 0  # the last good one
 
 
+@pytest.mark.slow
 def test_nonfinite_loss_skip_skips_the_step_and_trains_on(tmp_path, cache_dir):
     out = tmp_path / "run"
     res = run_app(["+task=[fg,gh]", *SMALL, "data.train_frames=4", "data.val_frames=1", "data.batch_size=1",
@@ -122,6 +125,7 @@ def test_nonfinite_loss_skip_skips_the_step_and_trains_on(tmp_path, cache_dir):
     ("data.val_frames=0", "no validation frame, and the checkpoints are chosen on them"),
     ("data.augment.scaling=[1.05,0.95]", "augment.scaling must be [low, high] factors with 0 < low <= high, got [1.05, 0.95]"),
 ])
+@pytest.mark.slow
 def test_settings_that_cannot_train_are_refused_before_anything_runs(setting, message, tmp_path, cache_dir):
     out = tmp_path / "run"
     res = run_app(["+task=[fg]", *SMALL, "data.train_frames=2", "data.val_frames=1", f"data.cache_dir={cache_dir}",

@@ -54,6 +54,7 @@ def _kill_when(proc: subprocess.Popen, ckpt: Path, epoch: int, timeout: float = 
     proc.wait()
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_ends_bitwise_equal_to_the_uninterrupted_run(tmp_path, cache_dir):
     # with ground-truth sampling, as the default config trains: its draws must resume where they were too
     args = ["+task=[fg,ip,gh]", *SMALL, "trainer.max_epochs=5", f"data.cache_dir={cache_dir}",
@@ -78,6 +79,7 @@ def test_resume_after_sigkill_ends_bitwise_equal_to_the_uninterrupted_run(tmp_pa
     assert la == lb and sorted(la) == list(range(15))
 
 
+@pytest.mark.slow
 def test_ddp_run_killed_and_resumed_completes_equal_to_the_uninterrupted_one(tmp_path, cache_dir):
     args = ["+task=[fg,gh]", *SMALL, "trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.max_epochs=4",
             "data.train_frames=8", f"data.cache_dir={cache_dir}", "logger.name=none"]
@@ -94,6 +96,7 @@ def test_ddp_run_killed_and_resumed_completes_equal_to_the_uninterrupted_one(tmp
         assert torch.equal(v, b["state_dict"][k]), k
 
 
+@pytest.mark.slow
 def test_a_failing_sweep_job_is_in_the_summary_and_the_others_count(tmp_path, cache_dir):
     sweep = tmp_path / "sweep"
     base = ["-m", "+task=[fg]", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}", "logger.name=none",
@@ -139,6 +142,7 @@ def test_negative_and_all_zero_loss_weights_are_errors_a_zero_weight_is_said_onc
     assert fg.grad.item() == 0.0
 
 
+@pytest.mark.slow
 def test_no_point_in_range_stops_with_an_error_and_writes_no_best_checkpoint(tmp_path, cache_dir):
     out = tmp_path / "run"
     res = _run(["+task=[fg]", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}", "logger.name=none",
@@ -234,6 +238,7 @@ def test_a_full_or_read_only_cache_runs_uncached_with_one_warning(tmp_path, capl
         subprocess.run(["umount", str(mnt)], check=False)
 
 
+@pytest.mark.slow
 def test_predict_on_a_full_disk_stops_naming_the_folder_and_leaves_no_torn_file(tmp_path, tiny_run):
     """A real full tmpfs under predict's output folder: it stops with a message naming the
     folder; every file it left is whole (before, a torn .npz stayed behind)."""
@@ -276,6 +281,7 @@ def test_two_processes_generating_the_same_frames_at_once_give_identical_valid_f
     assert np.array_equal(load_frame(ds.cache_dir / f"{ds.frame_seed(0)}.npz").points, ref.points)
 
 
+@pytest.mark.slow
 def test_unreadable_checkpoints_are_named(tmp_path):
     from mtlfw.checkpoint import CheckpointError, read_checkpoint
 
@@ -315,6 +321,7 @@ def test_a_failed_checkpoint_write_leaves_the_previous_file_intact(tmp_path, mon
     assert _state(path)["epoch"] == 1 and list(tmp_path.iterdir()) == [path]
 
 
+@pytest.mark.slow
 def test_a_full_disk_during_training_keeps_the_last_good_checkpoint(tmp_path, cache_dir):
     """A real full disk: the run's folder on a small tmpfs, filled up after the first epoch's
     checkpoints (by a callback of the demo plugin)."""
@@ -437,6 +444,7 @@ class _SharedRowAccumulation(TorchDispatchMode):
 
 @pytest.mark.parametrize("overrides", [["+task=all"], ["+task=lidarmtl"], ["+task=od_voxel"], ["+task=od", "model=pointpillars"]],
                          ids=["all", "lidarmtl", "od_voxel", "pointpillars"])
+@pytest.mark.slow
 def test_no_training_step_accumulates_racily_into_shared_rows(overrides, cache_dir):
     """Two runs of one config end bitwise equal only if no backward sums into one row from
     several threads at once; checked op by op over a whole training step of each model."""
@@ -483,6 +491,7 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120) -> None:
         time.sleep(0.05)
 
 
+@pytest.mark.slow
 def test_a_second_run_into_a_held_folder_stops_at_once_naming_the_holder(tmp_path, cache_dir):
     """Two real trains into one folder: the second stops before writing anything (the first's
     config files, log and metrics are its own), naming the first's PID; the first ends ok."""
@@ -506,6 +515,7 @@ def test_a_second_run_into_a_held_folder_stops_at_once_naming_the_holder(tmp_pat
     assert not (out / ".mtlfw.lock").exists()  # released at the end
 
 
+@pytest.mark.slow
 def test_the_lock_of_a_killed_run_is_taken_over_and_said_so(tmp_path, cache_dir):
     out = tmp_path / "run"
     first = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *LOCK_ARGS, "trainer.max_epochs=3",
@@ -534,6 +544,7 @@ time.sleep(1)
 """
 
 
+@pytest.mark.slow
 def test_two_processes_taking_over_one_stale_lock_one_wins(tmp_path):
     """A dead holder's lock (a torn one, as a kill while writing it leaves) and two processes
     started together to take it: one holds the folder, the other is refused naming it, four

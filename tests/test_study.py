@@ -6,6 +6,7 @@ import pytest
 from conftest import run_app as _run
 
 
+@pytest.mark.slow
 def test_efficiency_study_reports_sizes_that_add_up_and_match_the_params_command(tmp_path, cache_dir):
     out = tmp_path / "eff"
     res = _run(["efficiency", "efficiency.tasks=[od,fg,gh]", "efficiency.reps=1", "efficiency.frames=1", "data.val_frames=1",
@@ -113,6 +114,7 @@ def _report(path):
     return json.loads((path / "report.json").read_text())
 
 
+@pytest.mark.slow
 def test_stl_vs_mtl_reports_each_task_per_network_with_the_difference(pool):
     root, _, finished = pool
     report = _report(root / "stl")
@@ -141,6 +143,7 @@ def test_stl_vs_mtl_reports_each_task_per_network_with_the_difference(pool):
     assert all(json.loads((root / "jobs" / j / "metrics.json").read_text())["status"] == "ok" for j in jobs)
 
 
+@pytest.mark.slow
 def test_a_rerun_reuses_finished_jobs_and_a_failed_job_is_reported_by_name(pool):
     root, args, _ = pool
     before = _report(root / "stl")
@@ -159,6 +162,7 @@ def test_a_rerun_reuses_finished_jobs_and_a_failed_job_is_reported_by_name(pool)
     assert report["tables"]["gh"]["rows"][0]["metrics"]["rmse_all"] is None
 
 
+@pytest.mark.slow
 def test_task_count_and_density_reuse_the_jobs_and_report_against_the_single_task_network(pool):
     root, args, _ = pool
     _study(["name=task_count", *args, f"study_dir={root / 'tc'}"])
@@ -190,6 +194,7 @@ def test_task_count_and_density_reuse_the_jobs_and_report_against_the_single_tas
         assert (root / "dn" / png).stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_loss_weights_ranks_the_five_methods_and_chooses_grid_points_on_val(pool):
     root, args, _ = pool
     _study(["name=loss_weights", *args, "loss_weights.grid={balancer.weights.gh:[1,10]}", "loss_weights.warmup_batches=2",
@@ -243,6 +248,7 @@ def test_job_list_sweeper_rejects_bad_job_files(tmp_path):
             read_jobs(f)
 
 
+@pytest.mark.slow
 def test_a_multirun_that_cannot_start_its_jobs_is_reported_with_its_message(tmp_path, cache_dir):
     # a job whose config does not compose stops the whole multirun before any job runs; the
     # command writes its report, then exits non-zero naming the failed job (it had exited 0)
@@ -258,6 +264,7 @@ def test_a_multirun_that_cannot_start_its_jobs_is_reported_with_its_message(tmp_
     assert "no_such_key" in log
 
 
+@pytest.mark.slow
 def test_the_pool_waits_for_a_job_another_live_process_trains(tmp_path, capsys):
     """A job folder locked by another live process (a second study's multirun): the pool waits
     for it, naming the holder, instead of deleting or retraining the folder under it."""

@@ -41,6 +41,7 @@ def crafted_run(tiny_run, tmp_path):
     return run, marker
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", ["evaluate", "predict", "train-resume"])
 def test_a_crafted_checkpoint_is_refused_by_every_command_before_it_runs(crafted_run, command, tmp_path, cache_dir):
     run, marker = crafted_run
@@ -59,6 +60,7 @@ def test_a_crafted_checkpoint_is_refused_by_every_command_before_it_runs(crafted
     assert "trust_checkpoint=true" in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_trust_checkpoint_loads_a_file_that_needs_more_and_says_so(crafted_run, tmp_path):
     run, marker = crafted_run
     res = run_app([f"ckpt={run / 'checkpoints' / 'best.ckpt'}", "trust_checkpoint=true", f"out_dir={tmp_path / 'out'}",
@@ -67,6 +69,7 @@ def test_trust_checkpoint_loads_a_file_that_needs_more_and_says_so(crafted_run, 
     assert "trust_checkpoint=true: a plain pickle load, which runs any code the file holds" in res.stdout + res.stderr
 
 
+@pytest.mark.slow
 def test_the_study_pool_and_the_library_refuse_a_crafted_checkpoint(crafted_run):
     """What the studies' job pool reads (evaluate_run), and the library's reader: the offending
     global by name, nothing run."""
@@ -82,6 +85,7 @@ def test_the_study_pool_and_the_library_refuse_a_crafted_checkpoint(crafted_run)
     assert not marker.exists()
 
 
+@pytest.mark.slow
 def test_own_checkpoints_load_with_numpy_values_and_plugin_allowed_types(tiny_run, tmp_path):
     """A checkpoint of mtlfw's own loads as data; numpy arrays and scalars (as a plugin's
     ``on_save_checkpoint`` may store) are allowed; a plugin's own type only once it allows it."""
@@ -114,6 +118,7 @@ def test_own_checkpoints_load_with_numpy_values_and_plugin_allowed_types(tiny_ru
         del _EXTRA_GLOBALS[n:]
 
 
+@pytest.mark.slow
 def test_a_state_dict_without_hyper_parameters_is_not_an_mtlfw_checkpoint(tiny_run, tmp_path):
     ck = torch.load(tiny_run / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=True)
     path = tmp_path / "bare.ckpt"
