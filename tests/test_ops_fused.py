@@ -88,7 +88,7 @@ def test_bitmap_strided_map_equals_the_hash_and_the_torch_builders(ks, stride, p
     shape = (20, 64, 64)
     idx = random_sites(5000, shape, 3, torch.Generator().manual_seed(2))
     bitmap = kernel_map.build_conv_map(idx, shape, ks, stride, pad)
-    monkeypatch.setattr(native, "BITMAP_MAX_CELLS", 0)
+    monkeypatch.setattr(native.kernel_map, "BITMAP_MAX_CELLS", 0)
     hashed = kernel_map.build_conv_map(idx, shape, ks, stride, pad)
     monkeypatch.setattr(native, "usable", lambda *t: False)
     pure = kernel_map.build_conv_map(idx, shape, ks, stride, pad)

@@ -23,6 +23,11 @@ from mtlfw.backbones.base import BackboneSpec, Features
 from mtlfw.data.batch import Batch
 from mtlfw.viz import BoxLayer, PointLayer, point_layer
 
+#: the initial bias of a focal-loss classifier's logits (CenterPoint's ``init_bias``): about
+#: -log((1 - p) / p) for a prior p = 0.1 that a cell or point is positive, so that the first steps'
+#: loss is not swamped by the many negatives
+FOCAL_PRIOR_BIAS = -2.19
+
 
 @dataclass(frozen=True)
 class Headline:

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 from mtlfw.backbones.base import Features
 from mtlfw.backbones.bev2d import BEVBackbone2D
 from mtlfw.data.batch import Batch
-from mtlfw.heads.base import zero_loss
+from mtlfw.heads.base import FOCAL_PRIOR_BIAS, zero_loss
 from mtlfw.heads.detection import DEFAULT_SIZES, DetectionHead
 from mtlfw.ops.dense import FoldingSequential
 from mtlfw.registry import HEADS
@@ -116,7 +116,7 @@ class CenterDetectionHead(DetectionHead):
         c = in_channels if bev_backbone is False else self.bev.out_channels
         self.shared = FoldingSequential(nn.Conv2d(c, head_channels, 3, padding=1, bias=False),
                                         nn.BatchNorm2d(head_channels, eps=1e-3), nn.ReLU())
-        self.heatmap = _branch(head_channels, len(self.class_names), head_channels, bias=-2.19)
+        self.heatmap = _branch(head_channels, len(self.class_names), head_channels, bias=FOCAL_PRIOR_BIAS)
         self.regression = _branch(head_channels, 8, head_channels)
         if facing_samples < 2:
             raise ValueError(f"od_center: facing_samples must be >= 2 (points along a box to tell its front), got {facing_samples}")

@@ -14,6 +14,7 @@ from mtlfw import ops
 from mtlfw.backbones.base import Features
 from mtlfw.data.batch import Batch
 from mtlfw.heads.base import (
+    FOCAL_PRIOR_BIAS,
     Export,
     Headline,
     PointHead,
@@ -96,7 +97,7 @@ class ForegroundHead(BinaryPointHead):
         super().__init__(in_channels)
         self.alpha, self.gamma = alpha, gamma
         # start from a low foreground prior, as for focal-loss detectors
-        torch.nn.init.constant_(self.fc.bias, -2.19)
+        torch.nn.init.constant_(self.fc.bias, FOCAL_PRIOR_BIAS)
 
     def loss(self, outputs: Tensor, batch: Batch) -> dict[str, Tensor]:
         logits, y = self._targets(outputs, batch)

@@ -70,8 +70,12 @@ def _use_native(x: Tensor) -> bool:
     return x.dtype in (torch.float32, torch.bfloat16) and native.usable(x)
 
 
+#: the most kernel offsets the AMX kernels take (amx_bf16.c marks a row's neighbours in one 64-bit mask)
+AMX_MAX_OFFSETS = 64
+
+
 def _use_amx(x: Tensor, table: Tensor) -> bool:
-    return x.dtype == torch.bfloat16 and table.shape[1] <= 64 and native.usable_bf16(x)
+    return x.dtype == torch.bfloat16 and table.shape[1] <= AMX_MAX_OFFSETS and native.usable_bf16(x)
 
 
 _said_slow_bf16 = False
@@ -80,8 +84,8 @@ _said_slow_bf16 = False
 def _why_not_amx(table: Tensor) -> str:
     if native.get_lib() is None:
         return f"no native kernels ({native.build_error() or 'disabled by MTLFW_NATIVE=0'})"
-    if table.shape[1] > 64:
-        return f"kernels of {table.shape[1]} offsets (the AMX kernels take up to 64)"
+    if table.shape[1] > AMX_MAX_OFFSETS:
+        return f"kernels of {table.shape[1]} offsets (the AMX kernels take up to {AMX_MAX_OFFSETS})"
     return "this CPU has no AMX bf16 units (or the OS refused them)"
 
 

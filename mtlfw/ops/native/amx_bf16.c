@@ -19,6 +19,7 @@
  * [KCp/32][COp/16][16][16][2]: one contiguous 1 KiB B tile per (chunk, column tile), rows of
  * the tile holding pairs of reduction elements (the VNNI layout AMX expects).
  */
+#include "mtlfw_native.h"
 #include "parallel.h"
 #include <stdint.h>
 #include <stdlib.h>
@@ -266,7 +267,7 @@ static void *fwd_thread(void *p) {
 
 #define MAX_THREADS 256
 
-int mtlfw_threads_used(int nthreads, int64_t n_rows);  /* gather_gemm.c: the same rule as the fp32 kernels */
+/* mtlfw_threads_used (gather_gemm.c, declared in mtlfw_native.h): the same thread rule as the fp32 kernels */
 
 /* Returns 0, or -1 when AMX is unusable, k > 64 or memory ran out (the caller falls back). */
 int mtlfw_gather_gemm_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out, int64_t k,

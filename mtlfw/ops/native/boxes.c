@@ -6,6 +6,7 @@
  * operation (float32, no fused multiply-adds), so both give the same answer bit for bit. The
  * cosines, sines and half sizes come from the caller (torch's own), for the same reason. One
  * thread: it runs in data-loader workers. */
+#include "mtlfw_native.h"
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>

@@ -9,6 +9,7 @@
  * vector registers; rows are split over threads. Results equal the pure-PyTorch path
  * up to float summation order.
  */
+#include "mtlfw_native.h"
 #include "parallel.h"
 #include <stdint.h>
 #include <stdlib.h>

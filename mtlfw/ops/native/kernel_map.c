@@ -4,6 +4,7 @@
  * (batch, D, H, W) grid. Table layouts match mtlfw/ops/kernel_map.py: offsets in row-major
  * (dz, dy, dx) order, "none" written as the caller's sentinel.
  */
+#include "mtlfw_native.h"
 #include "parallel.h"
 #include <math.h>
 #include <stdint.h>
@@ -201,8 +202,6 @@ int64_t mtlfw_conv_table(const int32_t *coords, int64_t n, const int64_t *in_sha
     hmap_free(&h);
     return m;
 }
-
-void mtlfw_conv_fill(const int64_t *table_t, int64_t n, int64_t K, int64_t m, int64_t *table, int nthreads);
 
 /* After mtlfw_conv_table and sorting its keys: rank[id] = position of output id in key
  * order. Rewrites table_t in place (ids -> ranks, -1 -> m) and fills table (m, K) with the

@@ -1,0 +1,69 @@
+"""Wrappers of amx_bf16.c: the bf16 sparse-convolution kernels on the AMX tile units (bf16
+products, fp32 sums), and the weight layout they read."""
+
+from __future__ import annotations
+
+import torch
+
+from mtlfw.ops.native.build import _bias_arg, _ptr, amx_available, get_lib
+
+
+def usable_bf16(*tensors: torch.Tensor) -> bool:
+    """True when the AMX bf16 kernels can serve these (CPU) tensors."""
+    return all(t.device.type == "cpu" for t in tensors) and amx_available()
+
+
+def _round_up(v: int, m: int) -> int:
+    return (v + m - 1) // m * m
+
+
+def pack_weight_bf16(w3: torch.Tensor) -> tuple[torch.Tensor, int, int]:
+    """(K, C_in, C_out) -> the AMX B-tile layout of the (K*C_in, C_out) matrix, zero-padded to
+    (KCp, COp) (multiples of 32 and 16): [KCp/32][COp/16][16][16][2] bf16; returns it, KCp, COp."""
+    k, cin, cout = w3.shape
+    kcp, cop = _round_up(k * cin, 32), _round_up(cout, 16)
+    w2 = w3.detach().reshape(k * cin, cout).to(torch.bfloat16)
+    if (kcp, cop) != (k * cin, cout):
+        w2 = torch.nn.functional.pad(w2, (0, cop - cout, 0, kcp - k * cin))
+    packed = w2.view(kcp // 32, 16, 2, cop // 16, 16).permute(0, 3, 1, 4, 2).contiguous()
+    return packed, kcp, cop
+
+
+def gather_gemm_bf16(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, out_dtype=torch.bfloat16,
+                     bias: torch.Tensor | None = None, relu: bool = False, packed=None) -> torch.Tensor:
+    """bf16 ``gather_gemm`` on AMX with fp32 accumulation: x (N_in, C_in) bf16, table (N_out, K)
+    i64, w3 (K, C_in, C_out) any float dtype (rounded to bf16); out bf16 or fp32."""
+    lib = get_lib()
+    assert lib is not None
+    x = x.to(torch.bfloat16).contiguous()
+    table = table.contiguous()
+    packed, kcp, cop = packed if packed is not None else pack_weight_bf16(w3)  # packed: pack_weight_bf16(w3), reused
+    n_out, k = table.shape
+    cout = w3.shape[2]
+    out = torch.empty(n_out, cout, dtype=out_dtype)
+    _keep, bp = _bias_arg(bias, cout)  # _keep holds the buffer bp points into
+    rc = lib.mtlfw_gather_gemm_bf16(_ptr(x), x.shape[0], x.shape[1], _ptr(table), n_out, k, _ptr(packed), cout, kcp, cop,
+                                    _ptr(out), int(out_dtype == torch.float32), bp, int(relu), torch.get_num_threads())
+    if rc != 0:
+        raise RuntimeError("mtlfw AMX bf16 gather-GEMM failed (tile state refused or out of memory)")
+    return out
+
+
+def gather_wgrad_bf16(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """gw[k] = sum_j x[table[j, k]]^T g[j] on AMX (bf16 products, fp32 sums); returns (K, C_in, C_out) fp32."""
+    lib = get_lib()
+    assert lib is not None
+    x = x.to(torch.bfloat16).contiguous()
+    g = g.to(torch.bfloat16).contiguous()
+    table = table.contiguous()
+    n_out, k = table.shape
+    cin, cout = x.shape[1], g.shape[1]
+    kcp, cop = _round_up(k * cin, 32), _round_up(cout, 16)
+    nt = lib.mtlfw_threads_used(torch.get_num_threads(), n_out)
+    bufs = torch.zeros(nt, cop, kcp)  # transposed: (C_out, K*C_in) per thread
+    rc = lib.mtlfw_gather_wgrad_bf16(_ptr(x), x.shape[0], cin, _ptr(table), n_out, k, _ptr(g), cout, kcp, cop, _ptr(bufs),
+                                     torch.get_num_threads())
+    if rc != 0:
+        raise RuntimeError("mtlfw AMX bf16 weight gradient failed (tile state refused or out of memory)")
+    gw = bufs.sum(0) if nt > 1 else bufs[0]
+    return gw[:cout, : k * cin].t().reshape(k, cin, cout)

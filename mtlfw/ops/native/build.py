@@ -1,0 +1,193 @@
+"""Building the native library: the compiler, its flags, the cache of built libraries, and the
+signatures of the C functions Python calls (``mtlfw_native.h`` declares the same ones).
+
+The library is compiled from the kernel files (plain C with OpenMP, or pthreads where the
+compiler has no OpenMP; no Python or torch headers, so it builds in a few seconds) into a cache
+folder (``$MTLFW_CACHE_DIR/native`` or ``~/.cache/mtlfw/native``), keyed by the sources, flags
+and CPU, and loaded through ctypes, which releases the GIL. When no compiler is found, the build
+fails, or ``MTLFW_NATIVE=0`` is set, :func:`get_lib` returns None and the PyTorch path runs.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger("mtlfw.ops.native")
+
+_SRCS = [Path(__file__).with_name(n) for n in ("gather_gemm.c", "kernel_map.c", "amx_bf16.c", "boxes.c")]
+_HEADERS = [Path(__file__).with_name(n) for n in ("mtlfw_native.h", "parallel.h", "amx_emulate.h")]
+_FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-pthread"]
+# the kernels' threads are OpenMP's, the team torch's CPU ops use (see parallel.h); a compiler
+# without OpenMP builds the pthreads version instead
+_OPENMP = ["-fopenmp"]
+if platform.machine().lower() in ("x86_64", "amd64"):
+    # GCC defaults to 256-bit vectors on AVX-512 parts; the kernels are FMA-bound, so ask for 512
+    _FLAGS.insert(2, "-mprefer-vector-width=512")
+
+i64, c_int, p = ctypes.c_int64, ctypes.c_int, ctypes.c_void_p
+
+#: each C function Python calls: (argument types, return type), as mtlfw_native.h declares it
+SIGNATURES = {
+    "mtlfw_gather_gemm": ([p, i64, p, p, p, i64, i64, p, i64, p, p, c_int, c_int], None),
+    "mtlfw_gather_wgrad": ([p, i64, p, p, p, i64, i64, p, i64, p, c_int], None),
+    "mtlfw_tile_rows": ([], c_int),
+    "mtlfw_plan_count": ([p, i64, i64, i64, p, c_int], i64),
+    "mtlfw_plan_fill": ([p, i64, i64, i64, p, p, p, c_int], c_int),
+    "mtlfw_threads_used": ([c_int, i64], c_int),
+    "mtlfw_openmp": ([], c_int),
+    "mtlfw_amx_available": ([], c_int),
+    "mtlfw_amx_emulated": ([], c_int),
+    "mtlfw_gather_gemm_bf16": ([p, i64, i64, p, i64, i64, p, i64, i64, i64, p, c_int, p, c_int, c_int], c_int),
+    "mtlfw_gather_wgrad_bf16": ([p, i64, i64, p, i64, i64, p, i64, i64, i64, p, c_int], c_int),
+    "mtlfw_conv_table_bitmap": ([p, i64, i64, p, p, p, p, p, p, c_int], i64),
+    "mtlfw_conv_fill": ([p, i64, i64, i64, p, c_int], None),
+    "mtlfw_keys_to_coords": ([p, i64, i64, i64, i64, p], None),
+    "mtlfw_voxelize": ([p, i64, i64, p, p, p, p, i64, i64, i64, p, p, p, p], i64),
+    "mtlfw_subm_table": ([p, i64, p, p, p, p, c_int], c_int),
+    "mtlfw_conv_table": ([p, i64, p, p, p, p, p, p, p], i64),
+    "mtlfw_conv_finish": ([p, i64, i64, p, i64, p], None),
+    "mtlfw_points_in_boxes": ([p, i64, i64, p, p, p, p, p, i64, p], c_int),
+}
+
+_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+_tried = False
+_error: str | None = None
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("MTLFW_CACHE_DIR", Path.home() / ".cache" / "mtlfw")) / "native"
+
+
+def _cpu_id() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("model name", "flags")):
+                    return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def compiler() -> str | None:
+    """The C compiler the kernels are built with: ``$CC``, else cc, gcc or clang on the PATH."""
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+
+
+def _flags() -> list[str]:
+    """The compiler flags; ``MTLFW_AMX_EMULATE=1`` adds the software model of the AMX tile
+    instructions (amx_emulate.h): the AMX kernels then run, very slowly, on a CPU without AMX,
+    which is how the tests check them there. Not for real work."""
+    return _FLAGS + (["-DMTLFW_AMX_EMULATE"] if os.environ.get("MTLFW_AMX_EMULATE", "0") == "1" else [])
+
+
+def _build() -> ctypes.CDLL:
+    cc = compiler()
+    if cc is None:
+        raise RuntimeError("no C compiler found (set CC)")
+    flags = _flags()
+    src = b"".join(p.read_bytes() for p in _SRCS + _HEADERS)
+    tag = hashlib.sha256(src + " ".join(flags + _OPENMP).encode() + platform.machine().encode()
+                         + _cpu_id().encode()).hexdigest()[:16]
+    out = _cache_dir() / f"mtlfw_native_{tag}.so"
+    if not out.exists():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
+            tmp_so = Path(tmp) / out.name
+            for extra in (_OPENMP, []):
+                res = subprocess.run([cc, *flags, *extra, *map(str, _SRCS), "-o", str(tmp_so)], check=False,
+                                     capture_output=True, text=True)
+                if res.returncode == 0:
+                    break
+                if extra:
+                    log.info("mtlfw native kernels: %s has no OpenMP (%s); building them on pthreads", cc,
+                             res.stderr.strip()[:300])
+            if res.returncode != 0:
+                raise RuntimeError(f"{cc} failed: {res.stderr.strip()[:2000]}")
+            os.replace(tmp_so, out)  # atomic: concurrent builders agree
+    lib = ctypes.CDLL(str(out))
+    for name, (args, res) in SIGNATURES.items():
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = args, res
+    if lib.mtlfw_amx_emulated():
+        log.warning("mtlfw native kernels built with MTLFW_AMX_EMULATE=1: the AMX bf16 kernels run on a software "
+                    "model of the tile instructions (for testing them on a CPU without AMX; orders of magnitude slower)")
+    return lib
+
+
+def get_lib() -> ctypes.CDLL | None:
+    """The compiled library, or None when native kernels are disabled or unavailable."""
+    global _lib, _tried, _error
+    if os.environ.get("MTLFW_NATIVE", "1") == "0":
+        return None
+    if _tried:
+        return _lib
+    with _lock:
+        if not _tried:
+            try:
+                _lib = _build()
+            except Exception as e:  # noqa: BLE001 - optional speed-up, fall back to torch
+                _error = str(e)
+                log.warning("mtlfw native CPU kernels unavailable, using the PyTorch path: %s", e)
+            _tried = True
+    return _lib
+
+
+def available() -> bool:
+    return get_lib() is not None
+
+
+def build_error() -> str | None:
+    get_lib()
+    return _error
+
+
+def usable(*tensors: torch.Tensor) -> bool:
+    """True when the native kernel can serve these tensors (CPU float32 / int64)."""
+    if not all(t.device.type == "cpu" for t in tensors):
+        return False
+    return get_lib() is not None
+
+
+def threading_backend() -> str | None:
+    """How the kernels run on several threads: "openmp" (in the OpenMP team torch's CPU ops use),
+    "pthreads" (threads of their own: the compiler had no OpenMP), or None without the library."""
+    lib = get_lib()
+    return None if lib is None else "openmp" if lib.mtlfw_openmp() else "pthreads"
+
+
+def amx_available() -> bool:
+    """True when the library was built with AMX and the kernel grants this process the tile state."""
+    lib = get_lib()
+    return lib is not None and bool(lib.mtlfw_amx_available())
+
+
+def amx_emulated() -> bool:
+    """True when the AMX kernels run on the software model of the tile instructions (``MTLFW_AMX_EMULATE=1``)."""
+    lib = get_lib()
+    return lib is not None and bool(lib.mtlfw_amx_emulated())
+
+
+def _ptr(t: torch.Tensor) -> int:
+    return t.data_ptr()
+
+
+def _bias_arg(bias: torch.Tensor | None, cout: int):
+    if bias is None:
+        return None, None
+    b = bias.detach().float().contiguous()
+    if b.shape != (cout,):
+        raise ValueError(f"bias of shape {tuple(b.shape)} for {cout} output channels")
+    return b, _ptr(b)

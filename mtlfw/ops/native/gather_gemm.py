@@ -1,0 +1,89 @@
+"""Wrappers of gather_gemm.c: the fp32 sparse-convolution kernels (gather-GEMM and weight
+gradient) and the plans they read a kernel map through."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from mtlfw.ops.native.build import _bias_arg, _ptr, get_lib
+
+
+class Plan(NamedTuple):
+    """A gather table as the fp32 kernels read it (:func:`plan`): its pairs grouped by tile of
+    output rows and kernel offset. ``offs`` (tiles * K + 1) int64 bounds each group, ``rows``
+    uint8 the output row within its tile, ``idx`` int32 the input row: 5 bytes a valid pair,
+    where the table holds 8 for every (row, offset), valid or not (on the paper config's
+    first 3x3x3 map, 5.7 pairs a row: 28 bytes a row against 216)."""
+
+    offs: torch.Tensor
+    rows: torch.Tensor
+    idx: torch.Tensor
+    n_out: int
+    k: int
+    n_in: int
+
+
+def plan(table: torch.Tensor, n_in: int) -> Plan:
+    """The plan of a (N_out, K) int64 gather table whose entries >= ``n_in`` mean none. Built in
+    two threaded passes over the table (about 1 ms for a 30k-row 3x3x3 map on 2 threads); a kernel map
+    keeps its plans, so every convolution through the map reads the pairs without rescanning
+    the table."""
+    lib = get_lib()
+    assert lib is not None
+    table = table.contiguous()
+    n_out, k = table.shape
+    if n_in >= 2**31:
+        raise ValueError(f"native kernels take fewer than 2^31 input rows, got a table over {n_in}")
+    tiles = -(-n_out // lib.mtlfw_tile_rows())
+    offs = torch.zeros(tiles * k + 1, dtype=torch.long)
+    nt = torch.get_num_threads()
+    pairs = lib.mtlfw_plan_count(_ptr(table), n_out, k, n_in, _ptr(offs), nt)
+    rows = torch.empty(max(pairs, 1), dtype=torch.uint8)
+    idx = torch.empty(max(pairs, 1), dtype=torch.int32)
+    if lib.mtlfw_plan_fill(_ptr(table), n_out, k, n_in, _ptr(offs), _ptr(rows), _ptr(idx), nt) != 0:
+        raise MemoryError(f"mtlfw native plan: allocation failed for a table of shape {tuple(table.shape)}")
+    return Plan(offs, rows, idx, n_out, k, n_in)
+
+
+def _plan_for(table: torch.Tensor, n_in: int, p: Plan | None) -> Plan:
+    if p is None:
+        return plan(table, n_in)
+    if (p.n_out, p.k, p.n_in) != (*table.shape, n_in):
+        raise ValueError(f"plan of a ({p.n_out}, {p.k}) table over {p.n_in} inputs used for a table of shape "
+                         f"{tuple(table.shape)} over {n_in} inputs")
+    return p
+
+
+def gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, bias: torch.Tensor | None = None,
+                relu: bool = False, plan: Plan | None = None) -> torch.Tensor:
+    """out[j] = sum_k x[table[j, k]] @ w3[k] (+ bias, then ReLU when asked: the epilogue of a folded
+    eval-mode BatchNorm + ReLU); x (N_in, C_in) f32, table (N_out, K) i64, w3 (K, C_in, C_out).
+    ``plan``: the table's :func:`plan` (built here when not given)."""
+    lib = get_lib()
+    assert lib is not None
+    x = x.contiguous()
+    w3 = w3.contiguous()
+    n_out, k = table.shape
+    p = _plan_for(table, x.shape[0], plan)
+    out = x.new_empty(n_out, w3.shape[2])
+    _keep, bp = _bias_arg(bias, w3.shape[2])  # _keep holds the buffer bp points into
+    lib.mtlfw_gather_gemm(_ptr(x), x.shape[1], _ptr(p.offs), _ptr(p.rows), _ptr(p.idx), n_out, k, _ptr(w3),
+                          w3.shape[2], _ptr(out), bp, int(relu), torch.get_num_threads())
+    return out
+
+
+def gather_wgrad(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor, plan: Plan | None = None) -> torch.Tensor:
+    """gw[k] = sum_j x[table[j, k]]^T g[j]; returns (K, C_in, C_out). ``plan``: as in :func:`gather_gemm`."""
+    lib = get_lib()
+    assert lib is not None
+    x = x.contiguous()
+    g = g.contiguous()
+    n_out, k = table.shape
+    p = _plan_for(table, x.shape[0], plan)
+    nt = lib.mtlfw_threads_used(torch.get_num_threads(), n_out)
+    bufs = x.new_zeros(nt, k, x.shape[1], g.shape[1])
+    lib.mtlfw_gather_wgrad(_ptr(x), x.shape[1], _ptr(p.offs), _ptr(p.rows), _ptr(p.idx), n_out, k, _ptr(g),
+                           g.shape[1], _ptr(bufs), torch.get_num_threads())
+    return bufs.sum(0) if nt > 1 else bufs[0]

@@ -1,0 +1,104 @@
+"""Wrappers of kernel_map.c: submanifold and strided kernel maps, key -> coordinate decoding and
+the voxelizer, each equal to its PyTorch path bit for bit."""
+
+from __future__ import annotations
+
+import torch
+
+from mtlfw.ops.native.build import _ptr, get_lib
+
+
+def _i64(vals) -> torch.Tensor:
+    return torch.tensor(list(vals), dtype=torch.long)
+
+
+def subm_table(indices: torch.Tensor, spatial_shape, kernel_size) -> torch.Tensor:
+    """(N, K) int64 submanifold gather table (see mtlfw.ops.kernel_map), N = none."""
+    lib = get_lib()
+    assert lib is not None
+    coords = indices.to(torch.int32).contiguous()
+    n = coords.shape[0]
+    k = kernel_size[0] * kernel_size[1] * kernel_size[2]
+    table = torch.empty(n, k, dtype=torch.long)
+    shape, ks = _i64(spatial_shape), _i64(kernel_size)
+    rc = lib.mtlfw_subm_table(_ptr(coords), n, _ptr(shape), _ptr(ks), _ptr(table), None, torch.get_num_threads())
+    if rc == -2:
+        raise ValueError(f"submanifold kernel {tuple(kernel_size)} has more than 343 offsets")
+    if rc != 0:
+        raise MemoryError(f"mtlfw native subm_table: allocation failed for {n} sites")
+    return table
+
+
+#: largest output grid (cells, all frames) for the bitmap strided-map builder: 2^33 bits = 1 GiB
+BITMAP_MAX_CELLS = 1 << 33
+
+
+def keys_to_coords(keys: torch.Tensor, spatial_shape) -> torch.Tensor:
+    """(M, 4) int32 (batch, z, y, x) of non-negative int64 row-major keys on ``spatial_shape``
+    (D, H, W): :func:`mtlfw.ops.sparse_tensor.keys_to_indices` in one pass instead of seven."""
+    lib = get_lib()
+    assert lib is not None
+    keys = keys.contiguous()
+    out = torch.empty(keys.shape[0], 4, dtype=torch.int32)
+    d, h, w = (int(v) for v in spatial_shape)
+    lib.mtlfw_keys_to_coords(_ptr(keys), keys.shape[0], d, h, w, _ptr(out))
+    return out
+
+
+def voxelize(points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int, point_cloud_range, voxel_size, grid_size,
+             max_points_per_voxel: int | None, max_voxels: int | None):
+    """The native form of :class:`mtlfw.ops.Voxelizer`'s rule for float32 CPU points (N, C) with
+    int64 ``batch_idx``: (features (V, C), keys (V,) sorted, counts (V,) int32, point2voxel (N,)),
+    equal to the torch path's bit for bit (one pass with a hash table, no sort of the points)."""
+    lib = get_lib()
+    assert lib is not None
+    pts = points.contiguous()
+    bidx = batch_idx.contiguous()
+    n, c = pts.shape
+    lo = torch.tensor(point_cloud_range[:3], dtype=torch.float32)
+    vs = torch.tensor(voxel_size, dtype=torch.float32)
+    grid = _i64(grid_size)  # held here: the call reads it through a raw pointer
+    keys = torch.empty(max(n, 1), dtype=torch.long)
+    feats = torch.empty(max(n, 1), c, dtype=torch.float32)
+    counts = torch.empty(max(n, 1), dtype=torch.int32)
+    p2v = torch.empty(n, dtype=torch.long)
+    m = lib.mtlfw_voxelize(_ptr(pts), n, c, _ptr(bidx), _ptr(lo), _ptr(vs), _ptr(grid), batch_size,
+                           max_points_per_voxel or 0, max_voxels or 0, _ptr(keys), _ptr(feats), _ptr(counts), _ptr(p2v))
+    if m < 0:
+        raise MemoryError(f"mtlfw native voxelize: allocation failed for {n} points")
+    return feats[:m].clone(), keys[:m].clone(), counts[:m].clone(), p2v
+
+
+def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, stride, padding):
+    """Strided-conv tables: (table (M, K), table_t (N, K), sorted output keys (M,)), with
+    outputs numbered in key order. Built with a bitmap over the output grid (outputs ranked
+    by popcount, no sort) where the grid fits :data:`BITMAP_MAX_CELLS`, else with a hash table
+    and a sort."""
+    lib = get_lib()
+    assert lib is not None
+    coords = indices.to(torch.int32).contiguous()
+    n = coords.shape[0]
+    k = kernel_size[0] * kernel_size[1] * kernel_size[2]
+    table_t = torch.empty(n, k, dtype=torch.long)
+    keys = torch.empty(max(n * k, 1), dtype=torch.long)
+    batch = int(coords[:, 0].max()) + 1 if n else 1
+    cells = batch * out_shape[0] * out_shape[1] * out_shape[2]
+    if cells <= BITMAP_MAX_CELLS:
+        args = [_i64(out_shape), _i64(kernel_size), _i64(stride), _i64(padding)]
+        m = lib.mtlfw_conv_table_bitmap(_ptr(coords), n, batch, *(_ptr(a) for a in args), _ptr(table_t), _ptr(keys),
+                                         torch.get_num_threads())
+        if m >= 0:
+            table = torch.empty(m, k, dtype=torch.long)
+            lib.mtlfw_conv_fill(_ptr(table_t), n, k, m, _ptr(table), torch.get_num_threads())
+            return table, table_t, keys[:m].clone()
+    args = [_i64(spatial_shape), _i64(out_shape), _i64(kernel_size), _i64(stride), _i64(padding)]
+    m = lib.mtlfw_conv_table(_ptr(coords), n, *(_ptr(a) for a in args), _ptr(table_t), _ptr(keys))
+    if m < 0:
+        raise MemoryError(f"mtlfw native conv_table: allocation failed for {n} sites")
+    keys = keys[:m]
+    sorted_keys, order = torch.sort(keys)
+    rank = torch.empty_like(order)
+    rank[order] = torch.arange(m)
+    table = torch.empty(m, k, dtype=torch.long)
+    lib.mtlfw_conv_finish(_ptr(table_t), n, k, _ptr(rank), m, _ptr(table))
+    return table, table_t, sorted_keys
