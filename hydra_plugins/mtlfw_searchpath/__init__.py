@@ -21,7 +21,10 @@ class MtlfwPluginSearchPath(SearchPathPlugin):
     def manipulate_search_path(self, search_path: ConfigSearchPath) -> None:
         if not any(e.path in MTLFW_CONF for e in search_path.get_path()):
             return  # not an mtlfw app
-        from mtlfw.registry.plugins import entry_point_modules, listed_plugins, plugin_conf_dirs
+        try:
+            from mtlfw.registry.plugins import entry_point_modules, listed_plugins, plugin_conf_dirs
+        except ImportError:  # another mtlfw than this plugin's (a checkout ahead on sys.path): leave it be
+            return
 
         modules = entry_point_modules() + listed_plugins(sys.argv[1:])
         for conf in plugin_conf_dirs(dict.fromkeys(modules)):
