@@ -17,6 +17,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from mtlfw.files import pid_alive
+
 log = logging.getLogger("mtlfw.run_lock")
 
 LOCK_NAME = ".mtlfw.lock"
@@ -73,12 +75,8 @@ def holder_alive(rec: dict[str, Any]) -> bool:
         return False
     if rec.get("host") != socket.gethostname():
         return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+    if not pid_alive(pid):
         return False
-    except PermissionError:  # another user's live process
-        return True
     ticks = rec.get("start_ticks")
     return ticks is None or _start_ticks(pid) in (None, ticks)
 

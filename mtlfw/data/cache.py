@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from mtlfw.data.frame import DEFAULT_CLASSES, Frame
+from mtlfw.files import pid_alive
 
 LOAD_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile)
 
@@ -74,16 +75,6 @@ def _move_aside(path: Path) -> None:
                 "a folder" if aside.is_dir() else "not a regular file", aside.name)
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's live process
-        return True
-    return True
-
-
 def remove_stale_temporaries(folder: Path) -> None:
     """Remove ``*.<pid>.tmp.npz`` files whose writer process no longer runs (a killed writer)."""
     for tmp in folder.glob("*.tmp.npz"):
@@ -92,7 +83,7 @@ def remove_stale_temporaries(folder: Path) -> None:
             pid = int(parts[-3])
         except (IndexError, ValueError):
             continue
-        if pid != os.getpid() and not _pid_alive(pid):
+        if pid != os.getpid() and not pid_alive(pid):
             tmp.unlink(missing_ok=True)
 
 
