@@ -68,6 +68,7 @@ class MultiTaskLitModule(L.LightningModule):
         self.train_seconds = 0.0
         self._epoch_t0 = time.perf_counter()  # the running epoch's start
         self._voxels_seen = 0  # voxels of the running epoch's batches (on this rank)
+        self._val_seen: set[str] = set()  # the tasks whose labels this validation epoch has met
 
     def use_exact_metrics(self, exact: bool = True) -> None:
         """Rebuild the validation metrics (``exact``: AP from every score, for evaluation)."""
@@ -190,10 +191,25 @@ class MultiTaskLitModule(L.LightningModule):
         for t, out in outputs.items():
             if self.model.heads[t].has_labels(batch):
                 self.model.heads[t].update_metrics(self.val_metrics[t], out, batch)
+                self._val_seen.add(t)
+
+    def _tasks_seen(self) -> set[str]:
+        """The tasks whose labels some validation batch had, on any rank (all ranks agree, so
+        that they compute, and synchronise, the same metrics)."""
+        tasks = list(self.val_metrics)
+        flags = torch.tensor([float(t in self._val_seen) for t in tasks], device=self.device)
+        if self.trainer.world_size > 1:
+            flags = self.trainer.strategy.reduce(flags, reduce_op="sum")
+        self._val_seen = set()
+        return {t for t, f in zip(tasks, flags.tolist(), strict=True) if f > 0}
 
     def on_validation_epoch_end(self) -> None:
         scores, flat, per_task = [], {}, {}
+        seen = self._tasks_seen()
         for t, coll in self.val_metrics.items():
+            if t not in seen:  # no validation frame has this task's labels (KITTI has no GH): not scored
+                coll.reset()
+                continue
             try:
                 vals = {k: float(v) for k, v in coll.compute().items()}
             except (RuntimeError, ValueError):  # no labelled point seen for this task

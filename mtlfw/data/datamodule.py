@@ -223,3 +223,31 @@ def av2_datamodule(root: str | None = None, train_split: str | None = "val", val
                                           "data.val_frames limit them",
                            test_set=limit(AV2Dataset(root, test_split, class_map, cache_dir), test_frames) if test_split else None,
                            **kwargs)
+
+
+@DATASETS.register("kitti")
+def kitti_datamodule(root: str | None = None, train_split: str = "train", val_split: str = "val",
+                     class_map: dict | None = None, train_frames: int | None = None, val_frames: int | None = None,
+                     cache_dir: str | None = "default", sensor_height: float = 1.73, test_split: str | None = None,
+                     test_frames: int | None = None, **kwargs) -> FrameDataModule:
+    """KITTI 3D object detection under ``root`` (``training/{velodyne,label_2,calib}``, optional
+    ``ImageSets/``): :class:`mtlfw.data.kitti.KITTIDataset` per split; ``train_frames`` /
+    ``val_frames`` keep the first that many (None: all); ``sensor_height`` raises the velodyne
+    frame onto the road (metres)."""
+    from torch.utils.data import Subset
+
+    from mtlfw.data.kitti import KITTIDataset
+
+    if root in (None, "", "???"):
+        raise ValueError("data=kitti needs the folder of your KITTI object data (training/velodyne, training/label_2, "
+                         "training/calib): data.root=/path/to/kitti, or set MTLFW_KITTI_ROOT")
+
+    def make(split, n):
+        ds = KITTIDataset(root, split, class_map, sensor_height, cache_dir)
+        return ds if n is None or n >= len(ds) else Subset(ds, range(n))
+
+    return FrameDataModule(make(train_split, train_frames), make(val_split, val_frames), name=f"KITTI at {root}",
+                           frames_setting="data.train_split / data.val_split name the splits (ImageSets/<split>.txt; "
+                                          "without it every fifth frame is val), data.train_frames / data.val_frames "
+                                          "limit them",
+                           test_set=make(test_split, test_frames) if test_split else None, **kwargs)
