@@ -251,3 +251,28 @@ def kitti_datamodule(root: str | None = None, train_split: str = "train", val_sp
                                           "without it every fifth frame is val), data.train_frames / data.val_frames "
                                           "limit them",
                            test_set=make(test_split, test_frames) if test_split else None, **kwargs)
+
+
+@DATASETS.register("semantickitti")
+def semantickitti_datamodule(root: str | None = None, train_split="train", val_split="val", train_frames: int | None = None,
+                             val_frames: int | None = None, cache_dir: str | None = "default", sensor_height: float = 1.73,
+                             test_split=None, test_frames: int | None = None, **kwargs) -> FrameDataModule:
+    """SemanticKITTI under ``root`` (``sequences/<NN>/{velodyne,labels}``):
+    :class:`mtlfw.data.semantickitti.SemanticKITTIDataset` per split (a split name or a list of
+    sequences); ``train_frames`` / ``val_frames`` keep the first that many (None: all)."""
+    from torch.utils.data import Subset
+
+    from mtlfw.data.semantickitti import SemanticKITTIDataset
+
+    if root in (None, "", "???"):
+        raise ValueError("data=semantickitti needs the folder holding sequences/<NN>/velodyne and labels: "
+                         "data.root=/path/to/semantickitti, or set MTLFW_SEMANTICKITTI_ROOT")
+
+    def make(split, n):
+        ds = SemanticKITTIDataset(root, split, sensor_height, cache_dir)
+        return ds if n is None or n >= len(ds) else Subset(ds, range(n))
+
+    return FrameDataModule(make(train_split, train_frames), make(val_split, val_frames), name=f"SemanticKITTI at {root}",
+                           frames_setting="data.train_split / data.val_split: train, val, test or a list of sequences; "
+                                          "data.train_frames / data.val_frames limit them",
+                           test_set=make(test_split, test_frames) if test_split else None, **kwargs)
