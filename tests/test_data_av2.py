@@ -181,3 +181,23 @@ def test_data_av2_without_a_root_says_how_to_give_one(monkeypatch):
         cfg = compose("train", overrides=["+task=fg", "data=av2"])
     with pytest.raises(ValueError, match="data=av2 needs the folder of your Argoverse 2 sensor logs.*data.root=.*MTLFW_AV2_ROOT"):
         build_datamodule(cfg)
+
+
+def test_intensity_is_on_one_scale_for_every_reader(ds):
+    """Argoverse 2's 0-255 intensity, KITTI's and SemanticKITTI's reflectance and the synthetic
+    world's all on [0, 1], so that one model config fits every data set."""
+    from mtlfw.data.synthetic import generate_frame
+
+    av2 = ds[0].points[:, 3]
+    assert 0.0 <= av2.min() and av2.max() <= 1.0 and av2.max() > 0.2
+    assert np.allclose(av2 * 255, np.round(av2 * 255), atol=1e-3)  # the stored 0-255 values, scaled
+    synthetic = generate_frame(3, beams=32).points[:, 3]
+    assert 0.0 <= synthetic.min() and synthetic.max() <= 1.0
+    from conftest import REPO
+
+    kitti = REPO.parent / "shared" / "data" / "kitti" / "training" / "velodyne" / "004139.bin"
+    if kitti.is_file():
+        from mtlfw.data.kitti import read_scan
+
+        k = read_scan(kitti)[:, 3]
+        assert 0.0 <= k.min() and k.max() <= 1.0

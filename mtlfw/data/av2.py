@@ -17,7 +17,7 @@ from mtlfw.data.geometry import PolygonGrid, quat_to_matrix, quat_to_yaw
 from mtlfw.geometry.boxes import box_local_coords, points_in_boxes
 
 #: the version of the label derivation; cached frames of another version are derived again
-LABEL_VERSION = 1
+LABEL_VERSION = 2  # 2: intensity on [0, 1]
 
 
 def read_feather(path: str | Path, columns: list[str] | None = None, optional: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
@@ -40,11 +40,17 @@ def read_feather(path: str | Path, columns: list[str] | None = None, optional: t
     return {c: table.column(c).to_numpy() for c in (columns or names) if c in names}
 
 
+#: Argoverse 2 stores intensity as 0-255; mtlfw's scale, which KITTI's reflectance has, is [0, 1]
+INTENSITY_SCALE = 1.0 / 255.0
+
+
 def read_lidar_sweep(path: str | Path, attributes: bool = False):
-    """(N, 4) float32 x, y, z, intensity of one sweep, in the ego-vehicle frame; with
-    ``attributes``, also ``{"ring": laser_number}`` per point (when the sweep has it)."""
+    """(N, 4) float32 x, y, z, intensity of one sweep, in the ego-vehicle frame, intensity on
+    mtlfw's [0, 1] scale; with ``attributes``, also ``{"ring": laser_number}`` per point (when
+    the sweep has it)."""
     cols = read_feather(path, ["x", "y", "z", "intensity"] + (["laser_number"] if attributes else []), optional=("laser_number",))
     points = np.stack([cols["x"], cols["y"], cols["z"], cols["intensity"]], axis=1).astype(np.float32)
+    points[:, 3] *= np.float32(INTENSITY_SCALE)
     if not attributes:
         return points
     extra = {"ring": cols["laser_number"].astype(np.int16)} if "laser_number" in cols else {}
