@@ -175,3 +175,17 @@ def test_training_on_kitti_learns_fg_and_skips_the_tasks_kitti_lacks(root, tmp_p
     assert m["val/fg/ap"] > 2 * m["val/fg/positive_rate"], m
     assert np.isfinite(m["val/ip/rmse_all"])
     assert not [k for k in m if k.startswith("val/gh/")]
+
+
+def test_show_draws_a_kitti_and_a_semantickitti_frame_with_their_labels(root, tmp_path, capsys):
+    from PIL import Image
+
+    from mtlfw.apps.show import main
+
+    sk = REPO.parent / "shared" / "data" / "semantickitti"
+    main(["--source", "kitti", "--root", str(root), "--split", "val", "--extent", "40", "--out", str(tmp_path / "k.png")])
+    assert "21 boxes, labels ['fg', 'ip']" in capsys.readouterr().out
+    assert Image.open(tmp_path / "k.png").size[0] > Image.open(tmp_path / "k.png").size[1]  # two panels side by side
+    if (sk / "sequences").is_dir():
+        main(["--source", "semantickitti", "--root", str(sk), "--split", "val", "--out", str(tmp_path / "s.png")])
+        assert "labels ['da', 'fg', 'gc', 'gh']" in capsys.readouterr().out
