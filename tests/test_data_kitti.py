@@ -189,3 +189,39 @@ def test_show_draws_a_kitti_and_a_semantickitti_frame_with_their_labels(root, tm
     if (sk / "sequences").is_dir():
         main(["--source", "semantickitti", "--root", str(sk), "--split", "val", "--out", str(tmp_path / "s.png")])
         assert "labels ['da', 'fg', 'gc', 'gh']" in capsys.readouterr().out
+
+
+def test_detections_outside_the_camera_view_count_neither_way(root, monkeypatch):
+    """KITTI is scored inside its camera's view alone: the true boxes as detections give AP 1,
+    and a confident false detection behind the car changes nothing; the same detection inside
+    the view is a false positive that lowers AP."""
+    import torch
+
+    from mtlfw.data.batch import collate_frames
+    from mtlfw.data.transforms import RangeCrop
+    from mtlfw.heads.detection import AnchorDetectionHead
+    from mtlfw.ops import Voxelizer
+
+    pcr = (-70.4, -40.0, -1.5, 70.4, 40.0, 4.0)
+    f = RangeCrop(pcr)(KITTIDataset(root, "val", cache_dir=None)[0])
+    view = f.meta["scored_view"]
+    assert view["right"] < 0 < view["left"] and abs(view["left"] - view["right"]) < np.radians(100)
+    batch = collate_frames([f], Voxelizer((0.4, 0.4, 0.4), pcr))
+    head = AnchorDetectionHead(16, pcr, bev_backbone=False)
+    gt, labels = batch.boxes[0], batch.box_labels[0]
+    car = torch.tensor([[-15.0, 0.0, 0.8, 3.9, 1.6, 1.56, 0.0]])  # behind the car: outside the view
+
+    def ap(extra_box):
+        boxes = torch.cat([gt, extra_box]) if extra_box is not None else gt
+        scores = torch.cat([torch.full((len(gt),), 0.5), torch.ones(len(boxes) - len(gt))])
+        lab = torch.cat([labels, torch.zeros(len(boxes) - len(gt), dtype=torch.long)])
+        monkeypatch.setattr(head, "decode", lambda o, b: [{"boxes": boxes, "scores": scores, "labels": lab}])
+        m = head.metrics(exact=True)
+        head.update_metrics(m, None, batch)
+        return float(m.compute()["ap_bev/VEHICLE/0-30m"])
+
+    assert ap(None) == pytest.approx(1.0)
+    assert ap(car) == pytest.approx(1.0)
+    inside = car.clone()
+    inside[0, 0] = 15.0  # the same box ahead, in view: a false positive scored first
+    assert ap(inside) < 0.9

@@ -19,7 +19,9 @@ KITTI gives FG and IP only: points inside a box of a mapped class are foreground
 location; points inside a DontCare or unmapped box, and every point outside the front camera's
 field of view (KITTI annotates only what that camera sees), are unknown (-1 / NaN: losses and
 metrics skip them). DA, GC and GH are not in KITTI: those tasks skip its frames. Each box keeps
-its KITTI difficulty (0 easy, 1 moderate, 2 hard, -1 none) in ``meta["difficulty"]``.
+its KITTI difficulty (0 easy, 1 moderate, 2 hard, -1 none) in ``meta["difficulty"]``, and the
+frame its camera's view (``meta["scored_view"]``): detection is scored there alone, as KITTI's
+evaluation does.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from mtlfw.data.frame import Frame
 from mtlfw.geometry.boxes import box_local_coords, points_in_boxes
 
 #: bump when the derived frames change (their cache is keyed by it)
-LABEL_VERSION = 1
+LABEL_VERSION = 2  # 2: meta['scored_view']
 #: the velodyne's height above the road in KITTI's recording car (metres)
 SENSOR_HEIGHT = 1.73
 #: KITTI's classes onto mtlfw's (configurable per data set); others, and DontCare, are not objects
@@ -185,6 +187,21 @@ def in_camera_view(points_velo: np.ndarray, calib: Calib, image_size: tuple[int,
     return front & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
 
 
+def camera_view_wedge(calib: Calib, image_size: tuple[int, int]) -> dict:
+    """The camera's view in BEV, velodyne frame: its centre and the bearings of the image's left
+    and right edges (radians from x towards y), the region KITTI annotates and scores."""
+    rect_to_velo = np.linalg.inv(calib.velo_to_rect())
+    # the camera centre: the rectified frame's origin, shifted by P2's baseline term
+    fx, cx = calib.P2[0, 0], calib.P2[0, 2]
+    centre_rect = np.array([-calib.P2[0, 3] / fx, 0.0, 0.0])
+    centre = (rect_to_velo @ np.r_[centre_rect, 1.0])[:3]
+    bearings = []
+    for u in (0.0, float(image_size[0])):
+        ray = rect_to_velo[:3, :3] @ np.array([(u - cx) / fx, 0.0, 1.0])
+        bearings.append(float(np.arctan2(ray[1], ray[0])))
+    return {"origin": [float(centre[0]), float(centre[1])], "left": max(bearings), "right": min(bearings)}
+
+
 def read_scan(path: str | Path) -> np.ndarray:
     """(N, 4) float32 x, y, z, reflectance of a velodyne ``.bin``; a file whose size is not a
     multiple of 16 bytes is an error naming it."""
@@ -282,10 +299,12 @@ class KITTIDataset:
         scan_path = self.base / "velodyne" / f"{fid}.bin"
         scan = read_scan(scan_path)
         calib = read_calib(self.base / "calib" / f"{fid}.txt")
-        view = in_camera_view(scan, calib, _image_size(self.base / "image_2" / f"{fid}.png"))
+        image_size = _image_size(self.base / "image_2" / f"{fid}.png")
+        view = in_camera_view(scan, calib, image_size)
         points = scan.copy()
         points[:, 2] += self.sensor_height
-        meta = {"source": "kitti", "frame": fid, "sweep": str(scan_path)}
+        meta = {"source": "kitti", "frame": fid, "sweep": str(scan_path),
+                "scored_view": camera_view_wedge(calib, image_size)}
         if not self.labelled:
             return Frame(points=points, class_names=self.class_names, meta=meta)
         objects = read_labels(self.base / "label_2" / f"{fid}.txt")

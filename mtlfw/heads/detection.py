@@ -39,6 +39,14 @@ from mtlfw.viz import BoxLayer
 DEFAULT_SIZES = {"VEHICLE": (4.6, 1.95, 1.75), "PEDESTRIAN": (0.65, 0.62, 1.70), "CYCLIST": (1.76, 0.6, 1.73)}
 
 
+def in_view(xy: Tensor, view: dict) -> Tensor:
+    """(N,) bool: the BEV points ``xy`` (N, 2) inside a frame's scored view, a wedge from
+    ``origin`` (x, y) between the bearings ``right`` and ``left`` (radians from x towards y)."""
+    ox, oy = view["origin"]
+    bearing = torch.atan2(xy[:, 1] - oy, xy[:, 0] - ox)
+    return (bearing >= view["right"]) & (bearing <= view["left"])
+
+
 class DetectionHead(Head):
     """What every detection head shares: boxes for every frame as its labels, mAP_BEV as
     its primary score, the detection tables by class and range, boxes in predict, and the
@@ -113,9 +121,21 @@ class DetectionHead(Head):
         return DetectionAP(self.class_names)
 
     def update_metrics(self, metrics: DetectionAP, outputs, batch: Batch) -> None:
+        """Every frame's detections against its boxes; a frame whose data set annotates only part
+        of the scan (``meta["scored_view"]``: KITTI's front camera) is scored there alone, as the
+        data set's own evaluation does: detections and boxes outside it count neither way."""
         dets = self.decode(outputs, batch)
-        metrics.update([d["boxes"] for d in dets], [d["scores"] for d in dets], [d["labels"] for d in dets],
-                       batch.boxes, batch.box_labels)
+        pb, ps, pl = [d["boxes"] for d in dets], [d["scores"] for d in dets], [d["labels"] for d in dets]
+        gb, gl = list(batch.boxes), list(batch.box_labels)
+        for i, meta in enumerate(batch.meta):
+            view = meta.get("scored_view") if isinstance(meta, dict) else None
+            if view is None:
+                continue
+            keep = in_view(pb[i][:, :2], view)
+            pb[i], ps[i], pl[i] = pb[i][keep], ps[i][keep], pl[i][keep]
+            keep = in_view(gb[i][:, :2], view)
+            gb[i], gl[i] = gb[i][keep], gl[i][keep]
+        metrics.update(pb, ps, pl, gb, gl)
 
     def columns(self, metrics) -> list[Headline]:
         """mAP_BEV, mAP_3D, then AP_BEV of each class by range (at the class's IoU)."""
