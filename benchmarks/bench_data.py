@@ -1,11 +1,12 @@
 """Data pipeline benchmark: frames per second per loader worker (one thread), as a DataLoader
-worker runs it, for the synthetic world and an Argoverse 2 log.
+worker runs it, for the synthetic world and each real data set's reader.
 
-    python benchmarks/bench_data.py [--av2 ../shared/data/av2] [--reps 5]
+    python benchmarks/bench_data.py [--av2 DIR] [--kitti DIR] [--semantickitti DIR] [--reps 5]
 
-Rows, each timed in the same run (medians): reading an AV2 sweep's points alone (the floor),
-deriving every label of a sweep (no cache), reading it back from the label cache (these three
-interleaved, so their ratios come from the same moments of a noisy machine), and for the
+Rows, each timed in the same run (medians): per reader (Argoverse 2, KITTI, SemanticKITTI),
+reading a frame's points alone (the floor), deriving every label of the frame (no cache) and
+reading it back from the label cache (these three interleaved, so their ratios come from the
+same moments of a noisy machine); for the
 synthetic world generating a frame and reading it from its cache; then the transform + collate
 of a training batch. Ratios against reading the points are printed beside each time. Writes
 benchmarks/results/data.json and data.md.
@@ -30,6 +31,8 @@ from mtlfw.timing import interleaved, median_time
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--av2", type=Path, default=REPO.parent / "shared" / "data" / "av2")
+    ap.add_argument("--kitti", type=Path, default=REPO.parent / "shared" / "data" / "kitti")
+    ap.add_argument("--semantickitti", type=Path, default=REPO.parent / "shared" / "data" / "semantickitti")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = ap.parse_args(argv)
@@ -58,6 +61,8 @@ def main(argv=None):
             rows.append(("AV2 sweep: points alone", info, base, base))
             rows.append(("AV2 sweep: every label derived (no cache)", info, t["derived"], base))
             rows.append(("AV2 sweep: every label, from the label cache", info, t["cached"], base))
+        rows += _reader_rows("KITTI frame", args.kitti, Path(tmp), args.reps)
+        rows += _reader_rows("SemanticKITTI scan", args.semantickitti, Path(tmp), args.reps)
         f = generate_frame(1)
         info = f"{f.num_points:,} points, {len(f.boxes)} boxes"
         syn = SyntheticDataset(1, "val", seed=0, cache_dir=Path(tmp) / "syn")
@@ -79,13 +84,50 @@ def main(argv=None):
         lines.append(f"| {name} | {info} | {t * 1e3:.1f} ms | {1 / t:.0f} | {ratio} |")
         out.append({"step": name, "frame": info, "seconds": t, "per_worker_fps": 1 / t,
                     "ratio_to_points": (t / base) if base else None})
-    meta = {"torch": torch.__version__, "threads": 1, "machine": platform.machine(), "reps": args.reps,
+    meta = {"torch": torch.__version__, "threads": 1, "machine": platform.machine(), "cpu": _cpu_name(), "reps": args.reps,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "data.json").write_text(json.dumps({"meta": meta, "rows": out}, indent=2))
     md = "\n".join(lines)
     (args.out / "data.md").write_text(f"# Data pipeline: frames per second per loader worker\n\n{json.dumps(meta)}\n\n{md}\n")
     print(md)
+
+
+def _reader_rows(what: str, root: Path, tmp: Path, reps: int) -> list[tuple]:
+    """Points alone, every label derived and every label from the cache, for the first frame of
+    a KITTI or SemanticKITTI root (none where it is absent)."""
+    from mtlfw.data.kitti import KITTIDataset, read_scan
+    from mtlfw.data.semantickitti import SemanticKITTIDataset
+
+    if what.startswith("KITTI"):
+        if not (root / "training" / "velodyne").is_dir():
+            return []
+        plain, cached = KITTIDataset(root, "val", cache_dir=None), KITTIDataset(root, "val", cache_dir=tmp / "kitti")
+        scan = root / "training" / "velodyne" / f"{plain.ids[0]}.bin"
+    else:
+        if not (root / "sequences").is_dir():
+            return []
+        plain = SemanticKITTIDataset(root, "val", cache_dir=None)
+        cached = SemanticKITTIDataset(root, "val", cache_dir=tmp / "semantickitti")
+        scan = root / "sequences" / plain.items[0][0] / "velodyne" / f"{plain.items[0][1]}.bin"
+    cached[0]
+    t = interleaved({"points": lambda: read_scan(scan), "derived": lambda: plain[0], "cached": lambda: cached[0]}, reps)
+    f = plain[0]
+    info = f"{f.num_points:,} points, {len(f.boxes)} boxes"
+    base = t["points"]
+    return [(f"{what}: points alone", info, base, base), (f"{what}: every label derived (no cache)", info, t["derived"], base),
+            (f"{what}: every label, from the label cache", info, t["cached"], base)]
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
 
 
 if __name__ == "__main__":

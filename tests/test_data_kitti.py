@@ -175,6 +175,19 @@ def test_training_on_kitti_learns_fg_and_skips_the_tasks_kitti_lacks(root, tmp_p
     assert m["val/fg/ap"] > 2 * m["val/fg/positive_rate"], m
     assert np.isfinite(m["val/ip/rmse_all"])
     assert not [k for k in m if k.startswith("val/gh/")]
+    # predict on unlabelled frames: a root whose testing/ holds scans and calibrations alone
+    mine = tmp_path / "kitti"
+    (mine / "testing").mkdir(parents=True)
+    (mine / "training").symlink_to(root / "training")
+    for d in ("velodyne", "calib"):
+        (mine / "testing" / d).mkdir()
+        (mine / "testing" / d / "000001.bin" if d == "velodyne" else mine / "testing" / d / "000001.txt").symlink_to(
+            root / "training" / d / ("004139.bin" if d == "velodyne" else "004139.txt"))
+    pred = tmp_path / "pred"
+    run_app([f"ckpt={out / 'checkpoints' / 'best.ckpt'}", "data=kitti", f"data.root={mine}", "data.test_split=testing", "split=test",
+             f"out_dir={pred}", "max_frames=1", f"hydra.run.dir={tmp_path / 'p'}"], module="mtlfw.predict")
+    z = np.load(pred / "frame_00000.npz")
+    assert z["pred_fg"].shape == (z["points"].shape[0],) and json.loads((pred / "frame_00000.json").read_text())["frame"] == 0
 
 
 def test_show_draws_a_kitti_and_a_semantickitti_frame_with_their_labels(root, tmp_path, capsys):

@@ -1,4 +1,5 @@
-"""Write a checkpoint's predictions per frame of the validation split:
+"""Write a checkpoint's predictions per frame of the validation split (``split=test``: the data
+set's test split, e.g. KITTI's unlabelled ``testing/`` frames with ``data.test_split=testing``):
 
     python -m mtlfw.predict ckpt=outputs/<date>/<time>/checkpoints/best.ckpt
 
@@ -32,7 +33,13 @@ def predict(cfg: DictConfig) -> Path:
     module, dm, ckpt = load_checkpoint(cfg, "predict")
     out_dir = Path(cfg.out_dir) if cfg.get("out_dir") else ckpt.parent / "predictions"
     out_dir.mkdir(parents=True, exist_ok=True)
-    frames = dm.dataset("val")
+    split = str(cfg.get("split") or "val")
+    if split not in ("val", "test"):
+        raise SystemExit(f"predict: split={split!r}: expected val or test (the data set's test split)")
+    try:
+        frames = dm.dataset(split)
+    except ValueError as e:
+        raise SystemExit(f"predict: {e}") from None
     n = len(frames) if cfg.max_frames is None else min(len(frames), int(cfg.max_frames))
     pcr = dm.point_cloud_range
     for i in range(n):

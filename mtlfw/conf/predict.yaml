@@ -10,6 +10,9 @@ plugins: []
 trust_checkpoint: false
 out_dir: null  # default: <ckpt dir>/predictions
 max_frames: 8
+# the frames predicted: val, or test (the data set's test split; KITTI: data.test_split=testing, its
+# unlabelled frames)
+split: val
 draw: true
 # fp32, bf16 (autocast to bfloat16; outputs stay fp32) or auto: bf16 where the AMX bf16 sparse
 # kernels run (as training's default), else fp32
