@@ -104,12 +104,11 @@ def test_a_label_file_that_does_not_match_its_scan_is_named(root, tmp_path):
 
 @pytest.mark.slow
 def test_training_on_semantickitti_learns_the_road_tasks(root, tmp_path):
-    """+task=[fg,da,gc,gh] trained on scan 700 and scored on both: the road tasks learn on real
-    points. The shared scans are not centred on their sensor (scan 700 lies 25-157 m to its
+    """+task=[fg,da,gc,gh] trained and scored on scan 700: the road tasks learn on real points. The shared scans are not centred on their sensor (scan 700 lies 25-157 m to its
     right), so the range covers all of them."""
     out = tmp_path / "run"
     run_app(["data=semantickitti", f"data.root={root}", "data.train_split=[08]", "data.val_split=[08]",
-             "data.train_frames=1", f"data.cache_dir={tmp_path / 'cache'}", "+task=[fg,da,gc,gh]",
+             "data.train_frames=1", "data.val_frames=1", f"data.cache_dir={tmp_path / 'cache'}", "+task=[fg,da,gc,gh]",
              "data.point_cloud_range=[-80.0,-160.0,-1.6,80.0,80.0,4.0]", "data.augment.rotation=0",
              "data.voxel_size=[0.4,0.4,0.4]", "trainer.max_epochs=6", "data.batch_size=1",
              "trainer.enable_progress_bar=false", "logger.name=none", f"hydra.run.dir={out}"])

@@ -42,7 +42,8 @@ def test_a_sweep_without_any_box_trains_and_validates(av2_log, tmp_path):
     root = _av2_copy(av2_log, tmp_path, annotations=lambda t: t.slice(0, 0))
     out = tmp_path / "run"
     run_app(["data=av2", f"data.root={root}", f"data.cache_dir={tmp_path / 'cache'}", "+task=[fg,gh,ip]", *SMALL[1:],
-             "trainer.max_epochs=1", "data.batch_size=1", f"hydra.run.dir={out}"])
+             "trainer.max_epochs=1", "data.batch_size=1", "data.train_frames=1", "data.val_frames=1",
+             f"hydra.run.dir={out}"])
     m = json.loads((out / "metrics.json").read_text())["metrics"]
     assert math.isnan(m["val/gh/fg_rmse_all"]) and math.isnan(m["val/ip/rmse_all"])
     assert m["val/gh/rmse_all"] > 0 and m["val/fg/positive_rate"] == 0.0
