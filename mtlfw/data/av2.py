@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mtlfw.data.cache import cache_root, cached
+from mtlfw.data.cache import cache_folder, cached, source_keyed_path
 from mtlfw.data.frame import DEFAULT_CLASSES, Frame
 from mtlfw.data.geometry import PolygonGrid, quat_to_matrix, quat_to_yaw
 from mtlfw.geometry.boxes import box_local_coords, points_in_boxes
@@ -185,7 +185,7 @@ class AV2Dataset:
                 except ValueError:
                     raise ValueError(f"Argoverse 2: sweep file {f} must be named <timestamp_ns>.feather") from None
                 self.items.append((log, ts))
-        self.cache_dir = (cache_root() / "av2") if cache_dir == "default" else (Path(cache_dir) if cache_dir else None)
+        self.cache_dir = cache_folder(cache_dir, "av2")
         self._maps: dict[Path, LogMap] = {}
         self._ann: dict[Path, dict[str, np.ndarray]] = {}
         self._poses: dict[Path, dict[str, np.ndarray]] = {}
@@ -231,9 +231,7 @@ class AV2Dataset:
             return None
         files = [log / "sensors" / "lidar" / f"{ts}.feather", log / "annotations.feather", log / "city_SE3_egovehicle.feather",
                  *sorted((log / "map").glob("*"))]
-        stamp = [(str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns) for f in files if f.exists()]
-        key = json.dumps({"v": LABEL_VERSION, "files": stamp, "classes": self.class_map}, sort_keys=True)
-        return self.cache_dir / f"{hashlib.sha1(key.encode()).hexdigest()[:20]}.npz"
+        return source_keyed_path(self.cache_dir, files, v=LABEL_VERSION, classes=self.class_map)
 
     def __getitem__(self, index: int) -> Frame:
         if not 0 <= index < len(self.items):

@@ -3,6 +3,7 @@ of killed writers removed. Used by the synthetic world and the Argoverse 2 reade
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -26,6 +27,26 @@ _UNWRITABLE: set[Path] = set()
 def cache_root() -> Path:
     """``$MTLFW_CACHE_DIR`` or ``~/.cache/mtlfw``."""
     return Path(os.environ.get("MTLFW_CACHE_DIR", Path.home() / ".cache" / "mtlfw"))
+
+
+def cache_folder(cache_dir: str | Path | None, name: str) -> Path | None:
+    """A reader's cache folder: ``"default"`` is ``cache_root() / name``, a path is itself,
+    None is no cache."""
+    if cache_dir is None or cache_dir == "":
+        return None
+    return cache_root() / name if cache_dir == "default" else Path(cache_dir)
+
+
+def source_keyed_path(folder: Path | None, sources, **key) -> Path | None:
+    """Where a frame derived from the files ``sources`` is cached in ``folder`` (None: no
+    cache): named by a hash of each source that exists (resolved path, size, modification time)
+    and of ``key`` (the label version, the settings the derivation depends on), so that a changed
+    file or setting derives the frame again."""
+    if folder is None:
+        return None
+    stamp = [(str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns) for f in sources if f.exists()]
+    text = json.dumps({**key, "files": stamp}, sort_keys=True)
+    return folder / f"{hashlib.sha1(text.encode()).hexdigest()[:20]}.npz"
 
 
 def cached(path: Path | None, make) -> Frame:

@@ -197,6 +197,27 @@ def synthetic_datamodule(train_frames: int = 16, val_frames: int = 4, seed: int 
     )
 
 
+def _first(ds, n: int | None):
+    """``ds``, or its first ``n`` frames (None: all)."""
+    from torch.utils.data import Subset
+
+    return ds if n is None or n >= len(ds) else Subset(ds, range(n))
+
+
+def _split_datamodule(make, splits, name: str, frames_setting: str, **kwargs) -> FrameDataModule:
+    """The data module of a reader with named splits: ``make(split)`` reads one; ``splits``:
+    (split, frames) for train, val and test (a test split of None: none), each cut to its first
+    ``frames`` (None: all)."""
+    (train, n_train), (val, n_val), (test, n_test) = splits
+    return FrameDataModule(_first(make(train), n_train), _first(make(val), n_val), name=name,
+                           frames_setting=frames_setting, test_set=_first(make(test), n_test) if test else None, **kwargs)
+
+
+def _require_root(root, message: str) -> None:
+    if root in (None, "", "???"):
+        raise ValueError(message)
+
+
 @DATASETS.register("av2")
 def av2_datamodule(root: str | None = None, train_split: str | None = "val", val_split: str | None = "val",
                    class_map: dict | None = None, train_frames: int | None = None, val_frames: int | None = None,
@@ -206,23 +227,14 @@ def av2_datamodule(root: str | None = None, train_split: str | None = "val", val
     ``train_frames`` / ``val_frames`` keep only the first that many sweeps (None: all);
     ``cache_dir``: where sweeps with their derived labels are cached ("default", a path, or None);
     ``test_split`` / ``test_frames``: a held-out test split (None: none)."""
-    from torch.utils.data import Subset
-
     from mtlfw.data.av2 import AV2Dataset
 
-    if root in (None, "", "???"):
-        raise ValueError("data=av2 needs the folder of your Argoverse 2 sensor logs (sensor/<split>/<log_id>/, or one "
-                         "log folder): data.root=/path/to/av2, or set MTLFW_AV2_ROOT")
-
-    def limit(ds, n):
-        return ds if n is None or n >= len(ds) else Subset(ds, range(n))
-
-    return FrameDataModule(limit(AV2Dataset(root, train_split, class_map, cache_dir), train_frames),
-                           limit(AV2Dataset(root, val_split, class_map, cache_dir), val_frames), name=f"Argoverse 2 at {root}",
-                           frames_setting="data.train_split / data.val_split name the splits, data.train_frames / "
-                                          "data.val_frames limit them",
-                           test_set=limit(AV2Dataset(root, test_split, class_map, cache_dir), test_frames) if test_split else None,
-                           **kwargs)
+    _require_root(root, "data=av2 needs the folder of your Argoverse 2 sensor logs (sensor/<split>/<log_id>/, or one "
+                        "log folder): data.root=/path/to/av2, or set MTLFW_AV2_ROOT")
+    return _split_datamodule(lambda split: AV2Dataset(root, split, class_map, cache_dir),
+                             [(train_split, train_frames), (val_split, val_frames), (test_split, test_frames)],
+                             f"Argoverse 2 at {root}", "data.train_split / data.val_split name the splits, "
+                             "data.train_frames / data.val_frames limit them", **kwargs)
 
 
 @DATASETS.register("kitti")
@@ -234,23 +246,15 @@ def kitti_datamodule(root: str | None = None, train_split: str = "train", val_sp
     ``ImageSets/``): :class:`mtlfw.data.kitti.KITTIDataset` per split; ``train_frames`` /
     ``val_frames`` keep the first that many (None: all); ``sensor_height`` raises the velodyne
     frame onto the road (metres)."""
-    from torch.utils.data import Subset
-
     from mtlfw.data.kitti import KITTIDataset
 
-    if root in (None, "", "???"):
-        raise ValueError("data=kitti needs the folder of your KITTI object data (training/velodyne, training/label_2, "
-                         "training/calib): data.root=/path/to/kitti, or set MTLFW_KITTI_ROOT")
-
-    def make(split, n):
-        ds = KITTIDataset(root, split, class_map, sensor_height, cache_dir)
-        return ds if n is None or n >= len(ds) else Subset(ds, range(n))
-
-    return FrameDataModule(make(train_split, train_frames), make(val_split, val_frames), name=f"KITTI at {root}",
-                           frames_setting="data.train_split / data.val_split name the splits (ImageSets/<split>.txt; "
-                                          "without it every fifth frame is val), data.train_frames / data.val_frames "
-                                          "limit them",
-                           test_set=make(test_split, test_frames) if test_split else None, **kwargs)
+    _require_root(root, "data=kitti needs the folder of your KITTI object data (training/velodyne, training/label_2, "
+                        "training/calib): data.root=/path/to/kitti, or set MTLFW_KITTI_ROOT")
+    return _split_datamodule(lambda split: KITTIDataset(root, split, class_map, sensor_height, cache_dir),
+                             [(train_split, train_frames), (val_split, val_frames), (test_split, test_frames)],
+                             f"KITTI at {root}", "data.train_split / data.val_split name the splits "
+                             "(ImageSets/<split>.txt; without it every fifth frame is val), data.train_frames / "
+                             "data.val_frames limit them", **kwargs)
 
 
 @DATASETS.register("semantickitti")
@@ -260,19 +264,11 @@ def semantickitti_datamodule(root: str | None = None, train_split="train", val_s
     """SemanticKITTI under ``root`` (``sequences/<NN>/{velodyne,labels}``):
     :class:`mtlfw.data.semantickitti.SemanticKITTIDataset` per split (a split name or a list of
     sequences); ``train_frames`` / ``val_frames`` keep the first that many (None: all)."""
-    from torch.utils.data import Subset
-
     from mtlfw.data.semantickitti import SemanticKITTIDataset
 
-    if root in (None, "", "???"):
-        raise ValueError("data=semantickitti needs the folder holding sequences/<NN>/velodyne and labels: "
-                         "data.root=/path/to/semantickitti, or set MTLFW_SEMANTICKITTI_ROOT")
-
-    def make(split, n):
-        ds = SemanticKITTIDataset(root, split, sensor_height, cache_dir)
-        return ds if n is None or n >= len(ds) else Subset(ds, range(n))
-
-    return FrameDataModule(make(train_split, train_frames), make(val_split, val_frames), name=f"SemanticKITTI at {root}",
-                           frames_setting="data.train_split / data.val_split: train, val, test or a list of sequences; "
-                                          "data.train_frames / data.val_frames limit them",
-                           test_set=make(test_split, test_frames) if test_split else None, **kwargs)
+    _require_root(root, "data=semantickitti needs the folder holding sequences/<NN>/velodyne and labels: "
+                        "data.root=/path/to/semantickitti, or set MTLFW_SEMANTICKITTI_ROOT")
+    return _split_datamodule(lambda split: SemanticKITTIDataset(root, split, sensor_height, cache_dir),
+                             [(train_split, train_frames), (val_split, val_frames), (test_split, test_frames)],
+                             f"SemanticKITTI at {root}", "data.train_split / data.val_split: train, val, test or a list "
+                             "of sequences; data.train_frames / data.val_frames limit them", **kwargs)

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mtlfw.data.cache import cache_root, cached
+from mtlfw.data.cache import cache_folder, cached, source_keyed_path
 from mtlfw.data.frame import Frame
 from mtlfw.geometry.boxes import box_local_coords, points_in_boxes
 
@@ -247,7 +247,7 @@ class KITTIDataset:
         self.class_names = tuple(self.class_map)
         self._type_to_class = {t: i for i, (_, types) in enumerate(self.class_map.items()) for t in types}
         self.sensor_height = float(sensor_height)
-        self.cache_dir = (cache_root() / "kitti") if cache_dir == "default" else (Path(cache_dir) if cache_dir else None)
+        self.cache_dir = cache_folder(cache_dir, "kitti")
 
     def _split_ids(self, velo: Path, split: str) -> list[str]:
         all_ids = sorted(p.stem for p in velo.glob("*.bin"))
@@ -282,12 +282,8 @@ class KITTIDataset:
         return [self.base / d / f"{fid}{ext}" for d, ext in names]
 
     def _cache_path(self, fid: str) -> Path | None:
-        if self.cache_dir is None:
-            return None
-        stamp = [(str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns) for f in self._files(fid) if f.exists()]
-        key = json.dumps({"v": LABEL_VERSION, "files": stamp, "classes": self.class_map, "h": self.sensor_height},
-                         sort_keys=True)
-        return self.cache_dir / f"{hashlib.sha1(key.encode()).hexdigest()[:20]}.npz"
+        return source_keyed_path(self.cache_dir, self._files(fid), v=LABEL_VERSION, classes=self.class_map,
+                                 h=self.sensor_height)
 
     def __getitem__(self, index: int) -> Frame:
         if not 0 <= index < len(self.ids):

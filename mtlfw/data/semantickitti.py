@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mtlfw.data.cache import cache_root, cached
+from mtlfw.data.cache import cache_folder, cached, source_keyed_path
 from mtlfw.data.frame import Frame
 from mtlfw.data.kitti import SENSOR_HEIGHT, read_scan
 
@@ -128,7 +128,7 @@ class SemanticKITTIDataset:
             raise FileNotFoundError(f"SemanticKITTI: no scan under {seq_dir}/<NN>/velodyne for sequences {sequences}")
         self.sensor_height = float(sensor_height)
         self.class_names: tuple[str, ...] = ()
-        self.cache_dir = (cache_root() / "semantickitti") if cache_dir == "default" else (Path(cache_dir) if cache_dir else None)
+        self.cache_dir = cache_folder(cache_dir, "semantickitti")
         self._poses: dict[str, np.ndarray | None] = {}
 
     def __len__(self) -> int:
@@ -144,12 +144,9 @@ class SemanticKITTIDataset:
         return base / "velodyne" / f"{scan}.bin", base / "labels" / f"{scan}.label"
 
     def _cache_path(self, seq: str, scan: str) -> Path | None:
-        if self.cache_dir is None:
-            return None
-        files = [*self._paths(seq, scan), self.root / "sequences" / seq / "poses.txt", self.root / "sequences" / seq / "calib.txt"]
-        stamp = [(str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns) for f in files if f.exists()]
-        key = json.dumps({"v": LABEL_VERSION, "files": stamp, "h": self.sensor_height}, sort_keys=True)
-        return self.cache_dir / f"{hashlib.sha1(key.encode()).hexdigest()[:20]}.npz"
+        seq_dir = self.root / "sequences" / seq
+        files = [*self._paths(seq, scan), seq_dir / "poses.txt", seq_dir / "calib.txt"]
+        return source_keyed_path(self.cache_dir, files, v=LABEL_VERSION, h=self.sensor_height)
 
     def pose(self, seq: str, scan: str) -> np.ndarray | None:
         """The scan's ego pose (4, 4): world_SE3_ego with the sequence's first ego frame as the
