@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from mtlfw.data.frame import DEFAULT_CLASSES, Frame
-from mtlfw.files import pid_alive
+from mtlfw.files import atomic_path, pid_alive
 
 LOAD_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile)
 
@@ -97,7 +97,8 @@ def _move_aside(path: Path) -> None:
 
 
 def remove_stale_temporaries(folder: Path) -> None:
-    """Remove ``*.<pid>.tmp.npz`` files whose writer process no longer runs (a killed writer)."""
+    """Remove ``*.<pid>.tmp.npz`` files (:func:`mtlfw.files.atomic_path`'s temporaries) whose
+    writer process no longer runs (a killed writer)."""
     for tmp in folder.glob("*.tmp.npz"):
         parts = tmp.name.split(".")
         try:
@@ -109,19 +110,15 @@ def remove_stale_temporaries(folder: Path) -> None:
 
 
 def save_frame(frame: Frame, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {"points": frame.points, "boxes": frame.boxes, "box_labels": frame.box_labels}
     arrays.update({f"label_{k}": v for k, v in frame.labels.items()})
     arrays.update({f"attr_{k}": v for k, v in frame.attributes.items()})
     if frame.pose is not None:
         arrays["pose"] = frame.pose
-    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-    try:
+    # a failed write (disk full, a kill) leaves no torn file behind; a cache file is made again
+    # if lost, so it is not flushed to disk first
+    with atomic_path(path, fsync=False) as tmp:
         np.savez(tmp, meta=json.dumps(frame.meta), classes=json.dumps(list(frame.class_names)), **arrays)
-        os.replace(tmp, path)
-    except BaseException:  # a failed write (disk full) leaves no torn file behind
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def load_frame(path: Path) -> Frame:
