@@ -25,7 +25,7 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 
-from mtlfw.timing import interleaved, median_time
+from mtlfw.timing import cpu_name, interleaved, median_time
 
 
 def main(argv=None):
@@ -84,7 +84,7 @@ def main(argv=None):
         lines.append(f"| {name} | {info} | {t * 1e3:.1f} ms | {1 / t:.0f} | {ratio} |")
         out.append({"step": name, "frame": info, "seconds": t, "per_worker_fps": 1 / t,
                     "ratio_to_points": (t / base) if base else None})
-    meta = {"torch": torch.__version__, "threads": 1, "machine": platform.machine(), "cpu": _cpu_name(), "reps": args.reps,
+    meta = {"torch": torch.__version__, "threads": 1, "machine": platform.machine(), "cpu": cpu_name(), "reps": args.reps,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "data.json").write_text(json.dumps({"meta": meta, "rows": out}, indent=2))
@@ -117,17 +117,6 @@ def _reader_rows(what: str, root: Path, tmp: Path, reps: int) -> list[tuple]:
     base = t["points"]
     return [(f"{what}: points alone", info, base, base), (f"{what}: every label derived (no cache)", info, t["derived"], base),
             (f"{what}: every label, from the label cache", info, t["cached"], base)]
-
-
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 if __name__ == "__main__":

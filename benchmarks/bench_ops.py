@@ -30,7 +30,7 @@ sys.path.insert(0, str(REPO))
 from mtlfw import ops
 from mtlfw.backbones.unet3d import UNet3D
 from mtlfw.ops import native
-from mtlfw.timing import interleaved, median_time
+from mtlfw.timing import cpu_name, interleaved, median_time
 
 FRONT_RANGE = (0.0, -40.0, -1.5, 70.4, 40.0, 4.0)
 FULL_RANGE = (-70.4, -70.4, -1.5, 70.4, 70.4, 4.0)
@@ -320,7 +320,7 @@ def main(argv=None):
             print(f"done: {name} at {th} thread(s)", flush=True)
     meta = {
         "torch": torch.__version__, "spconv": getattr(sys.modules.get("spconv"), "__version__", None),
-        "native_kernels": native.available(), "machine": platform.machine(), "processor": _cpu_name(),
+        "native_kernels": native.available(), "machine": platform.machine(), "processor": cpu_name(),
         "reps": reps, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     args.out.mkdir(parents=True, exist_ok=True)
@@ -328,17 +328,6 @@ def main(argv=None):
     md = table(rows)
     (args.out / "ops.md").write_text(f"# mtlfw.ops vs spconv\n\n{json.dumps(meta)}\n\n{md}\n")
     print(md)
-
-
-def _cpu_name():
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 if __name__ == "__main__":

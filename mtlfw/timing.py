@@ -3,6 +3,7 @@ things compared so that a noisy machine slows them alike."""
 
 from __future__ import annotations
 
+import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -30,3 +31,15 @@ def interleaved(fns: dict[str, Callable[[], object]], reps: int) -> dict[str, fl
             fn()
             ts[k].append(time.perf_counter() - t)
     return {k: statistics.median(v) for k, v in ts.items()}
+
+
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), which every benchmark result names."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
