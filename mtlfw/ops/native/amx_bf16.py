@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from mtlfw.ops.native.build import _bias_arg, _ptr, amx_available, get_lib
+from mtlfw.ops.native.build import _bias_arg, _ptr, amx_available, require_lib
 
 
 def usable_bf16(*tensors: torch.Tensor) -> bool:
@@ -33,8 +33,7 @@ def gather_gemm_bf16(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, out
                      bias: torch.Tensor | None = None, relu: bool = False, packed=None) -> torch.Tensor:
     """bf16 ``gather_gemm`` on AMX with fp32 accumulation: x (N_in, C_in) bf16, table (N_out, K)
     i64, w3 (K, C_in, C_out) any float dtype (rounded to bf16); out bf16 or fp32."""
-    lib = get_lib()
-    assert lib is not None
+    lib = require_lib()
     x = x.to(torch.bfloat16).contiguous()
     table = table.contiguous()
     packed, kcp, cop = packed if packed is not None else pack_weight_bf16(w3)  # packed: pack_weight_bf16(w3), reused
@@ -51,8 +50,7 @@ def gather_gemm_bf16(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, out
 
 def gather_wgrad_bf16(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
     """gw[k] = sum_j x[table[j, k]]^T g[j] on AMX (bf16 products, fp32 sums); returns (K, C_in, C_out) fp32."""
-    lib = get_lib()
-    assert lib is not None
+    lib = require_lib()
     x = x.to(torch.bfloat16).contiguous()
     g = g.to(torch.bfloat16).contiguous()
     table = table.contiguous()

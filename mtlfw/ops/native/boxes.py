@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import torch
 
-from mtlfw.ops.native.build import _ptr, get_lib
+from mtlfw.ops.native.build import _ptr, require_lib
 
 
 def points_in_boxes(points: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
     """:func:`mtlfw.geometry.boxes.points_in_boxes` for float32 CPU tensors: (N, 3+) points,
     (M, 7) boxes -> (N,) int64, the same answer bit for bit (boxes.c does the PyTorch path's
     arithmetic; the cosines, sines and half sizes are torch's, computed here)."""
-    lib = get_lib()
-    assert lib is not None
+    lib = require_lib()
     pts = points if points.stride(1) == 1 else points.contiguous()
     b = boxes.contiguous()
     cs, sn = torch.cos(b[:, 6]).contiguous(), torch.sin(b[:, 6]).contiguous()

@@ -145,6 +145,16 @@ def get_lib() -> ctypes.CDLL | None:
     return _lib
 
 
+def require_lib() -> ctypes.CDLL:
+    """The compiled library, for a wrapper its caller chose because :func:`usable` said so; an
+    error naming why not, where it is missing."""
+    lib = get_lib()
+    if lib is None:
+        raise RuntimeError(f"mtlfw native kernels unavailable ({_error or 'disabled by MTLFW_NATIVE=0'}): the "
+                           "caller should have taken the PyTorch path")
+    return lib
+
+
 def available() -> bool:
     return get_lib() is not None
 

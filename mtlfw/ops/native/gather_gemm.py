@@ -7,7 +7,7 @@ from typing import NamedTuple
 
 import torch
 
-from mtlfw.ops.native.build import _bias_arg, _ptr, get_lib
+from mtlfw.ops.native.build import _bias_arg, _ptr, require_lib
 
 
 class Plan(NamedTuple):
@@ -30,8 +30,7 @@ def plan(table: torch.Tensor, n_in: int) -> Plan:
     two threaded passes over the table (about 1 ms for a 30k-row 3x3x3 map on 2 threads); a kernel map
     keeps its plans, so every convolution through the map reads the pairs without rescanning
     the table."""
-    lib = get_lib()
-    assert lib is not None
+    lib = require_lib()
     table = table.contiguous()
     n_out, k = table.shape
     if n_in >= 2**31:
@@ -61,8 +60,7 @@ def gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, bias: to
     """out[j] = sum_k x[table[j, k]] @ w3[k] (+ bias, then ReLU when asked: the epilogue of a folded
     eval-mode BatchNorm + ReLU); x (N_in, C_in) f32, table (N_out, K) i64, w3 (K, C_in, C_out).
     ``plan``: the table's :func:`plan` (built here when not given)."""
-    lib = get_lib()
-    assert lib is not None
+    lib = require_lib()
     x = x.contiguous()
     w3 = w3.contiguous()
     n_out, k = table.shape
@@ -76,8 +74,7 @@ def gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, bias: to
 
 def gather_wgrad(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor, plan: Plan | None = None) -> torch.Tensor:
     """gw[k] = sum_j x[table[j, k]]^T g[j]; returns (K, C_in, C_out). ``plan``: as in :func:`gather_gemm`."""
-    lib = get_lib()
-    assert lib is not None
+    lib = require_lib()
     x = x.contiguous()
     g = g.contiguous()
     n_out, k = table.shape

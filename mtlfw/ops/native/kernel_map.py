@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from mtlfw.ops.native.build import _ptr, get_lib
+from mtlfw.ops.native.build import _ptr, require_lib
 
 
 def _i64(vals) -> torch.Tensor:
@@ -14,8 +14,7 @@ def _i64(vals) -> torch.Tensor:
 
 def subm_table(indices: torch.Tensor, spatial_shape, kernel_size) -> torch.Tensor:
     """(N, K) int64 submanifold gather table (see mtlfw.ops.kernel_map), N = none."""
-    lib = get_lib()
-    assert lib is not None
+    lib = require_lib()
     coords = indices.to(torch.int32).contiguous()
     n = coords.shape[0]
     k = kernel_size[0] * kernel_size[1] * kernel_size[2]
@@ -36,8 +35,7 @@ BITMAP_MAX_CELLS = 1 << 33
 def keys_to_coords(keys: torch.Tensor, spatial_shape) -> torch.Tensor:
     """(M, 4) int32 (batch, z, y, x) of non-negative int64 row-major keys on ``spatial_shape``
     (D, H, W): :func:`mtlfw.ops.sparse_tensor.keys_to_indices` in one pass instead of seven."""
-    lib = get_lib()
-    assert lib is not None
+    lib = require_lib()
     keys = keys.contiguous()
     out = torch.empty(keys.shape[0], 4, dtype=torch.int32)
     d, h, w = (int(v) for v in spatial_shape)
@@ -50,8 +48,7 @@ def voxelize(points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int, poi
     """The native form of :class:`mtlfw.ops.Voxelizer`'s rule for float32 CPU points (N, C) with
     int64 ``batch_idx``: (features (V, C), keys (V,) sorted, counts (V,) int32, point2voxel (N,)),
     equal to the torch path's bit for bit (one pass with a hash table, no sort of the points)."""
-    lib = get_lib()
-    assert lib is not None
+    lib = require_lib()
     pts = points.contiguous()
     bidx = batch_idx.contiguous()
     n, c = pts.shape
@@ -74,8 +71,7 @@ def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, str
     outputs numbered in key order. Built with a bitmap over the output grid (outputs ranked
     by popcount, no sort) where the grid fits :data:`BITMAP_MAX_CELLS`, else with a hash table
     and a sort."""
-    lib = get_lib()
-    assert lib is not None
+    lib = require_lib()
     coords = indices.to(torch.int32).contiguous()
     n = coords.shape[0]
     k = kernel_size[0] * kernel_size[1] * kernel_size[2]
