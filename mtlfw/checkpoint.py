@@ -91,7 +91,10 @@ def read_checkpoint(path: str | Path, trust: bool = False) -> dict[str, Any]:
             with torch.serialization.safe_globals(_allowed_globals()):
                 ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        unsafe = _safe_call(_unsafe_globals, path)
+        try:
+            unsafe = _unsafe_globals(path)
+        except Exception:  # noqa: BLE001 - a file torch cannot even list the globals of: the error below says so
+            unsafe = []
         if unsafe:
             raise UnsafeCheckpointError(
                 f"{path} refused: its pickle names {', '.join(unsafe)}, outside the allow-list of what a checkpoint "
@@ -123,14 +126,6 @@ def read_mtlfw_checkpoint(path: str | Path, trust: bool = False) -> dict[str, An
                               "model, balancer and optimiser settings there; a bare state_dict or another program's "
                               "checkpoint cannot be rebuilt into a model)")
     return ckpt
-
-
-def _safe_call(fn, *args):
-    """``fn(*args)``, or None where it fails (a file torch cannot even list the globals of)."""
-    try:
-        return fn(*args)
-    except Exception:  # noqa: BLE001 - the caller reports the original error instead
-        return None
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:

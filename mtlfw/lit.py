@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -14,6 +15,8 @@ from mtlfw.data.batch import Batch
 from mtlfw.model import MultiTaskModel
 from mtlfw.registry import BALANCERS, config_dict
 from mtlfw.registry.builtins import register_builtin
+
+log = logging.getLogger("mtlfw.train")
 
 #: the checkpoint format this version writes; older formats (no ``mtlfw_format`` key: 1) load
 CHECKPOINT_FORMAT = 2
@@ -176,9 +179,7 @@ class MultiTaskLitModule(L.LightningModule):
         if self.nonfinite_loss == "stop":
             raise NonFiniteLoss(msg + " (nonfinite_loss=skip skips such steps instead; the last good checkpoint is kept)")
         self.skipped_steps += 1
-        import logging
-
-        logging.getLogger("mtlfw.train").warning("%s: step skipped (%d so far)", msg, self.skipped_steps)
+        log.warning("%s: step skipped (%d so far)", msg, self.skipped_steps)
         return True
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:

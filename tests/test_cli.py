@@ -62,7 +62,7 @@ def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
     import torch
 
     # last.ckpt follows every epoch (not only the ones that improved the objective)
-    assert torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)["epoch"] == 1
+    assert torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)["epoch"] == 1
     # the evaluate command reads the run's own data settings and writes the paper's tables
     ev = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", f"hydra.run.dir={tmp_path / 'eval'}"], module="mtlfw.evaluate")
     assert "Segmentation (per point)" in ev.stdout and "Object detection" not in ev.stdout
@@ -81,7 +81,7 @@ def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
     _run([*args, "overwrite=true", "trainer.max_epochs=1"])
     ckpts = sorted(p.name for p in (out / "checkpoints").iterdir())
     assert ckpts == ["best.ckpt", "last.ckpt"], ckpts
-    assert torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)["epoch"] == 0
+    assert torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)["epoch"] == 0
     # ... and the held-out test split is evaluated on request, into its own file
     ev2 = _run([f"ckpt={out / 'checkpoints' / 'last.ckpt'}", "data.val_frames=1", "data.test_frames=1", "split=test",
                 f"hydra.run.dir={tmp_path / 'eval2'}", f"out_dir={tmp_path / 'eval2'}"], module="mtlfw.evaluate")
@@ -96,7 +96,7 @@ def test_cli_trains_writes_checkpoint_and_resumes(tmp_path, cache_dir):
     # a checkpoint of a newer format is refused with its version; the current one loads
     from mtlfw.lit import CHECKPOINT_FORMAT, MultiTaskLitModule
 
-    ck = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    ck = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     assert ck["mtlfw_format"] == CHECKPOINT_FORMAT and ck["hyper_parameters"]["data_spec"]["voxel_size"] == [0.3] * 3
     ck["mtlfw_format"] = CHECKPOINT_FORMAT + 1
     torch.save(ck, tmp_path / "future.ckpt")
@@ -241,7 +241,7 @@ def test_bf16_mixed_precision_trains_and_keeps_fp32_checkpoints(tmp_path, cache_
           f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"])
     import torch
 
-    ck = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    ck = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     assert all(v.dtype in (torch.float32, torch.int64) for v in ck["state_dict"].values())
     m = json.loads((out / "metrics.json").read_text())["metrics"]
     assert all(np.isfinite(m[k]) for k in ("val/fg/ap", "val/gh/rmse"))

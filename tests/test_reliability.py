@@ -23,7 +23,7 @@ SMALL = ["data.train_frames=6", "data.val_frames=2", "data.beams=32", "data.voxe
 
 
 def _state(path: Path) -> dict:
-    return torch.load(path, map_location="cpu", weights_only=False)
+    return torch.load(path, map_location="cpu", weights_only=True)
 
 
 def _csv_rows(run: Path) -> list[dict]:
@@ -117,7 +117,7 @@ def test_a_failing_sweep_job_is_in_the_summary_and_the_others_count(tmp_path, ca
     # ... and its job folder holds this job's checkpoints only (the earlier job 0's were replaced)
     import torch
 
-    ck = torch.load(sweep / "0" / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=False)
+    ck = torch.load(sweep / "0" / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=True)
     assert ck["hyper_parameters"]["data_spec"]["voxel_size"] == [0.5, 0.5, 0.5]
     assert sorted(p.name for p in (sweep / "0" / "checkpoints").iterdir()) == ["best.ckpt", "last.ckpt"]
 
