@@ -496,7 +496,7 @@ def test_a_second_run_into_a_held_folder_stops_at_once_naming_the_holder(tmp_pat
     """Two real trains into one folder: the second stops before writing anything (the first's
     config files, log and metrics are its own), naming the first's PID; the first ends ok."""
     out = tmp_path / "run"
-    first = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *LOCK_ARGS, "trainer.max_epochs=3",
+    first = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *LOCK_ARGS, "trainer.max_epochs=6",
                               f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"], cwd=REPO, env=app_env(),
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _wait_for(out / ".mtlfw.lock", first)
@@ -508,9 +508,9 @@ def test_a_second_run_into_a_held_folder_stops_at_once_naming_the_holder(tmp_pat
     _, err = first.communicate(timeout=600)
     assert first.returncode == 0, err[-3000:]
     assert "seed=7" not in (out / ".hydra" / "overrides.yaml").read_text()
-    assert "max_epochs=3" in (out / ".hydra" / "overrides.yaml").read_text()
+    assert "max_epochs=6" in (out / ".hydra" / "overrides.yaml").read_text()
     rows = _csv_rows(out)
-    assert {int(float(r["epoch"])) for r in rows if r.get("epoch")} == {0, 1, 2}
+    assert {int(float(r["epoch"])) for r in rows if r.get("epoch")} == {0, 1, 2, 3, 4, 5}
     assert json.loads((out / "metrics.json").read_text())["status"] == "ok"
     assert not (out / ".mtlfw.lock").exists()  # released at the end
 
@@ -533,18 +533,24 @@ def test_the_lock_of_a_killed_run_is_taken_over_and_said_so(tmp_path, cache_dir)
 
 _TAKER = """
 import sys, time
+from pathlib import Path
 from mtlfw import run_lock
+folder, go, release = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
+print("READY", flush=True)
+while not go.exists():
+    time.sleep(0.005)
 try:
-    run_lock.acquire(sys.argv[1])
+    run_lock.acquire(folder)
 except run_lock.RunFolderInUse as e:
     print("REFUSED", e, flush=True)
     sys.exit(3)
 print("TOOK", flush=True)
-time.sleep(1)
+t0 = time.time()
+while not release.exists() and time.time() - t0 < 60:  # hold the lock until both have tried
+    time.sleep(0.01)
 """
 
 
-@pytest.mark.slow
 def test_two_processes_taking_over_one_stale_lock_one_wins(tmp_path):
     """A dead holder's lock (a torn one, as a kill while writing it leaves) and two processes
     started together to take it: one holds the folder, the other is refused naming it, four
@@ -556,9 +562,14 @@ def test_two_processes_taking_over_one_stale_lock_one_wins(tmp_path):
                               check=True)
         stale = {"pid": int(dead.stdout), "host": os.uname().nodename, "since": "then"}
         (folder / ".mtlfw.lock").write_text(json.dumps(stale) if i % 2 else '{"pid": 12')
-        procs = [subprocess.Popen([sys.executable, "-c", _TAKER, str(folder)], cwd=REPO, env=app_env(),
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
-        outs = [p.communicate(timeout=60) for p in procs]
+        go, release = tmp_path / f"go{i}", tmp_path / f"release{i}"
+        procs = [subprocess.Popen([sys.executable, "-c", _TAKER, str(folder), str(go), str(release)], cwd=REPO,
+                                  env=app_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+        assert [p.stdout.readline().strip() for p in procs] == ["READY", "READY"]
+        go.touch()  # both start taking the lock together
+        firsts = [p.stdout.readline() for p in procs]  # each has tried once it says
+        release.touch()
+        outs = [(first + out, err) for first, (out, err) in zip(firsts, (p.communicate(timeout=60) for p in procs))]
         codes = sorted(p.returncode for p in procs)
         assert codes == [0, 3], outs
         winner = next(p for p in procs if p.returncode == 0)
