@@ -279,12 +279,13 @@ def test_the_pool_waits_for_a_job_another_live_process_trains(tmp_path, capsys):
     job = Job("fg", ("+task=fg",))
     folder = pool.folder(job)
     code = ("import sys, time; from mtlfw import run_lock; "
-            "run_lock.acquire(sys.argv[1]); print('held', flush=True); time.sleep(3)")
+            "run_lock.acquire(sys.argv[1]); print('held', flush=True); time.sleep(5)")
     holder = subprocess.Popen([sys.executable, "-c", code, str(folder)], cwd=REPO, env=app_env(), stdout=subprocess.PIPE,
                               text=True)
     assert holder.stdout.readline().strip() == "held"
     assert pool.held(job)["pid"] == holder.pid
     pool.wait_for([job], poll_s=0.1)
-    assert holder.poll() is not None  # returned only once the holder was gone
+    # returned only once the holder let go (its lock goes at its exit, a moment before the process ends)
+    assert pool.held(job) is None and holder.wait(timeout=30) == 0
     assert f"job {job.name} is being trained by pid {holder.pid} on " in capsys.readouterr().out
     assert pool.held(job) is None
