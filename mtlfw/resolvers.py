@@ -22,6 +22,15 @@ def cpu_precision() -> str:
     return "bf16-mixed" if native.amx_available() and not native.amx_emulated() else "32-true"
 
 
+def sem_classes(data_set: str) -> list[str] | None:
+    """The semantic class list of a built-in data set (``data.sem_classes``), None if it has none."""
+    from mtlfw.data.semantic import semantic_classes
+
+    return semantic_classes(str(data_set))
+
+
+if not OmegaConf.has_resolver("sem_classes"):
+    OmegaConf.register_new_resolver("sem_classes", sem_classes)
 if not OmegaConf.has_resolver("grid_shape"):
     OmegaConf.register_new_resolver("grid_shape", grid_shape)
 if not OmegaConf.has_resolver("cpu_precision"):

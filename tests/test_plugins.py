@@ -30,29 +30,29 @@ def _entry_point_dist(root: Path) -> Path:
 
 @pytest.mark.slow
 def test_new_task_from_the_config_plugin_list_in_a_sweep(tmp_path, cache_dir):
-    """+task=[fg,sem] with plugins=[...]: the plugin's own task config is found, its metric is in
+    """+task=[fg,mat] with plugins=[...]: the plugin's own task config is found, its metric is in
     the metrics table, val/score and the multirun summary."""
     sweep = tmp_path / "sweep"
-    res = run_app(["-m", "plugins=[mtlfw_example_plugin]", "+task=[fg,sem]", "experiment=quick", *SMALL,
-                f"data.cache_dir={cache_dir}", "balancer.weights.sem=1,2", f"hydra.sweep.dir={sweep}"])
-    assert "| sem | mIoU |" in res.stdout
+    res = run_app(["-m", "plugins=[mtlfw_example_plugin]", "+task=[fg,mat]", "experiment=quick", *SMALL,
+                f"data.cache_dir={cache_dir}", "balancer.weights.mat=1,2", f"hydra.sweep.dir={sweep}"])
+    assert "| mat | mIoU |" in res.stdout
     rows = json.loads((sweep / "summary.json").read_text())
     assert len(rows) == 2
     for r in rows:
-        assert 0.0 <= r["val/sem/miou"] <= 1.0
+        assert 0.0 <= r["val/mat/miou"] <= 1.0
         # val/score is the mean of the heads' primary scores: FG AP and the plugin's mIoU
-        assert r["val/score"] == pytest.approx((r["val/fg/ap"] + r["val/sem/miou"]) / 2)
+        assert r["val/score"] == pytest.approx((r["val/fg/ap"] + r["val/mat/miou"]) / 2)
     md = (sweep / "summary.md").read_text()
     header = md.splitlines()[0]
     cols = [c.strip() for c in header.strip("|").split("|")]
     # each head's headline metrics and their baselines, nothing else (every metric is in summary.json)
     assert cols == ["run", "status", "overrides", "val/score", "val/fg/ap", "val/fg/iou", "val/fg/acc", "val/fg/positive_rate",
-                    "val/sem/miou", "val/sem/acc", "val/sem/majority_miou", "error"]
-    assert "val/sem/iou/ground" in rows[0]
+                    "val/mat/miou", "val/mat/acc", "val/mat/majority_miou", "error"]
+    assert "val/mat/iou/ground" in rows[0]
     # its checkpoint read without the plugin: the error names the plugin its run loaded
     res = run_app([f"ckpt={sweep / '0' / 'checkpoints' / 'best.ckpt'}", f"hydra.run.dir={tmp_path / 'eval'}"],
                   module="mtlfw.evaluate", ok=False)
-    assert res.returncode != 0 and "unknown head 'sem'" in res.stderr, res.stderr[-2000:]
+    assert res.returncode != 0 and "unknown head 'mat'" in res.stderr, res.stderr[-2000:]
     assert "loaded plugins=['mtlfw_example_plugin']: add plugins=[mtlfw_example_plugin]" in res.stderr
 
 
@@ -64,37 +64,36 @@ def test_new_task_and_backbone_from_an_entry_point_train_evaluate_predict(tmp_pa
     site = _entry_point_dist(tmp_path / "site")
     env = {"pythonpath": [site]}
     out = tmp_path / "run"
-    res = run_app(["+task=[fg,sem]", "model=tiny_sparse", "heads.fg.name=mlp_fg", *SMALL, "trainer.max_epochs=5", "optim.lr=0.01",
+    res = run_app(["+task=[fg,mat]", "model=tiny_sparse", "heads.fg.name=mlp_fg", *SMALL, "trainer.max_epochs=5", "optim.lr=0.01",
                    "optim.scheduler.name=none",  # ten steps: a constant rate, not a one-cycle warm-up
                    f"data.cache_dir={cache_dir}", f"hydra.run.dir={out}"], **env)
     assert "tiny_sparse backbone" in res.stderr + res.stdout
     m = json.loads((out / "metrics.json").read_text())
-    assert m["headline"]["sem"]["val/sem/miou"] == m["metrics"]["val/sem/miou"]
+    assert m["headline"]["mat"]["val/mat/miou"] == m["metrics"]["val/mat/miou"]
     # five epochs on four frames already beat always predicting the most frequent class (measured: 0.27 vs 0.11)
-    assert m["metrics"]["val/sem/miou"] > m["metrics"]["val/sem/majority_miou"], m["metrics"]
+    assert m["metrics"]["val/mat/miou"] > m["metrics"]["val/mat/majority_miou"], m["metrics"]
     ckpt = out / "checkpoints" / "last.ckpt"
     run_app([f"ckpt={ckpt}", f"hydra.run.dir={tmp_path / 'eval'}"], **env, module="mtlfw.evaluate")
     md = (out / "checkpoints" / "last.eval.md").read_text()
-    assert "### Semantic classes (sem), IoU %" in md and "| FG |" in md
+    assert "### Semantic classes (MAT), IoU %" in md and "| FG |" in md
     rec = json.loads((out / "checkpoints" / "last.eval.json").read_text())["results"]
-    assert rec["sem"]["miou"] == pytest.approx(m["metrics"]["val/sem/miou"], abs=1e-6)  # same frames, same metric
+    assert rec["mat"]["miou"] == pytest.approx(m["metrics"]["val/mat/miou"], abs=1e-6)  # same frames, same metric
     pred = tmp_path / "pred"
     run_app([f"ckpt={ckpt}", f"out_dir={pred}", "max_frames=1", f"hydra.run.dir={tmp_path / 'p'}"], **env,
          module="mtlfw.predict")
     z = np.load(pred / "frame_00000.npz")
-    assert z["pred_sem"].shape == (z["points"].shape[0],) and set(np.unique(z["pred_sem"])) <= set(range(-1, 6))
+    assert z["pred_mat"].shape == (z["points"].shape[0],) and set(np.unique(z["pred_mat"])) <= set(range(-1, 8))
     from PIL import Image
 
     img = Image.open(pred / "frame_00000.png")
-    # two panels (FG, SEM) side by side over the front-view range at 6 px/m: 70.4 m up, 80 m across
+    # two panels (FG, MAT) side by side over the front-view range at 6 px/m: 70.4 m up, 80 m across
     assert img.size == (2 * (480 + 4), 422 + 4)
 
 
 def test_semantic_metrics_against_a_hand_computed_confusion_matrix():
-    sys.path.insert(0, str(PLUGIN_DIR))
-    from mtlfw_example_plugin.semantic import SemanticMetrics
+    from mtlfw.heads.semantic import SemanticMetrics
 
-    m = SemanticMetrics(3)
+    m = SemanticMetrics(["a", "b", "c"])
     m.update(torch.tensor([0, 0, 1, 1, 2, 0]), torch.tensor([0, 0, 1, 2, 2, 1]))
     out = {k: float(v) for k, v in m.compute().items()}
     # class 0: TP 2, FP 1, FN 0 -> 2/3; class 1: TP 1, FP 1, FN 1 -> 1/3; class 2: TP 1, FP 0, FN 1 -> 1/2
@@ -102,6 +101,12 @@ def test_semantic_metrics_against_a_hand_computed_confusion_matrix():
     assert out["acc"] == pytest.approx(4 / 6)
     # always class 0 (2 of 6 points): IoU 2/6 for class 0, 0 for the others
     assert out["majority_miou"] == pytest.approx(2 / 6 / 3)
+    assert out["iou/b"] == pytest.approx(1 / 3)
+    # a class absent from the labels has no IoU and stays out of the mean
+    m.reset()
+    m.update(torch.tensor([0, 1, 1]), torch.tensor([0, 1, 0]))
+    out = {k: float(v) for k, v in m.compute().items()}
+    assert np.isnan(out["iou/c"]) and out["miou"] == pytest.approx((1 / 2 + 1 / 2) / 2)
 
 
 @pytest.fixture
@@ -144,8 +149,10 @@ def test_a_registered_label_travels_through_validation_transforms_and_collate(no
 
 
 def test_a_label_derived_from_point_attributes():
+    """The built-in ``sem`` label of the synthetic world, derived from each point's material;
+    the plugin's ``mat`` label is the material itself."""
     sys.path.insert(0, str(PLUGIN_DIR))
-    import mtlfw_example_plugin  # noqa: F401  (registers "sem")
+    import mtlfw_example_plugin  # noqa: F401  (registers "mat")
 
     from mtlfw.data.synthetic import MATERIALS, generate_frame
 
@@ -172,7 +179,7 @@ def test_the_search_path_plugin_adds_plugin_configs_to_mtlfw_apps_only(monkeypat
     from hydra_plugins.mtlfw_searchpath import MtlfwPluginSearchPath
 
     monkeypatch.syspath_prepend(str(PLUGIN_DIR))
-    monkeypatch.setattr(sys, "argv", ["mtlfw train", "plugins=[mtlfw_example_plugin]", "+task=[fg,sem]"])
+    monkeypatch.setattr(sys, "argv", ["mtlfw train", "plugins=[mtlfw_example_plugin]", "+task=[fg,mat]"])
     ours, theirs = ConfigSearchPathImpl(), ConfigSearchPathImpl()
     ours.append("main", "pkg://mtlfw/conf")
     theirs.append("main", "pkg://other_app/conf")

@@ -1,6 +1,6 @@
 """Puts mtlfw plugins' config folders on Hydra's search path, for mtlfw's own apps only.
 
-A plugin package ships config groups in its ``conf/`` folder (``conf/task/sem.yaml``,
+A plugin package ships config groups in its ``conf/`` folder (``conf/task/mat.yaml``,
 ``conf/model/...``). Hydra finds them through this search-path plugin: the ``conf/`` folders of
 the modules the ``mtlfw.plugins`` entry points name, and of those a ``plugins=[...]`` override
 on the command line names, are appended after mtlfw's own configs. Other Hydra applications in

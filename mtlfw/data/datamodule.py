@@ -80,10 +80,18 @@ class FrameDataModule(L.LightningDataModule):
                  voxel_size: Sequence[float] = (0.1, 0.1, 0.1), point_cloud_range: Sequence[float] = FRONT_VIEW_RANGE,
                  max_voxels: int | None = None, max_points_per_voxel: int | None = None, augment: dict | bool = True,
                  seed: int = 0, labels: Sequence[str] = (), name: str = "data set", gt_sampling: dict | None = None,
-                 min_box_points: int = 1, test_set=None, density: dict | None = None, frames_setting: str = "") -> None:
-        """``frames_setting``: the settings that give a split its frames, for messages."""
+                 min_box_points: int = 1, test_set=None, density: dict | None = None, frames_setting: str = "",
+                 sem_classes: Sequence[str] | None = None) -> None:
+        """``frames_setting``: the settings that give a split its frames, for messages;
+        ``sem_classes``: the semantic class list the config names (``data.sem_classes``), checked
+        against the data set's own."""
         super().__init__()
         self.name = name
+        own = source_attr(train_set, "sem_classes")
+        if sem_classes is not None and own is not None and tuple(sem_classes) != tuple(own):
+            raise ValueError(f"{name}: data.sem_classes {list(sem_classes)} is not this data set's class list "
+                             f"{list(own)} (its labels index that list; leave data.sem_classes as the data config sets it)")
+        self.sem_classes = tuple(sem_classes) if sem_classes is not None else (tuple(own) if own is not None else None)
         self.frames_setting = frames_setting
         self.train_set, self.val_set, self.test_set = train_set, val_set, test_set
         self.batch_size = batch_size
@@ -195,6 +203,16 @@ def synthetic_datamodule(train_frames: int = 16, val_frames: int = 4, seed: int 
         seed=seed, name="the synthetic data set", frames_setting="data.train_frames and data.val_frames set how many",
         test_set=SyntheticDataset(test_frames, "test", seed, beams, cache_dir, world) if test_frames else None, **kwargs,
     )
+
+
+def source_attr(ds, name: str, default=None):
+    """An attribute of a data set, also through ``Subset`` / ``TransformedFrames`` wrappers."""
+    while not hasattr(ds, name):
+        inner = next((getattr(ds, k) for k in ("dataset", "frames") if hasattr(ds, k)), None)
+        if inner is None:
+            return default
+        ds = inner
+    return getattr(ds, name)
 
 
 def _first(ds, n: int | None):

@@ -8,7 +8,7 @@ here the same way a plugin registers its own::
 
     from mtlfw.data.labels import LabelSpec, register_label
 
-    register_label(LabelSpec("sem", "int", doc="semantic class", derive=semantic_from_material))
+    register_label(LabelSpec("mat", "int", doc="what the ray hit", derive=material_of_point))
 """
 
 from __future__ import annotations
@@ -160,4 +160,14 @@ IP = register_label(LabelSpec("ip", "float", (3,), "box_fraction",
 DA = register_label(LabelSpec("da", "int", doc="drivable area: on the drivable surface and not an object"))
 GC = register_label(LabelSpec("gc", "int", doc="ground: a return from the ground surface"))
 GH = register_label(LabelSpec("gh", "float", (), "height", doc="ground height under the point, metres in the ego frame"))
-BUILTIN_LABELS = ("fg", "ip", "da", "gc", "gh")
+
+
+def _semantic_from_material(frame: Frame) -> np.ndarray | None:
+    from mtlfw.data.semantic import semantic_from_material
+
+    return semantic_from_material(frame)
+
+
+SEM = register_label(LabelSpec("sem", "int", doc="semantic class: an index into the data set's class list "
+                               "(data.sem_classes, mtlfw.data.semantic); -1 unknown", derive=_semantic_from_material))
+BUILTIN_LABELS = ("fg", "ip", "da", "gc", "gh", "sem")

@@ -30,9 +30,10 @@ import numpy as np
 from mtlfw.data.cache import cache_folder, cached, source_keyed_path
 from mtlfw.data.frame import Frame
 from mtlfw.data.kitti import SENSOR_HEIGHT, read_scan
+from mtlfw.data.semantic import SEMANTICKITTI_CLASSES, SEMANTICKITTI_MAP, lookup_table
 
 #: bump when the derived frames change (their cache is keyed by it)
-LABEL_VERSION = 1
+LABEL_VERSION = 2  # 2: sem
 SPLITS = {"train": ["00", "01", "02", "03", "04", "05", "06", "07", "09", "10"], "val": ["08"],
           "test": [f"{i:02d}" for i in range(11, 22)]}
 #: the data set's raw semantic ids (semantic-kitti.yaml): moving classes onto their static ones
@@ -128,6 +129,7 @@ class SemanticKITTIDataset:
             raise FileNotFoundError(f"SemanticKITTI: no scan under {seq_dir}/<NN>/velodyne for sequences {sequences}")
         self.sensor_height = float(sensor_height)
         self.class_names: tuple[str, ...] = ()
+        self.sem_classes = SEMANTICKITTI_CLASSES
         self.cache_dir = cache_folder(cache_dir, "semantickitti")
         self._poses: dict[str, np.ndarray | None] = {}
 
@@ -190,8 +192,10 @@ class SemanticKITTIDataset:
 
         gh = ground_height(points[:, :3], ground)
         gh[unknown] = np.nan
-        return Frame(points=points, labels={"fg": flag(OBJECT_IDS), "gc": flag(GROUND_IDS), "da": flag(DRIVABLE_IDS),
-                                            "gh": gh},
+        table = lookup_table(SEMANTICKITTI_MAP, max(int(sem.max()) + 1, 260))
+        labels = {"fg": flag(OBJECT_IDS), "gc": flag(GROUND_IDS), "da": flag(DRIVABLE_IDS), "gh": gh,
+                  "sem": table[sem].astype(np.int8)}
+        return Frame(points=points, labels=labels,
                      class_names=self.class_names, pose=pose, attributes={"semantic": sem.astype(np.int16)}, meta=meta)
 
 

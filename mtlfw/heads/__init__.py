@@ -11,6 +11,7 @@ from mtlfw.heads.point import (
     GroundHeightHead,
     PartLocationHead,
 )
+from mtlfw.heads.semantic import SemanticHead, SemanticMetrics
 
 __all__ = [
     "AnchorDetectionHead",
@@ -27,6 +28,8 @@ __all__ = [
     "PartLocationHead",
     "PointHead",
     "ReportTable",
+    "SemanticHead",
+    "SemanticMetrics",
     "VoxelDetectionHead",
     "sigmoid_focal_loss",
 ]

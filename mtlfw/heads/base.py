@@ -213,9 +213,11 @@ class PointHead(Head):
 
     out_channels = 1
 
-    def __init__(self, in_channels: int = 16, hidden: int = 0) -> None:
+    def __init__(self, in_channels: int = 16, hidden: int = 0, out_channels: int | None = None) -> None:
         super().__init__()
         self.in_channels = in_channels
+        if out_channels is not None:
+            self.out_channels = int(out_channels)
         if hidden > 0:
             self.fc = nn.Sequential(nn.Linear(in_channels, hidden, bias=False), nn.BatchNorm1d(hidden, eps=1e-3),
                                     nn.ReLU(), nn.Linear(hidden, self.out_channels))

@@ -1,7 +1,7 @@
 """An mtlfw plugin, as a user writes one in a package of their own: a new task with its own
-label (``sem``, per-point semantic classes: :mod:`.semantic`), a backbone (``tiny_sparse``:
+label (``mat``, what each ray hit: :mod:`.material`), a backbone (``tiny_sparse``:
 :mod:`.backbone`), a variant of a built-in head (``mlp_fg``), and config groups of its own
-(``conf/task/sem.yaml``, ``conf/model/tiny_sparse.yaml``), which the apps find on Hydra's
+(``conf/task/mat.yaml``, ``conf/model/tiny_sparse.yaml``), which the apps find on Hydra's
 search path.
 
 mtlfw imports it through the ``mtlfw.plugins`` entry point its ``pyproject.toml`` declares
@@ -13,7 +13,7 @@ from torch import nn
 
 from mtlfw.heads.point import ForegroundHead
 from mtlfw.registry import HEADS
-from mtlfw_example_plugin import backbone, semantic  # noqa: F401  (register sem and tiny_sparse)
+from mtlfw_example_plugin import backbone, material  # noqa: F401  (register mat and tiny_sparse)
 
 
 @HEADS.register("mlp_fg")

@@ -14,6 +14,7 @@ class_map:
   VEHICLE: [Car, Van, Truck]
   PEDESTRIAN: [Pedestrian, Person_sitting]
 cache_dir: default  # derived frames cached here (default: ~/.cache/mtlfw/kitti; null: off)
+sem_classes: null  # no per-point semantic classes (+task=sem needs a data set that has them)
 batch_size: 2
 num_workers: 0
 voxel_size: [0.1, 0.1, 0.1]

@@ -7,6 +7,8 @@ test_frames: 4
 beams: 64
 seed: 0
 cache_dir: default
+# per-point semantic classes (+task=sem): the data set's class list (mtlfw.data.semantic); null: none
+sem_classes: ${sem_classes:synthetic}
 batch_size: 2
 num_workers: 0
 voxel_size: [0.2, 0.2, 0.2]

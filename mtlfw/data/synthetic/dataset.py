@@ -12,6 +12,7 @@ import numpy as np
 
 from mtlfw.data.cache import cache_root, cached, load_frame, save_frame
 from mtlfw.data.frame import Frame
+from mtlfw.data.semantic import SYNTHETIC_CLASSES
 from mtlfw.data.synthetic import LidarConfig, SpinningLidar, drive_poses, generate_frame, make_frame
 from mtlfw.data.synthetic.world import World, WorldConfig
 
@@ -51,6 +52,7 @@ class SyntheticDataset:
         self.split = split
         self.seed = int(seed)
         self.beams = int(beams)
+        self.sem_classes = SYNTHETIC_CLASSES
         self.world_config = WorldConfig(**(world or {}))
         self.tag = _cache_tag(beams=beams, world=asdict(self.world_config))
         self.cache_dir = _cache_folder(cache_dir, self.tag)
