@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from conftest import REPO, run_app
 
+from mtlfw.data.semantic import SEMANTICKITTI_CLASSES
 from mtlfw.data.semantickitti import (
     DRIVABLE_IDS,
     GROUND_IDS,
@@ -34,7 +35,7 @@ def test_labels_follow_the_semantic_classes(root):
     assert ds.items == [("08", "000700"), ("08", "000750")]
     f = ds[0]
     sem = f.attributes["semantic"]
-    assert set(f.labels) == {"fg", "gc", "da", "gh"} and f.boxes.shape == (0, 7)
+    assert set(f.labels) == {"fg", "gc", "da", "gh", "sem"} and f.boxes.shape == (0, 7)
     unknown = sem == 0
     for name, ids in (("fg", OBJECT_IDS), ("gc", GROUND_IDS), ("da", DRIVABLE_IDS)):
         lab = f.labels[name]
@@ -45,6 +46,16 @@ def test_labels_follow_the_semantic_classes(root):
     # the road is at z = 0 in the ego frame (the velodyne raised by 1.73 m)
     road = sem == 40
     assert abs(np.median(f.points[road, 2])) < 0.1
+    # sem: the 19 classes of the learning map, unknown for unlabelled points and folded-away classes
+    cls = f.labels["sem"]
+    assert ds.sem_classes == SEMANTICKITTI_CLASSES and len(SEMANTICKITTI_CLASSES) == 19
+    assert (cls[unknown] == -1).all() and (cls[road] == SEMANTICKITTI_CLASSES.index("road")).all()
+    assert (cls[sem == 72] == SEMANTICKITTI_CLASSES.index("terrain")).all()
+    assert (cls[sem == 52] == -1).all()  # other-structure is not one of the 19
+    names = {SEMANTICKITTI_CLASSES[c] for c in np.unique(cls[f.labels["fg"] == 1])}
+    assert names <= {"car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist", "motorcyclist"}
+    ground_names = {"road", "parking", "sidewalk", "other-ground", "terrain"}
+    assert ((f.labels["gc"] == 1) == np.isin(cls, [SEMANTICKITTI_CLASSES.index(c) for c in ground_names])).all()
 
 
 def test_ground_height_from_the_scans_own_ground_on_held_out_ground_points(root):
@@ -104,11 +115,12 @@ def test_a_label_file_that_does_not_match_its_scan_is_named(root, tmp_path):
 
 @pytest.mark.slow
 def test_training_on_semantickitti_learns_the_road_tasks(root, tmp_path):
-    """+task=[fg,da,gc,gh] trained and scored on scan 700: the road tasks learn on real points. The shared scans are not centred on their sensor (scan 700 lies 25-157 m to its
+    """+task=[fg,da,gc,gh,sem] trained and scored on scan 700: the road tasks and the 19 semantic
+    classes learn on real points. The shared scans are not centred on their sensor (scan 700 lies 25-157 m to its
     right), so the range covers all of them."""
     out = tmp_path / "run"
     run_app(["data=semantickitti", f"data.root={root}", "data.train_split=[08]", "data.val_split=[08]",
-             "data.train_frames=1", "data.val_frames=1", f"data.cache_dir={tmp_path / 'cache'}", "+task=[fg,da,gc,gh]",
+             "data.train_frames=1", "data.val_frames=1", f"data.cache_dir={tmp_path / 'cache'}", "+task=[fg,da,gc,gh,sem]",
              "data.point_cloud_range=[-80.0,-160.0,-1.6,80.0,80.0,4.0]", "data.augment.rotation=0",
              "data.voxel_size=[0.4,0.4,0.4]", "trainer.max_epochs=6", "data.batch_size=1",
              "trainer.enable_progress_bar=false", "logger.name=none", f"hydra.run.dir={out}"])
@@ -116,3 +128,4 @@ def test_training_on_semantickitti_learns_the_road_tasks(root, tmp_path):
     # GC and DA above the AP of a constant score, GH under the ego plane's error (GH alone, 6 epochs: 21.6 cm against 42.8)
     assert m["val/gc/ap"] > m["val/gc/positive_rate"] + 0.15 and m["val/da/ap"] > m["val/da/positive_rate"] + 0.05, m
     assert m["val/gh/rmse_all"] < m["val/gh/plane_rmse_all"], m
+    assert m["val/sem/miou"] > m["val/sem/majority_miou"] and "val/sem/iou/traffic-sign" in m, m
