@@ -63,6 +63,7 @@ class MultiTaskLitModule(L.LightningModule):
         self.balancer = BALANCERS.build(config_dict(balancer), tasks=tasks)
         self.optim_cfg = config_dict(optim)
         self.val_metrics = nn.ModuleDict({t: h.metrics() for t, h in self.model.heads.items()})
+        self.exact_metrics = False
         self.final_metrics: dict[str, float] = {}
         #: per task, its metrics of the last validation epoch (unprefixed keys)
         self.task_metrics: dict[str, dict[str, float]] = {}
@@ -71,11 +72,35 @@ class MultiTaskLitModule(L.LightningModule):
         self.train_seconds = 0.0
         self._epoch_t0 = time.perf_counter()  # the running epoch's start
         self._voxels_seen = 0  # voxels of the running epoch's batches (on this rank)
-        self._val_seen: set[str] = set()  # the tasks whose labels this validation epoch has met
+        self._val_seen: set[tuple[str | None, str]] = set()  # (data set or None, task) whose labels validation met
+        #: data=mix: per data set, its validation metrics per task (built at validation start)
+        self.set_metrics = nn.ModuleDict()
+        #: per data set (of a mix), per task, its metrics of the last validation epoch
+        self.set_task_metrics: dict[str, dict[str, dict[str, float]]] = {}
 
     def use_exact_metrics(self, exact: bool = True) -> None:
         """Rebuild the validation metrics (``exact``: AP from every score, for evaluation)."""
+        self.exact_metrics = exact
         self.val_metrics = nn.ModuleDict({t: h.metrics(exact=exact) for t, h in self.model.heads.items()})
+        self.set_metrics = nn.ModuleDict()
+
+    def _validation_sets(self) -> list[str]:
+        """The data sets of the validation frames when they are a mix of several (else [])."""
+        from mtlfw.data.datamodule import source_attr
+
+        loaders = self.trainer.val_dataloaders
+        loaders = loaders if isinstance(loaders, (list, tuple)) else [loaders]
+        names: list[str] = []
+        for loader in loaders:
+            groups = source_attr(getattr(loader, "dataset", None), "groups")
+            names += [n for n, _ in groups()] if groups is not None else []
+        return names if len(names) > 1 else []
+
+    def on_validation_epoch_start(self) -> None:
+        names = self._validation_sets()
+        if sorted(self.set_metrics) != sorted(names):  # metrics per data set of a mix
+            self.set_metrics = nn.ModuleDict({n: nn.ModuleDict({t: h.metrics(exact=self.exact_metrics) for t, h in self.model.heads.items()})
+                                              for n in names}).to(self.device)
 
     @classmethod
     def from_checkpoint(cls, checkpoint: dict[str, Any]) -> MultiTaskLitModule:
@@ -189,44 +214,60 @@ class MultiTaskLitModule(L.LightningModule):
         losses = self.model.losses(outputs, batch)
         for t, v in losses.items():
             self.log(f"val/loss_{t}", v, batch_size=batch.batch_size, sync_dist=True)
+        data_set = batch.meta[0].get("dataset") if batch.meta else None  # a mix's batches hold one set each
+        per_set = dict(self.set_metrics.items()).get(data_set)
         for t, out in outputs.items():
             if self.model.heads[t].has_labels(batch):
                 self.model.heads[t].update_metrics(self.val_metrics[t], out, batch)
-                self._val_seen.add(t)
+                self._val_seen.add((None, t))
+                if per_set is not None:
+                    self.model.heads[t].update_metrics(per_set[t], out, batch)
+                    self._val_seen.add((data_set, t))
 
-    def _tasks_seen(self) -> set[str]:
-        """The tasks whose labels some validation batch had, on any rank (all ranks agree, so
-        that they compute, and synchronise, the same metrics)."""
-        tasks = list(self.val_metrics)
-        flags = torch.tensor([float(t in self._val_seen) for t in tasks], device=self.device)
+    def _tasks_seen(self) -> set[tuple[str | None, str]]:
+        """The (data set or None for all, task) pairs whose labels some validation batch had, on
+        any rank (all ranks agree, so that they compute, and synchronise, the same metrics)."""
+        keys = [(None, t) for t in self.val_metrics] + [(n, t) for n in self.set_metrics for t in self.set_metrics[n]]
+        flags = torch.tensor([float(k in self._val_seen) for k in keys], device=self.device)
         if self.trainer.world_size > 1:
             flags = self.trainer.strategy.reduce(flags, reduce_op="sum")
         self._val_seen = set()
-        return {t for t, f in zip(tasks, flags.tolist(), strict=True) if f > 0}
+        return {k for k, f in zip(keys, flags.tolist(), strict=True) if f > 0}
+
+    @staticmethod
+    def _compute(coll, seen: bool) -> dict[str, float] | None:
+        """A task's metrics of this epoch (None: no frame had its labels, or no labelled point), reset."""
+        try:
+            return {k: float(v) for k, v in coll.compute().items()} if seen else None
+        except (RuntimeError, ValueError):  # no labelled point seen for this task
+            return None
+        finally:
+            coll.reset()
 
     def on_validation_epoch_end(self) -> None:
         scores, flat, per_task = [], {}, {}
         seen = self._tasks_seen()
         for t, coll in self.val_metrics.items():
-            if t not in seen:  # no validation frame has this task's labels (KITTI has no GH): not scored
-                coll.reset()
+            vals = self._compute(coll, (None, t) in seen)  # no frame with its labels (KITTI has no GH): not scored
+            if vals is None:
                 continue
-            try:
-                vals = {k: float(v) for k, v in coll.compute().items()}
-            except (RuntimeError, ValueError):  # no labelled point seen for this task
-                coll.reset()
-                continue
-            coll.reset()
             per_task[t] = vals
-            for k, v in vals.items():
-                flat[f"val/{t}/{k}"] = v
+            flat.update({f"val/{t}/{k}": v for k, v in vals.items()})
             scores.append(self.model.heads[t].primary_score(vals))
         if scores:
             flat["val/score"] = sum(scores) / len(scores)
+        per_set: dict[str, dict[str, dict[str, float]]] = {}
+        for n, colls in self.set_metrics.items():
+            for t, coll in colls.items():
+                vals = self._compute(coll, (n, t) in seen)
+                if vals is not None:
+                    per_set.setdefault(n, {})[t] = vals
+                    flat.update({f"val/{n}/{t}/{k}": v for k, v in vals.items()})
         for k, v in flat.items():
             self.log(k, v, prog_bar=k == "val/score", sync_dist=False)
         self.final_metrics = flat
         self.task_metrics = per_task
+        self.set_task_metrics = per_set
 
     def configure_optimizers(self):
         cfg = self.optim_cfg

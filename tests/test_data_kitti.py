@@ -201,7 +201,7 @@ def test_show_draws_a_kitti_and_a_semantickitti_frame_with_their_labels(root, tm
     assert Image.open(tmp_path / "k.png").size[0] > Image.open(tmp_path / "k.png").size[1]  # two panels side by side
     if (sk / "sequences").is_dir():
         main(["--source", "semantickitti", "--root", str(sk), "--split", "val", "--out", str(tmp_path / "s.png")])
-        assert "labels ['da', 'fg', 'gc', 'gh']" in capsys.readouterr().out
+        assert "labels ['da', 'fg', 'gc', 'gh', 'sem']" in capsys.readouterr().out
 
 
 def test_detections_outside_the_camera_view_count_neither_way(root, monkeypatch):

@@ -68,7 +68,8 @@ def print_tables(tables: list[ReportTable]) -> None:
 
 
 def validate(module, dm, split: str = "val", precision: str = "fp32", accelerator: str = "auto") -> dict[str, dict[str, float]]:
-    """Each task's metrics of ``module`` over ``dm``'s ``split`` ("val" or "test")."""
+    """Each task's metrics of ``module`` over ``dm``'s ``split`` ("val" or "test"); those of each
+    data set of a mix are in ``module.set_task_metrics`` after it."""
     import lightning as L
 
     from mtlfw.apps.common import lightning_logs_through_root
@@ -129,12 +130,16 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, float]]:
     except ValueError as e:  # no such split
         raise SystemExit(f"evaluate split={split}: {e}") from None
     tables = build_tables(module.model.heads, results)
+    by_set = {n: m for n, m in module.set_task_metrics.items()}  # data=mix: a block of tables per data set
+    for n, m in by_set.items():
+        tables += [ReportTable(f"{n}: {t.title}", t.header, t.rows) for t in build_tables(module.model.heads, m)]
     print_tables(tables)
     out_dir = Path(cfg.out_dir) if cfg.get("out_dir") else ckpt.parent
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = ckpt.stem if split == "val" else f"{ckpt.stem}.{split}"
     (out_dir / f"{stem}.eval.json").write_text(json.dumps({"checkpoint": str(ckpt), "split": split, "precision": precision,
-                                                           "results": results}, indent=2))
+                                                           "results": results,
+                                                           **({"results_by_set": by_set} if by_set else {})}, indent=2))
     (out_dir / f"{stem}.eval.md").write_text(f"# Evaluation of {ckpt} ({split} split)\n\n" + to_markdown(tables))
     print(f"wrote {out_dir / (stem + '.eval.json')} and .md")
     return results

@@ -47,6 +47,12 @@ class Batch:
     def has(self, task: str) -> bool:
         return task in self.labels
 
+    def box_frames(self) -> list[int]:
+        """The frames whose boxes are annotations (``meta["annotated_boxes"]`` not False): the
+        frames detection trains and scores on."""
+        return [i for i in range(self.batch_size)
+                if not (i < len(self.meta) and isinstance(self.meta[i], dict) and self.meta[i].get("annotated_boxes") is False)]
+
     def to(self, device: torch.device | str) -> Batch:
         v = self.voxels
         vox = SparseTensor(v.features.to(device), v.indices.to(device), v.spatial_shape, v.batch_size, validate=False)

@@ -23,10 +23,12 @@ class EpochSampler(Sampler):
     epoch's number, both a pure function of ``(seed, epoch)``. The epoch travels with each index
     to the data set (also into loader workers), so augmentation depends on nothing but the seed,
     the frame and the epoch, and a run resumed from a checkpoint sees the very frames and
-    augmentations of the run it continues."""
+    augmentations of the run it continues. ``weights``: per frame, the probability of drawing
+    it (``data=mix``'s sampling weights): an epoch is then ``n`` draws with replacement."""
 
-    def __init__(self, n: int, seed: int, shuffle: bool) -> None:
+    def __init__(self, n: int, seed: int, shuffle: bool, weights: np.ndarray | None = None) -> None:
         self.n, self.seed, self.shuffle = n, int(seed), shuffle
+        self.weights = None if weights is None else torch.as_tensor(np.asarray(weights, np.float64))
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -36,12 +38,30 @@ class EpochSampler(Sampler):
         return self.n
 
     def __iter__(self):
-        if self.shuffle:
-            g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        if self.weights is not None and self.n:
+            order = torch.multinomial(self.weights, self.n, replacement=True, generator=g).tolist()
+        elif self.shuffle:
             order = torch.randperm(self.n, generator=g).tolist()
         else:
             order = range(self.n)
         return iter([(i, self.epoch) for i in order])
+
+
+class GroupedBatches(Sampler):
+    """Batches of ``(index, 0)`` that never mix two groups (the data sets of a mix), in order:
+    each validation batch belongs to one data set, so that its metrics go to that set's."""
+
+    def __init__(self, groups: Sequence[range], batch_size: int) -> None:
+        self.groups, self.batch_size = [g for g in groups if len(g)], int(batch_size)
+
+    def __len__(self) -> int:
+        return sum(-(-len(g) // self.batch_size) for g in self.groups)
+
+    def __iter__(self):
+        for g in self.groups:
+            for start in range(0, len(g), self.batch_size):
+                yield [(i, 0) for i in g[start:start + self.batch_size]]
 
 
 class TransformedFrames(Dataset):
@@ -81,10 +101,11 @@ class FrameDataModule(L.LightningDataModule):
                  max_voxels: int | None = None, max_points_per_voxel: int | None = None, augment: dict | bool = True,
                  seed: int = 0, labels: Sequence[str] = (), name: str = "data set", gt_sampling: dict | None = None,
                  min_box_points: int = 1, test_set=None, density: dict | None = None, frames_setting: str = "",
-                 sem_classes: Sequence[str] | None = None) -> None:
+                 sem_classes: Sequence[str] | None = None, train_weights: np.ndarray | None = None) -> None:
         """``frames_setting``: the settings that give a split its frames, for messages;
         ``sem_classes``: the semantic class list the config names (``data.sem_classes``), checked
-        against the data set's own."""
+        against the data set's own; ``train_weights``: per training frame, its probability of
+        being drawn (None: every frame once per epoch)."""
         super().__init__()
         self.name = name
         own = source_attr(train_set, "sem_classes")
@@ -111,7 +132,7 @@ class FrameDataModule(L.LightningDataModule):
         self._train = TransformedFrames(train_set, self.train_tf, seed, True, labels)
         self._val = TransformedFrames(val_set, self.val_tf, seed, False, labels)
         self._test = TransformedFrames(test_set, self.val_tf, seed, False, labels) if test_set is not None else None
-        self._train_sampler = EpochSampler(len(self._train), seed, shuffle=True)
+        self._train_sampler = EpochSampler(len(self._train), seed, shuffle=True, weights=train_weights)
 
     def check_fit(self) -> None:
         """Training needs training frames and validation frames (the checkpoint is chosen on
@@ -150,8 +171,12 @@ class FrameDataModule(L.LightningDataModule):
         self._train_sampler.set_epoch(epoch)
 
     def _loader(self, ds, batch_size, sampler):
-        return DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=self.num_workers,
-                          collate_fn=partial(collate_frames, voxelizer=self.voxelizer),
+        collate = partial(collate_frames, voxelizer=self.voxelizer)
+        groups = source_attr(ds, "groups")
+        if sampler is not None and not sampler.shuffle and groups is not None:  # evaluation of a mix: a set per batch
+            return DataLoader(ds, batch_sampler=GroupedBatches([r for _, r in groups()], batch_size),
+                              num_workers=self.num_workers, collate_fn=collate, persistent_workers=self.num_workers > 0)
+        return DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=self.num_workers, collate_fn=collate,
                           persistent_workers=self.num_workers > 0)
 
     def train_dataloader(self):
@@ -290,3 +315,69 @@ def semantickitti_datamodule(root: str | None = None, train_split="train", val_s
                              [(train_split, train_frames), (val_split, val_frames), (test_split, test_frames)],
                              f"SemanticKITTI at {root}", "data.train_split / data.val_split: train, val, test or a list "
                              "of sequences; data.train_frames / data.val_frames limit them", **kwargs)
+
+
+#: the data settings a mix gives every set it reads (the pipeline and the model's grid are one)
+MIX_SHARED = ("batch_size", "val_batch_size", "num_workers", "voxel_size", "point_cloud_range", "max_voxels",
+              "max_points_per_voxel", "augment", "min_box_points", "density")
+
+
+def set_config(name: str, spec: dict) -> dict:
+    """The data config of one set of a mix: its data set's own config (``conf/data/<name>.yaml``,
+    where mtlfw ships one) with ``spec``'s keys on top, resolved."""
+    from importlib.resources import files
+
+    from omegaconf import OmegaConf
+
+    import mtlfw.resolvers  # noqa: F401  (the resolvers the data configs use)
+
+    base = files("mtlfw.conf") / "data" / f"{name}.yaml"
+    cfg = OmegaConf.load(str(base)) if base.is_file() else OmegaConf.create({"name": name})
+    return OmegaConf.to_container(OmegaConf.merge(cfg, spec), resolve=True)  # type: ignore[return-value]
+
+
+@DATASETS.register("mix")
+def mix_datamodule(sets: dict | None = None, classes: Sequence[str] = ("VEHICLE", "PEDESTRIAN"),
+                   sem_classes: Sequence[str] | None = None, seed: int = 0, gt_sampling: dict | None = None,
+                   **kwargs) -> FrameDataModule:
+    """Frames of several data sets in one run (:class:`mtlfw.data.mix.MixedFrames`): ``sets``
+    maps a set's name to its data config (``name``: the data set, default the key; ``weight``:
+    its share of the training draws, default 1; any key of that data set's config, e.g.
+    ``root``, ``train_frames``, ``class_map``); the pipeline and grid settings (voxel size,
+    range, batch size, augmentation, ...) are the mix's. ``classes``: the run's box classes, onto
+    which every set's ``class_map`` names its own; ``sem_classes``: the semantic class list of
+    ``+task=sem`` (sets with another list give no ``sem``)."""
+    from mtlfw.data.mix import MixedFrames
+
+    if not sets:
+        raise ValueError("data=mix needs data.sets: a set name -> its data config, e.g. {synthetic: {weight: 1}, "
+                         "kitti: {root: /data/kitti, weight: 1}}")
+    shared = {k: kwargs[k] for k in MIX_SHARED if k in kwargs}
+    parts: dict[str, list] = {"train": [], "val": [], "test": []}
+    weights, own_sem, described = {}, {}, []
+    for set_name, spec in sets.items():
+        spec = dict(spec or {})
+        weight = float(spec.pop("weight", 1.0))
+        if weight < 0:
+            raise ValueError(f"data.sets.{set_name}.weight must be >= 0, got {weight}")
+        kind = str(spec.pop("name", set_name))
+        cfg = {**set_config(kind, spec), **shared, "name": kind, "gt_sampling": None, "seed": seed}
+        try:
+            sub = DATASETS.build(cfg)
+        except (TypeError, ValueError, FileNotFoundError) as e:
+            raise type(e)(f"data.sets.{set_name} ({kind}): {e}") from e
+        weights[set_name] = weight
+        own_sem[set_name] = sub.sem_classes
+        for split, ds in (("train", sub.train_set), ("val", sub.val_set), ("test", sub.test_set)):
+            if ds is not None:
+                parts[split].append((set_name, ds))
+        described.append(f"{set_name}: {sub.name} x {weight:g}")
+
+    def mixed(split):
+        return MixedFrames(parts[split], classes, sem_classes, own_sem) if parts[split] else None
+
+    train = mixed("train")
+    return FrameDataModule(train, mixed("val"), test_set=mixed("test"), seed=seed, gt_sampling=gt_sampling,
+                           name=f"a mix of {len(sets)} data sets ({'; '.join(described)})",
+                           frames_setting="data.sets.<set>.train_frames / val_frames limit each set's",
+                           sem_classes=sem_classes, train_weights=train.set_weights(weights), **kwargs)

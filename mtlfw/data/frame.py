@@ -27,6 +27,10 @@ class Frame:
         ``ring`` (the laser that fired), ``material`` (synthetic: what the ray hit). Transforms
         carry them like labels; label specs may derive labels from them.
     pose: (4, 4) float64 world_SE3_ego when known.
+    meta: facts about the frame: ``source`` (its data set), ``dataset`` (its set in a mix),
+        ``scored_view`` (the part of the scan its boxes annotate), ``annotated_boxes`` (False:
+        the data set draws no boxes for this frame, so no box is not "no object": detection
+        neither trains nor scores there; SemanticKITTI, unlabelled splits).
     """
 
     points: np.ndarray
@@ -78,6 +82,11 @@ class Frame:
         m = self.meta
         parts = [str(m.get(k)) for k in ("sweep", "log", "timestamp_ns", "seed") if m.get(k) is not None]
         return f"{m.get('source', 'frame')} ({', '.join(parts)})" if parts else str(m.get("source", "frame"))
+
+    @property
+    def annotated_boxes(self) -> bool:
+        """Whether the frame's boxes are annotations (see ``meta``)."""
+        return bool(self.meta.get("annotated_boxes", True))
 
     @property
     def num_points(self) -> int:

@@ -39,7 +39,7 @@ from mtlfw.data.frame import Frame
 from mtlfw.geometry.boxes import box_local_coords, points_in_boxes
 
 #: bump when the derived frames change (their cache is keyed by it)
-LABEL_VERSION = 2  # 2: meta['scored_view']
+LABEL_VERSION = 3  # 2: meta['scored_view']; 3: meta['annotated_boxes'] of testing frames
 #: the velodyne's height above the road in KITTI's recording car (metres)
 SENSOR_HEIGHT = 1.73
 #: KITTI's classes onto mtlfw's (configurable per data set); others, and DontCare, are not objects
@@ -302,7 +302,7 @@ class KITTIDataset:
         meta = {"source": "kitti", "frame": fid, "sweep": str(scan_path),
                 "scored_view": camera_view_wedge(calib, image_size)}
         if not self.labelled:
-            return Frame(points=points, class_names=self.class_names, meta=meta)
+            return Frame(points=points, class_names=self.class_names, meta={**meta, "annotated_boxes": False})
         objects = read_labels(self.base / "label_2" / f"{fid}.txt")
         boxes_all = boxes_to_velo(objects, calib)
         boxes_all[:, 2] += self.sensor_height

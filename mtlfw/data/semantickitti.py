@@ -177,7 +177,7 @@ class SemanticKITTIDataset:
         scan_path, label_path = self._paths(seq, scan)
         points = read_scan(scan_path).copy()
         points[:, 2] += self.sensor_height
-        meta = {"source": "semantickitti", "sequence": seq, "scan": scan, "sweep": str(scan_path)}
+        meta = {"source": "semantickitti", "sequence": seq, "scan": scan, "sweep": str(scan_path), "annotated_boxes": False}
         pose = self.pose(seq, scan)
         if not self.labelled:
             return Frame(points=points, class_names=self.class_names, pose=pose, meta=meta)

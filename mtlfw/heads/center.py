@@ -200,9 +200,10 @@ class CenterDetectionHead(DetectionHead):
 
     def loss(self, outputs: dict[str, Tensor], batch: Batch) -> dict[str, Tensor]:
         hm, reg = outputs["heatmap"].float(), outputs["reg"].float()
-        bsz, _k, h, w = hm.shape
+        _bsz, _k, h, w = hm.shape
         heat_l, reg_l, facing_l = [], [], []
-        for i in range(bsz):
+        frames = batch.box_frames()  # frames without box annotations: no target, not even background
+        for i in frames:
             heat, cells, target, _lab, objects = self.targets(batch.boxes[i].float(), batch.box_labels[i], h, w)
             p = torch.sigmoid(hm[i]).clamp(1e-4, 1 - 1e-4)
             pos = heat.eq(1).float()
@@ -216,8 +217,9 @@ class CenterDetectionHead(DetectionHead):
                 reg_l.append(F.l1_loss(pred, target, reduction="sum") / cells.numel())
                 facing_l.append(F.softplus(-self.facing_score(outputs["shared"][i], objects)).mean())
         zero = zero_loss(reg)
-        return {"heatmap": sum(heat_l) / bsz, "reg": (sum(reg_l) if reg_l else zero) / bsz,
-                "facing": (sum(facing_l) if facing_l else zero) / bsz}
+        n = max(len(frames), 1)
+        return {"heatmap": (sum(heat_l) if heat_l else zero_loss(hm)) / n, "reg": (sum(reg_l) if reg_l else zero) / n,
+                "facing": (sum(facing_l) if facing_l else zero) / n}
 
     def total_loss(self, parts) -> Tensor:
         wh, wr, wd = self.loss_weights

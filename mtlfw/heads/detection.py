@@ -115,7 +115,8 @@ class DetectionHead(Head):
         return {"boxes": b[kept], "scores": s[kept], "labels": lab[kept]}
 
     def has_labels(self, batch: Batch) -> bool:
-        return len(batch.boxes) == batch.batch_size  # boxes (possibly none) exist for every frame
+        """Some frame of the batch has annotated boxes (possibly none: a scene without objects)."""
+        return len(batch.boxes) == batch.batch_size and bool(batch.box_frames())
 
     def metrics(self, exact: bool = False) -> DetectionAP:
         return DetectionAP(self.class_names)
@@ -125,17 +126,20 @@ class DetectionHead(Head):
         of the scan (``meta["scored_view"]``: KITTI's front camera) is scored there alone, as the
         data set's own evaluation does: detections and boxes outside it count neither way."""
         dets = self.decode(outputs, batch)
-        pb, ps, pl = [d["boxes"] for d in dets], [d["scores"] for d in dets], [d["labels"] for d in dets]
-        gb, gl = list(batch.boxes), list(batch.box_labels)
-        for i, meta in enumerate(batch.meta):
+        frames = batch.box_frames()  # frames without box annotations are not scored
+        pb, ps, pl = [dets[i]["boxes"] for i in frames], [dets[i]["scores"] for i in frames], [dets[i]["labels"] for i in frames]
+        gb, gl = [batch.boxes[i] for i in frames], [batch.box_labels[i] for i in frames]
+        for j, i in enumerate(frames):
+            meta = batch.meta[i] if i < len(batch.meta) else None
             view = meta.get("scored_view") if isinstance(meta, dict) else None
             if view is None:
                 continue
-            keep = in_view(pb[i][:, :2], view)
-            pb[i], ps[i], pl[i] = pb[i][keep], ps[i][keep], pl[i][keep]
-            keep = in_view(gb[i][:, :2], view)
-            gb[i], gl[i] = gb[i][keep], gl[i][keep]
-        metrics.update(pb, ps, pl, gb, gl)
+            keep = in_view(pb[j][:, :2], view)
+            pb[j], ps[j], pl[j] = pb[j][keep], ps[j][keep], pl[j][keep]
+            keep = in_view(gb[j][:, :2], view)
+            gb[j], gl[j] = gb[j][keep], gl[j][keep]
+        if frames:
+            metrics.update(pb, ps, pl, gb, gl)
 
     def columns(self, metrics) -> list[Headline]:
         """mAP_BEV, mAP_3D, then AP_BEV of each class by range (at the class's IoU)."""
@@ -255,7 +259,8 @@ class AnchorDetectionHead(DetectionHead):
         anchors, acls = self.anchors_for((h, w), outputs["cls"].device)
         k = len(self.class_names)
         cls_l, box_l, dir_l = [], [], []
-        for i in range(batch.batch_size):
+        frames = batch.box_frames()  # frames without box annotations: no target, not even background
+        for i in frames:
             t = assign_targets(anchors, acls, batch.boxes[i], batch.box_labels[i], self.thresholds)
             pos, care = t.labels > 0, t.labels >= 0
             npos = pos.sum().clamp(min=1).float()
@@ -270,8 +275,9 @@ class AnchorDetectionHead(DetectionHead):
                                               beta=1 / 9, reduction="sum") / npos)
                 dir_l.append(F.cross_entropy(outputs["dir"][i][pos], t.dir_bins[pos], reduction="sum") / npos)
         zero = zero_loss(outputs["box"])
-        n = batch.batch_size
-        return {"cls": sum(cls_l) / n, "box": (sum(box_l) if box_l else zero) / n, "dir": (sum(dir_l) if dir_l else zero) / n}
+        n = max(len(frames), 1)
+        return {"cls": (sum(cls_l) if cls_l else zero_loss(outputs["cls"])) / n, "box": (sum(box_l) if box_l else zero) / n,
+                "dir": (sum(dir_l) if dir_l else zero) / n}
 
     def total_loss(self, parts) -> Tensor:
         wc, wb, wd = self.loss_weights
@@ -329,12 +335,17 @@ class VoxelDetectionHead(DetectionHead):
         return batch.voxels.features[:, :3], batch.voxels.indices[:, 0].long()
 
     def _targets(self, batch: Batch):
+        """(class per voxel, -1 background, -2 no annotation: a frame without boxes; its box)."""
         from mtlfw.geometry.boxes import points_in_boxes
 
         p, frame = self._reference(batch)
         cls = torch.full((p.shape[0],), -1, dtype=torch.long, device=p.device)
         boxes = torch.zeros(p.shape[0], 7, device=p.device)
+        frames = batch.box_frames()
         for i in range(batch.batch_size):
+            if i not in frames:
+                cls[frame == i] = -2
+                continue
             sel = torch.nonzero(frame == i).squeeze(1)
             if sel.numel() == 0 or batch.boxes[i].shape[0] == 0:
                 continue
@@ -346,10 +357,11 @@ class VoxelDetectionHead(DetectionHead):
 
     def loss(self, outputs: dict[str, Tensor], batch: Batch) -> dict[str, Tensor]:
         cls, boxes = self._targets(batch)
-        pos = cls >= 0
+        pos, care = cls >= 0, cls >= -1
         npos = pos.sum().clamp(min=1).float()
         onehot = F.one_hot(cls.clamp(min=0), len(self.class_names)).float() * pos[:, None]
-        parts = {"cls": sigmoid_focal_loss(outputs["cls"], onehot).sum() / npos, "box": zero_loss(outputs["reg"])}
+        focal = sigmoid_focal_loss(outputs["cls"], onehot) * care[:, None]
+        parts = {"cls": focal.sum() / npos, "box": zero_loss(outputs["reg"])}
         if bool(pos.any()):
             p, _ = self._reference(batch)
             b = boxes[pos]
