@@ -72,9 +72,11 @@ class TransformedFrames(Dataset):
     augmentation of frame i in epoch e is drawn from ``(seed, i, e)``, so it differs between
     epochs and is the same wherever and whenever it is computed."""
 
-    def __init__(self, frames, transform, seed: int, augment: bool, labels: Sequence[str] = ()) -> None:
+    def __init__(self, frames, transform, seed: int, augment: bool, labels: Sequence[str] = (),
+                 point_features: int | None = None) -> None:
         self.frames, self.transform, self.seed, self.augment = frames, transform, seed, augment
         self.labels = tuple(labels)
+        self.point_features = point_features
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -82,7 +84,11 @@ class TransformedFrames(Dataset):
     def __getitem__(self, key):
         i, epoch = key if isinstance(key, tuple) else (key, 0)
         rng = np.random.default_rng([self.seed, int(i), int(epoch) if self.augment else 0])
-        return self.transform(derive_labels(self.frames[int(i)], self.labels), rng)
+        frame = self.frames[int(i)]
+        if self.point_features is not None and frame.points.shape[1] != self.point_features:
+            raise ValueError(f"{frame._where()}: its points have {frame.points.shape[1]} values each (x, y, z, ...), the "
+                             f"model reads {self.point_features} (data.point_features)")
+        return self.transform(derive_labels(frame, self.labels), rng)
 
 
 class FrameDataModule(L.LightningDataModule):
@@ -101,11 +107,13 @@ class FrameDataModule(L.LightningDataModule):
                  max_voxels: int | None = None, max_points_per_voxel: int | None = None, augment: dict | bool = True,
                  seed: int = 0, labels: Sequence[str] = (), name: str = "data set", gt_sampling: dict | None = None,
                  min_box_points: int = 1, test_set=None, density: dict | None = None, frames_setting: str = "",
-                 sem_classes: Sequence[str] | None = None, train_weights: np.ndarray | None = None) -> None:
+                 sem_classes: Sequence[str] | None = None, train_weights: np.ndarray | None = None,
+                 point_features: int | None = None) -> None:
         """``frames_setting``: the settings that give a split its frames, for messages;
         ``sem_classes``: the semantic class list the config names (``data.sem_classes``), checked
         against the data set's own; ``train_weights``: per training frame, its probability of
-        being drawn (None: every frame once per epoch)."""
+        being drawn (None: every frame once per epoch); ``point_features``: the values per point
+        the model reads (``data.point_features``: x, y, z, intensity[, time lag]), checked per frame."""
         super().__init__()
         self.name = name
         own = source_attr(train_set, "sem_classes")
@@ -129,9 +137,11 @@ class FrameDataModule(L.LightningDataModule):
             self.train_tf.transforms.insert(0, self.gt_sampler)
         self.val_tf = build_transforms(point_cloud_range, False, min_box_points=min_box_points, density=density)
         self.seed = seed
-        self._train = TransformedFrames(train_set, self.train_tf, seed, True, labels)
-        self._val = TransformedFrames(val_set, self.val_tf, seed, False, labels)
-        self._test = TransformedFrames(test_set, self.val_tf, seed, False, labels) if test_set is not None else None
+        self.point_features = point_features
+        self._train = TransformedFrames(train_set, self.train_tf, seed, True, labels, point_features)
+        self._val = TransformedFrames(val_set, self.val_tf, seed, False, labels, point_features)
+        self._test = (TransformedFrames(test_set, self.val_tf, seed, False, labels, point_features)
+                      if test_set is not None else None)
         self._train_sampler = EpochSampler(len(self._train), seed, shuffle=True, weights=train_weights)
 
     def check_fit(self) -> None:
@@ -317,8 +327,31 @@ def semantickitti_datamodule(root: str | None = None, train_split="train", val_s
                              "of sequences; data.train_frames / data.val_frames limit them", **kwargs)
 
 
+@DATASETS.register("nuscenes")
+def nuscenes_datamodule(root: str | None = None, version: str = "v1.0-trainval", train_split="train", val_split="val",
+                        class_map: dict | None = None, sweeps: int = 0, lidarseg: str | bool = "auto",
+                        train_frames: int | None = None, val_frames: int | None = None, cache_dir: str | None = "default",
+                        test_split=None, test_frames: int | None = None, point_features: int = 5,
+                        **kwargs) -> FrameDataModule:
+    """nuScenes under ``root`` (``<version>/*.json``, ``samples/LIDAR_TOP``):
+    :class:`mtlfw.data.nuscenes.NuScenesDataset` per split; ``sweeps``: previous sweeps merged
+    into each keyframe; ``point_features`` must be 5 (x, y, z, intensity, time lag)."""
+    from mtlfw.data.nuscenes import NuScenesDataset
+
+    _require_root(root, "data=nuscenes needs the folder of your nuScenes data (<version>/*.json, samples/LIDAR_TOP): "
+                        "data.root=/path/to/nuscenes, or set MTLFW_NUSCENES_ROOT")
+    if int(point_features) != 5:
+        raise ValueError(f"data=nuscenes: point_features={point_features}, but its points have 5 (x, y, z, intensity, "
+                         "time lag)")
+    return _split_datamodule(lambda split: NuScenesDataset(root, version, split, class_map, sweeps, cache_dir, lidarseg),
+                             [(train_split, train_frames), (val_split, val_frames), (test_split, test_frames)],
+                             f"nuScenes {version} at {root}", "data.train_split / data.val_split: official split names "
+                             "or lists of scenes; data.train_frames / data.val_frames limit them",
+                             point_features=point_features, **kwargs)
+
+
 #: the data settings a mix gives every set it reads (the pipeline and the model's grid are one)
-MIX_SHARED = ("batch_size", "val_batch_size", "num_workers", "voxel_size", "point_cloud_range", "max_voxels",
+MIX_SHARED = ("point_features", "batch_size", "val_batch_size", "num_workers", "voxel_size", "point_cloud_range", "max_voxels",
               "max_points_per_voxel", "augment", "min_box_points", "density")
 
 
@@ -339,20 +372,22 @@ def set_config(name: str, spec: dict) -> dict:
 @DATASETS.register("mix")
 def mix_datamodule(sets: dict | None = None, classes: Sequence[str] = ("VEHICLE", "PEDESTRIAN"),
                    sem_classes: Sequence[str] | None = None, seed: int = 0, gt_sampling: dict | None = None,
-                   **kwargs) -> FrameDataModule:
+                   point_features: int = 4, **kwargs) -> FrameDataModule:
     """Frames of several data sets in one run (:class:`mtlfw.data.mix.MixedFrames`): ``sets``
     maps a set's name to its data config (``name``: the data set, default the key; ``weight``:
     its share of the training draws, default 1; any key of that data set's config, e.g.
     ``root``, ``train_frames``, ``class_map``); the pipeline and grid settings (voxel size,
     range, batch size, augmentation, ...) are the mix's. ``classes``: the run's box classes, onto
     which every set's ``class_map`` names its own; ``sem_classes``: the semantic class list of
-    ``+task=sem`` (sets with another list give no ``sem``)."""
+    ``+task=sem`` (sets with another list give no ``sem``); ``point_features``: the columns
+    of every point (sets with fewer get zeros: a time lag of 0 for a set without sweeps)."""
     from mtlfw.data.mix import MixedFrames
 
     if not sets:
         raise ValueError("data=mix needs data.sets: a set name -> its data config, e.g. {synthetic: {weight: 1}, "
                          "kitti: {root: /data/kitti, weight: 1}}")
     shared = {k: kwargs[k] for k in MIX_SHARED if k in kwargs}
+    shared.pop("point_features", None)  # each set reads its own columns; the mix pads them
     parts: dict[str, list] = {"train": [], "val": [], "test": []}
     weights, own_sem, described = {}, {}, []
     for set_name, spec in sets.items():
@@ -374,10 +409,11 @@ def mix_datamodule(sets: dict | None = None, classes: Sequence[str] = ("VEHICLE"
         described.append(f"{set_name}: {sub.name} x {weight:g}")
 
     def mixed(split):
-        return MixedFrames(parts[split], classes, sem_classes, own_sem) if parts[split] else None
+        return MixedFrames(parts[split], classes, sem_classes, own_sem, point_features) if parts[split] else None
 
     train = mixed("train")
     return FrameDataModule(train, mixed("val"), test_set=mixed("test"), seed=seed, gt_sampling=gt_sampling,
                            name=f"a mix of {len(sets)} data sets ({'; '.join(described)})",
                            frames_setting="data.sets.<set>.train_frames / val_frames limit each set's",
-                           sem_classes=sem_classes, train_weights=train.set_weights(weights), **kwargs)
+                           sem_classes=sem_classes, train_weights=train.set_weights(weights), point_features=point_features,
+                           **kwargs)

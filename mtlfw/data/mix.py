@@ -25,11 +25,15 @@ log = logging.getLogger("mtlfw.data")
 class MixedFrames(Dataset):
     """The frames of ``parts`` ((set name, frames) each) one after the other, their boxes'
     classes onto ``classes``. A set whose semantic class list (its ``sem_classes``) is not
-    ``sem_classes`` gives no ``sem`` label here (its ids index another list)."""
+    ``sem_classes`` gives no ``sem`` label here (its ids index another list). ``point_features``:
+    the columns of every point; a set with fewer gets zeros appended (a time lag of 0 where a set
+    merges no sweeps), one with more is an error."""
 
     def __init__(self, parts: Sequence[tuple[str, Dataset]], classes: Sequence[str],
-                 sem_classes: Sequence[str] | None = None, own_sem: dict[str, Sequence[str] | None] | None = None) -> None:
+                 sem_classes: Sequence[str] | None = None, own_sem: dict[str, Sequence[str] | None] | None = None,
+                 point_features: int | None = None) -> None:
         self.parts = [(str(n), ds) for n, ds in parts]
+        self.point_features = None if point_features is None else int(point_features)
         self.classes = tuple(classes)
         self.sem_classes = tuple(sem_classes) if sem_classes is not None else None
         own_sem = own_sem or {}
@@ -72,7 +76,13 @@ class MixedFrames(Dataset):
         f = ds[index - self.offsets[k]]
         labels = {n: v for n, v in f.labels.items() if not (n == "sem" and name in self._drop_sem)}
         box_labels = self._class_map(name, tuple(f.class_names))[f.box_labels] if len(f.box_labels) else f.box_labels
-        return replace(f, box_labels=box_labels, class_names=self.classes, labels=labels,
+        points = f.points
+        if self.point_features is not None and points.shape[1] != self.point_features:
+            if points.shape[1] > self.point_features:
+                raise ValueError(f"data=mix: set {name!r} gives {points.shape[1]} values per point, the mix "
+                                 f"{self.point_features} (data.point_features): set it to the most of its sets'")
+            points = np.pad(points, ((0, 0), (0, self.point_features - points.shape[1])))
+        return replace(f, points=points, box_labels=box_labels, class_names=self.classes, labels=labels,
                        meta={**f.meta, "dataset": name})
 
     def set_weights(self, weights: dict[str, float]) -> np.ndarray:

@@ -12,6 +12,7 @@ test_split: null
 # sweeps with their derived labels are cached here (default: ~/.cache/mtlfw/av2; null: off)
 cache_dir: default
 sem_classes: null  # no per-point semantic classes (+task=sem needs a data set that has them)
+point_features: 4  # per point: x, y, z, intensity (the backbone's input channels)
 batch_size: 2
 num_workers: 0
 voxel_size: [0.1, 0.1, 0.1]

@@ -15,6 +15,7 @@ class_map:
   PEDESTRIAN: [Pedestrian, Person_sitting]
 cache_dir: default  # derived frames cached here (default: ~/.cache/mtlfw/kitti; null: off)
 sem_classes: null  # no per-point semantic classes (+task=sem needs a data set that has them)
+point_features: 4  # per point: x, y, z, intensity (the backbone's input channels)
 batch_size: 2
 num_workers: 0
 voxel_size: [0.1, 0.1, 0.1]

@@ -12,6 +12,7 @@ classes: [VEHICLE, PEDESTRIAN]
 sem_classes: null
 seed: 0
 # the pipeline and grid, one for every set
+point_features: 4  # per point: x, y, z, intensity (a mix: the most of its sets; sets with fewer get zeros)
 batch_size: 2
 num_workers: 0
 voxel_size: [0.1, 0.1, 0.1]

@@ -12,6 +12,7 @@ sensor_height: 1.73  # metres from the road up to the velodyne: the ego frame's 
 cache_dir: default  # derived frames cached here (default: ~/.cache/mtlfw/semantickitti; null: off)
 # per-point semantic classes (+task=sem): the data set's class list (mtlfw.data.semantic); null: none
 sem_classes: ${sem_classes:semantickitti}
+point_features: 4  # per point: x, y, z, intensity (the backbone's input channels)
 batch_size: 2
 num_workers: 0
 voxel_size: [0.1, 0.1, 0.1]

@@ -9,6 +9,7 @@ seed: 0
 cache_dir: default
 # per-point semantic classes (+task=sem): the data set's class list (mtlfw.data.semantic); null: none
 sem_classes: ${sem_classes:synthetic}
+point_features: 4  # per point: x, y, z, intensity (the backbone's input channels)
 batch_size: 2
 num_workers: 0
 voxel_size: [0.2, 0.2, 0.2]

@@ -3,4 +3,4 @@ backbone:
   name: pointpillars
   point_cloud_range: ${data.point_cloud_range}
   pillar_size: [0.2, 0.2]  # 400 x 352 pillars on the front view: divisible by the stride 8
-  in_channels: 4
+  in_channels: ${data.point_features}

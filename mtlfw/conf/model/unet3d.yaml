@@ -1,5 +1,5 @@
 backbone:
   name: unet3d
-  in_channels: 4
+  in_channels: ${data.point_features}
   grid_shape: ${grid_shape:${data.point_cloud_range},${data.voxel_size}}
   sparse_ops: mtlfw  # or spconv: spconv 2.x's kernels (e.g. CUDA); same weights
