@@ -100,7 +100,7 @@ def test_derived_sweeps_are_cached_and_read_back_equal(av2_log, tmp_path, monkey
 
     ds = AV2Dataset(av2_log, cache_dir=tmp_path)
     first = ds[1]
-    assert len(list(tmp_path.glob("*.npz"))) == 1
+    assert len(list(tmp_path.glob("*.frame"))) == 1
     monkeypatch.setattr(AV2Dataset, "_derive", lambda *a: (_ for _ in ()).throw(AssertionError("derived again")))
     again = AV2Dataset(av2_log, cache_dir=tmp_path)[1]
     assert np.array_equal(first.points, again.points) and np.array_equal(first.boxes, again.boxes)
@@ -109,7 +109,7 @@ def test_derived_sweeps_are_cached_and_read_back_equal(av2_log, tmp_path, monkey
     # another class map is another cache entry
     monkeypatch.undo()
     AV2Dataset(av2_log, class_map={"PEDESTRIAN": ["PEDESTRIAN"]}, cache_dir=tmp_path)[1]
-    assert len(list(tmp_path.glob("*.npz"))) == 2
+    assert len(list(tmp_path.glob("*.frame"))) == 2
 
 
 @pytest.mark.slow

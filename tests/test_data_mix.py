@@ -139,5 +139,7 @@ def test_a_mixed_run_of_synthetic_kitti_and_semantickitti_trains_and_scores_each
     for s in ("synthetic", "kitti", "semantickitti"):
         assert any(t.startswith(f"{s}: Segmentation") for t in titles), titles
     assert "kitti: Object detection (od), AP %, R40" in titles and not any(t.startswith("semantickitti: Object") for t in titles)
+    # KITTI's own table (by difficulty) for the KITTI frames, and only for them
+    assert "kitti: KITTI (od), AP %, R40, by difficulty" in titles and "synthetic: KITTI (od), AP %, R40, by difficulty" not in titles
     rec = json.loads((out / "checkpoints" / "last.eval.json").read_text())
     assert set(rec["results_by_set"]) == {"synthetic", "kitti", "semantickitti"}

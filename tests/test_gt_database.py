@@ -121,7 +121,7 @@ def test_training_frames_get_pasted_objects_and_validation_frames_do_not(cache_d
     train = dm.dataset("train")[0, 0]
     plain = synthetic_datamodule(3, 1, seed=5, beams=32, cache_dir=cache_dir, voxel_size=(0.2, 0.2, 0.2)).dataset("train")[0, 0]
     assert train.boxes.shape[0] > plain.boxes.shape[0] and raw.boxes.shape[0] >= plain.boxes.shape[0]
-    assert list((dm.train_set.cache_dir / "gt_database").glob("*.npz"))  # built once, beside the frames' cache
+    assert list((dm.train_set.cache_dir / "gt_database").glob("*.frame"))  # built once, beside the frames' cache
     val = dm.dataset("val")[0]
     assert val.boxes.shape[0] == synthetic_datamodule(3, 1, seed=5, beams=32, cache_dir=cache_dir).dataset("val")[0].boxes.shape[0]
 

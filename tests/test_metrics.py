@@ -243,3 +243,31 @@ def test_metrics_merged_over_two_ddp_ranks_equal_the_whole_set():
                 assert math.isnan(got[k]), k
             else:
                 assert got[k] == pytest.approx(v, abs=1e-6), k
+
+
+def test_kitti_ap_by_difficulty_ignores_harder_boxes_as_kittis_evaluation_does():
+    """One KITTI frame: three cars of difficulty easy, moderate, hard; detections on the easy and
+    the hard one and a false positive (the moderate car missed); a frame of another data set
+    with a false positive of its own, which KITTI's table must not see."""
+    from mtlfw.metrics.detection import DetectionAP
+
+    m = DetectionAP(["VEHICLE", "PEDESTRIAN"])
+    gt = torch.tensor([[10.0, 0.0, 0.8, 4.0, 1.8, 1.6, 0.0], [20.0, 5.0, 0.8, 4.0, 1.8, 1.6, 0.0],
+                       [30.0, -5.0, 0.8, 4.0, 1.8, 1.6, 0.0]])
+    det = torch.stack([gt[0], gt[2], torch.tensor([50.0, 10.0, 0.8, 4.0, 1.8, 1.6, 0.0])])
+    m.update([det], [torch.tensor([0.9, 0.8, 0.7])], [torch.zeros(3, dtype=torch.long)], [gt], [torch.zeros(3, dtype=torch.long)],
+             [torch.tensor([0.0, 1.0, 2.0])])
+    other = torch.tensor([[15.0, 3.0, 0.8, 4.0, 1.8, 1.6, 0.0]])
+    m.update([other], [torch.tensor([0.95])], [torch.zeros(1, dtype=torch.long)], [torch.zeros(0, 7)],
+             [torch.zeros(0, dtype=torch.long)])
+    out = {k: float(v) for k, v in m.compute().items()}
+    # easy: one car counts; the hard car's detection is neither true nor false; 0.9 TP then 0.7 FP -> AP 1
+    assert out["kitti_ap_3d/VEHICLE/easy"] == pytest.approx(1.0)
+    # moderate: two cars, one found before the false positive: precision 1 up to recall 1/2 -> 20 of 40 levels
+    assert out["kitti_ap_3d/VEHICLE/moderate"] == pytest.approx(0.5)
+    # hard: three cars, two found first: precision 1 up to recall 2/3 -> 26 of 40 levels
+    assert out["kitti_ap_bev/VEHICLE/hard"] == pytest.approx(26 / 40)
+    assert [out[f"kitti_num_gt/VEHICLE/{lv}"] for lv in ("easy", "moderate", "hard")] == [1, 2, 3]
+    assert math.isnan(out["kitti_ap_3d/PEDESTRIAN/easy"])
+    # the range-binned AP sees both frames: the other frame's false positive ranks first
+    assert out["ap_3d/VEHICLE/0-30m"] < 1.0

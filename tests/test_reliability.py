@@ -169,18 +169,25 @@ def test_corrupt_cached_frames_are_regenerated_and_stale_temporaries_removed(tmp
 
     ds = SyntheticDataset(3, "val", seed=9, beams=32, cache_dir=tmp_path)
     fresh = [ds[i] for i in range(3)]
-    files = sorted(ds.cache_dir.glob("*.npz"))
+    files = sorted(ds.cache_dir.glob("*.frame"))
     files[0].write_bytes(files[0].read_bytes()[: files[0].stat().st_size // 2])  # torn
     files[1].write_bytes(b"")  # 0 bytes
+    flipped = bytearray(files[2].read_bytes())
+    flipped[-1000] ^= 0x10  # one bit of the data, the size unchanged
+    files[2].write_bytes(bytes(flipped))
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
                           check=True).stdout.strip()
-    stale = ds.cache_dir / f"{ds.frame_seed(2)}.{dead}.tmp.npz"
+    stale = ds.cache_dir / f".{ds.frame_seed(2)}.{dead}.tmp.frame"
     stale.write_bytes(b"half a frame")
     again = SyntheticDataset(3, "val", seed=9, beams=32, cache_dir=tmp_path)
-    for a, b in zip(fresh, (again[0], again[1])):
+    from mtlfw.data.cache import load_frame
+
+    with pytest.raises(ValueError, match="torn or corrupt"):
+        load_frame(files[2])
+    for a, b in zip(fresh, (again[0], again[1], again[2])):
         assert np.array_equal(a.points, b.points) and np.array_equal(a.labels["ip"], b.labels["ip"], equal_nan=True)
     assert not stale.exists()
-    assert np.load(files[0])["points"].shape == fresh[0].points.shape  # rewritten whole
+    assert load_frame(files[0]).points.shape == fresh[0].points.shape  # rewritten whole
 
 
 def test_anything_found_in_the_cache_folder_is_moved_aside_and_the_frame_made_again(tmp_path, caplog):
@@ -188,9 +195,11 @@ def test_anything_found_in_the_cache_folder_is_moved_aside_and_the_frame_made_ag
     own recovery with IsADirectoryError): moved aside with a warning, the frame made again."""
     from mtlfw.data.synthetic.dataset import SyntheticDataset
 
+    from mtlfw.data.cache import load_frame
+
     ds = SyntheticDataset(3, "val", seed=9, beams=32, cache_dir=tmp_path)
     ds.cache_dir.mkdir(parents=True, exist_ok=True)
-    paths = [ds.cache_dir / f"{ds.frame_seed(i)}.npz" for i in range(3)]
+    paths = [ds.cache_dir / f"{ds.frame_seed(i)}.frame" for i in range(3)]
     (paths[0] / "inside").mkdir(parents=True)
     paths[1].symlink_to(tmp_path / "nowhere")
     os.mkfifo(paths[2])
@@ -198,7 +207,7 @@ def test_anything_found_in_the_cache_folder_is_moved_aside_and_the_frame_made_ag
         frames = [ds[i] for i in range(3)]
     assert sum("was not a cache file" in r.getMessage() for r in caplog.records) == 3
     for p, f in zip(paths, frames):
-        assert p.is_file() and np.array_equal(np.load(p)["points"], f.points)
+        assert p.is_file() and np.array_equal(load_frame(p).points, f.points)
     assert len(list(ds.cache_dir.glob("*.invalid-*"))) == 3  # kept, out of the way
 
 
@@ -275,10 +284,10 @@ def test_two_processes_generating_the_same_frames_at_once_give_identical_valid_f
     from mtlfw.data.synthetic.dataset import SyntheticDataset, load_frame
 
     ds = SyntheticDataset(4, "train", seed=21, beams=32, cache_dir=tmp_path)
-    files = sorted(ds.cache_dir.glob("*.npz"))
-    assert len(files) == 4 and not list(ds.cache_dir.glob("*.tmp.npz"))
+    files = sorted(ds.cache_dir.glob("*.frame"))
+    assert len(files) == 4 and not list(ds.cache_dir.glob("*.tmp.frame"))
     ref = generate_frame(ds.frame_seed(0), beams=32)
-    assert np.array_equal(load_frame(ds.cache_dir / f"{ds.frame_seed(0)}.npz").points, ref.points)
+    assert np.array_equal(load_frame(ds.cache_dir / f"{ds.frame_seed(0)}.frame").points, ref.points)
 
 
 @pytest.mark.slow

@@ -150,7 +150,7 @@ class AV2Dataset:
     Where the raster has no value the point's gh is NaN and gc/da are -1 (ignored).
     ``meta["num_interior_pts"]`` keeps the annotation's own point count per kept box.
 
-    ``cache_dir``: derived frames are cached there as ``.npz`` ("default": under
+    ``cache_dir``: derived frames are cached there as ``.frame`` files ("default": under
     ``~/.cache/mtlfw/av2``; None: no cache), keyed by the sweep's and its log's files (path,
     size, modification time), the class map and :data:`LABEL_VERSION`, so a later epoch reads
     a sweep with all its labels in a few milliseconds instead of deriving them again.

@@ -1,5 +1,13 @@
-"""An on-disk cache of frames (``.npz``): atomic writes, torn files detected, stale temporaries
-of killed writers removed. Used by the synthetic world and the Argoverse 2 reader."""
+"""An on-disk cache of frames: atomic writes, torn or corrupt files detected, stale temporaries of
+killed writers removed. Used by the synthetic world and every real data set's reader.
+
+A cached frame is one ``.frame`` file: an 8-byte magic, the length of a JSON header (the frame's
+meta, classes, and per array its name, dtype, shape and offset), the header, then the arrays'
+raw bytes, 64-byte aligned (a float label that is unknown on most points, as IP off the objects,
+as the index and values of its known rows). It is read with one ``readinto`` and viewed in place (no zip member
+parsing, no CRC-32 over every byte, which made ``.npz`` frames 15x slower to read than their
+points alone); a file whose size or XOR-64 checksum of the data does not match its header is
+corrupt, and is made again."""
 
 from __future__ import annotations
 
@@ -17,6 +25,10 @@ from mtlfw.data.frame import DEFAULT_CLASSES, Frame
 from mtlfw.files import atomic_path, pid_alive
 
 LOAD_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile)
+#: the suffix of a cached frame, and the magic its file starts with
+FRAME_SUFFIX = ".frame"
+MAGIC = b"MTLFRM1\n"
+_ALIGN = 64
 
 log = logging.getLogger("mtlfw.cache")
 
@@ -39,14 +51,20 @@ def cache_folder(cache_dir: str | Path | None, name: str) -> Path | None:
 
 def source_keyed_path(folder: Path | None, sources, **key) -> Path | None:
     """Where a frame derived from the files ``sources`` is cached in ``folder`` (None: no
-    cache): named by a hash of each source that exists (resolved path, size, modification time)
+    cache): named by a hash of each source that exists (absolute path, size, modification time)
     and of ``key`` (the label version, the settings the derivation depends on), so that a changed
     file or setting derives the frame again."""
     if folder is None:
         return None
-    stamp = [(str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns) for f in sources if f.exists()]
+    stamp = []
+    for f in sources:  # one stat per file, no symlink walk: this runs at every read of a cached frame
+        try:
+            st = os.stat(f)
+        except (FileNotFoundError, NotADirectoryError):
+            continue
+        stamp.append((os.path.abspath(f), st.st_size, st.st_mtime_ns))
     text = json.dumps({**key, "files": stamp}, sort_keys=True)
-    return folder / f"{hashlib.sha1(text.encode()).hexdigest()[:20]}.npz"
+    return folder / f"{hashlib.sha1(text.encode()).hexdigest()[:20]}{FRAME_SUFFIX}"
 
 
 def cached(path: Path | None, make) -> Frame:
@@ -97,9 +115,9 @@ def _move_aside(path: Path) -> None:
 
 
 def remove_stale_temporaries(folder: Path) -> None:
-    """Remove ``*.<pid>.tmp.npz`` files (:func:`mtlfw.files.atomic_path`'s temporaries) whose
+    """Remove ``*.<pid>.tmp.frame`` files (:func:`mtlfw.files.atomic_path`'s temporaries) whose
     writer process no longer runs (a killed writer)."""
-    for tmp in folder.glob("*.tmp.npz"):
+    for tmp in [*folder.glob(f"*.tmp{FRAME_SUFFIX}"), *folder.glob("*.tmp.npz")]:
         parts = tmp.name.split(".")
         try:
             pid = int(parts[-3])
@@ -109,22 +127,83 @@ def remove_stale_temporaries(folder: Path) -> None:
             tmp.unlink(missing_ok=True)
 
 
+def _checksum(data: memoryview) -> int:
+    """XOR of the data as 64-bit words (its length is a multiple of 8): cheap, and any torn
+    write or flipped byte changes it."""
+    return int(np.bitwise_xor.reduce(np.frombuffer(data, np.uint64))) if len(data) else 0
+
+
 def save_frame(frame: Frame, path: Path) -> None:
+    """Write ``frame`` to ``path`` (the ``.frame`` format, see the module's docstring), atomically."""
     arrays = {"points": frame.points, "boxes": frame.boxes, "box_labels": frame.box_labels}
     arrays.update({f"label_{k}": v for k, v in frame.labels.items()})
     arrays.update({f"attr_{k}": v for k, v in frame.attributes.items()})
     if frame.pose is not None:
-        arrays["pose"] = frame.pose
+        arrays["pose"] = np.asarray(frame.pose)
+    entries, parts, offset = [], [], 0
+    for name, a in arrays.items():
+        a = np.ascontiguousarray(a)
+        if a.dtype.hasobject:
+            raise ValueError(f"save_frame: array {name!r} holds Python objects ({a.dtype}); only numbers are cached")
+        entry = {"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": offset}
+        stored = [a]
+        if name.startswith("label_") and a.dtype.kind == "f" and a.ndim >= 1 and a.shape[0]:
+            known = np.flatnonzero(np.isfinite(a.reshape(a.shape[0], -1)).any(axis=1))
+            if known.size * 4 < a.shape[0]:  # mostly unknown (IP off the objects): the known rows and their index
+                entry["rows"] = int(known.size)
+                stored = [known.astype(np.int32), np.ascontiguousarray(a[known])]
+        for x in stored:
+            parts.append((offset, x))
+            offset += -(-x.nbytes // _ALIGN) * _ALIGN
+        entries.append(entry)
+    data = bytearray(offset)
+    for at, x in parts:
+        data[at:at + x.nbytes] = x.tobytes()
+    header = json.dumps({"meta": frame.meta, "classes": list(frame.class_names), "arrays": entries, "data": offset,
+                         "check": _checksum(memoryview(data))}).encode()
+    start = -(-(len(MAGIC) + 8 + len(header)) // _ALIGN) * _ALIGN
+    head = MAGIC + len(header).to_bytes(8, "little") + header
     # a failed write (disk full, a kill) leaves no torn file behind; a cache file is made again
     # if lost, so it is not flushed to disk first
-    with atomic_path(path, fsync=False) as tmp:
-        np.savez(tmp, meta=json.dumps(frame.meta), classes=json.dumps(list(frame.class_names)), **arrays)
+    with atomic_path(path, fsync=False) as tmp, open(tmp, "wb") as f:
+        f.write(head + b"\0" * (start - len(head)))
+        f.write(data)
 
 
 def load_frame(path: Path) -> Frame:
-    with np.load(path) as z:
-        labels = {k[6:]: z[k] for k in z.files if k.startswith("label_")}
-        attributes = {k[5:]: z[k] for k in z.files if k.startswith("attr_")}
-        return Frame(points=z["points"], boxes=z["boxes"], box_labels=z["box_labels"], labels=labels, attributes=attributes,
-                     class_names=tuple(json.loads(str(z["classes"]))) if "classes" in z.files else DEFAULT_CLASSES,
-                     pose=z["pose"] if "pose" in z.files else None, meta=json.loads(str(z["meta"])))
+    """The frame :func:`save_frame` wrote; a file that is not one, or torn, or corrupt, is a
+    ValueError naming it."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        buf = np.empty(size, np.uint8)  # not a bytearray: no zero-filling before the read
+        if f.readinto(memoryview(buf)) != size:
+            raise ValueError(f"{path}: could not read its {size} bytes")
+    if buf[: len(MAGIC)].tobytes() != MAGIC:
+        raise ValueError(f"{path}: not a cached frame (no {MAGIC!r} magic)")
+    n = int.from_bytes(buf[len(MAGIC): len(MAGIC) + 8].tobytes(), "little")
+    try:
+        header = json.loads(buf[len(MAGIC) + 8: len(MAGIC) + 8 + n].tobytes())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: its header is not readable ({e})") from None
+    start = -(-(len(MAGIC) + 8 + n) // _ALIGN) * _ALIGN
+    data = memoryview(buf[start:])
+    if len(data) != header["data"] or _checksum(data) != header["check"]:
+        raise ValueError(f"{path}: torn or corrupt (its data does not match its header)")
+    arrays = {}
+    for e in header["arrays"]:
+        dt, shape = np.dtype(e["dtype"]), tuple(e["shape"])
+        if "rows" in e:  # stored as (row index, known rows); the other rows are unknown (NaN)
+            rows = int(e["rows"])
+            idx = np.frombuffer(data, np.int32, rows, e["offset"])
+            at = e["offset"] + -(-idx.nbytes // _ALIGN) * _ALIGN
+            full = np.full(shape, np.nan, dt)
+            full[idx] = np.frombuffer(data, dt, rows * int(np.prod(shape[1:], dtype=np.int64)), at).reshape(rows, *shape[1:])
+            arrays[e["name"]] = full
+        else:
+            arrays[e["name"]] = np.frombuffer(data, dt, int(np.prod(shape, dtype=np.int64)), e["offset"]).reshape(shape)
+    labels = {k[6:]: v for k, v in arrays.items() if k.startswith("label_")}
+    attributes = {k[5:]: v for k, v in arrays.items() if k.startswith("attr_")}
+    return Frame(points=arrays["points"], boxes=arrays["boxes"], box_labels=arrays["box_labels"], labels=labels,
+                 attributes=attributes, class_names=tuple(header.get("classes") or DEFAULT_CLASSES),
+                 pose=arrays.get("pose"), meta=header["meta"])

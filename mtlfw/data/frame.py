@@ -9,6 +9,22 @@ import numpy as np
 from mtlfw.data.labels import LABELS, label_spec
 
 DEFAULT_CLASSES = ("VEHICLE", "PEDESTRIAN")
+#: ``meta`` keys that hold one entry per box (kept aligned when transforms drop or add boxes)
+PER_BOX_META = ("difficulty", "types", "num_interior_pts", "num_lidar_pts", "categories")
+
+
+def keep_boxes(frame: Frame, keep: np.ndarray) -> Frame:
+    """``frame`` with only the boxes ``keep`` selects (a bool mask or indices), their per-box
+    ``meta`` entries (:data:`PER_BOX_META`) with them."""
+    from dataclasses import replace
+
+    idx = np.flatnonzero(keep) if np.asarray(keep).dtype == np.bool_ else np.asarray(keep, np.int64)
+    meta = dict(frame.meta)
+    for k in PER_BOX_META:
+        v = meta.get(k)
+        if isinstance(v, list) and len(v) == len(frame.boxes):
+            meta[k] = [v[i] for i in idx]
+    return replace(frame, boxes=frame.boxes[idx], box_labels=frame.box_labels[idx], meta=meta)
 
 
 @dataclass

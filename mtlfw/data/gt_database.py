@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mtlfw.data.cache import LOAD_ERRORS, cache_root, load_frame, save_frame
-from mtlfw.data.frame import Frame
+from mtlfw.data.cache import FRAME_SUFFIX, LOAD_ERRORS, cache_root, load_frame, save_frame
+from mtlfw.data.frame import PER_BOX_META, Frame
 from mtlfw.data.labels import LABELS, derive_labels, label_spec
 
 log = logging.getLogger(__name__)
@@ -48,7 +48,7 @@ def dataset_identity(ds) -> str:
     ident = getattr(ds, "identity", None)
     if ident is None:
         raise ValueError(f"ground-truth sampling: the data set {type(ds).__name__} has no `identity` to cache its database "
-                         "under; give gt_sampling.database=<path of a database .npz>")
+                         "under; give gt_sampling.database=<path of a database file>")
     return str(ident)
 
 
@@ -72,7 +72,7 @@ def database_path(ds, min_points: int, cache_dir: str | Path | None = "default")
         root = _dataset_cache_dir(ds) or cache_root()
     else:
         root = Path(cache_dir)
-    return root / "gt_database" / f"{hashlib.sha1(key.encode()).hexdigest()[:16]}.npz"
+    return root / "gt_database" / f"{hashlib.sha1(key.encode()).hexdigest()[:16]}{FRAME_SUFFIX}"
 
 
 def _fill(dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
@@ -292,6 +292,11 @@ class GTSampling:
         for k, v in frame.attributes.items():
             obj = db.attributes[k][rows] if k in db.attributes else _fill(v.dtype, (rows.size, *v.shape[1:]))
             attributes[k] = np.concatenate([v.take(keep, axis=0), obj.astype(v.dtype, copy=False)])
+        meta = dict(frame.meta)
+        for k in PER_BOX_META:  # the pasted boxes' per-box facts are not known here
+            if isinstance(meta.get(k), list) and len(meta[k]) == len(frame.boxes):
+                meta[k] = [*meta[k], *[None] * len(ids)]
         return replace(frame, points=np.concatenate([frame.points.take(keep, axis=0), pts.astype(frame.points.dtype, copy=False)]),
                        boxes=np.concatenate([frame.boxes, new_boxes]).astype(np.float32),
-                       box_labels=np.concatenate([frame.box_labels, db.box_labels[ids]]), labels=labels, attributes=attributes)
+                       box_labels=np.concatenate([frame.box_labels, db.box_labels[ids]]), labels=labels, attributes=attributes,
+                       meta=meta)

@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from mtlfw.data.frame import Frame
+from mtlfw.data.frame import Frame, keep_boxes
 from mtlfw.data.labels import label_spec
 
 FRONT_VIEW_RANGE = (0.0, -40.0, -1.5, 70.4, 40.0, 4.0)
@@ -46,8 +46,7 @@ class RangeCrop:
         lo, hi = self.range[:3], self.range[3:]
         out = _select(frame, _in_range(frame.points, lo, hi))
         if frame.boxes.shape[0]:
-            kb = _in_range(frame.boxes, lo[:2], hi[:2])
-            out = replace(out, boxes=frame.boxes[kb], box_labels=frame.box_labels[kb])
+            out = keep_boxes(out, _in_range(frame.boxes, lo[:2], hi[:2]))
         return out
 
 
@@ -132,7 +131,7 @@ class DropEmptyBoxes:
         keep = counts >= self.min_points
         if keep.all():
             return frame
-        return replace(frame, boxes=frame.boxes[keep], box_labels=frame.box_labels[keep])
+        return keep_boxes(frame, keep)
 
 
 class Sparsify:

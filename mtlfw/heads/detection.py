@@ -31,12 +31,20 @@ from mtlfw.heads.base import (
     zero_loss,
 )
 from mtlfw.metrics import RANGE_BINS, DetectionAP
-from mtlfw.metrics.detection import DEFAULT_IOU
+from mtlfw.metrics.detection import DEFAULT_IOU, DIFFICULTIES
 from mtlfw.metrics.point import bin_name
 from mtlfw.registry import HEADS
 from mtlfw.viz import BoxLayer
 
 DEFAULT_SIZES = {"VEHICLE": (4.6, 1.95, 1.75), "PEDESTRIAN": (0.65, 0.62, 1.70), "CYCLIST": (1.76, 0.6, 1.73)}
+
+
+def _difficulty(meta, boxes: Tensor) -> Tensor | None:
+    """The KITTI difficulty of each box of a frame (None: its data set has none; a pasted box, -1)."""
+    d = meta.get("difficulty") if isinstance(meta, dict) else None
+    if not isinstance(d, list) or len(d) != boxes.shape[0]:
+        return None
+    return torch.tensor([-1 if v is None else int(v) for v in d], dtype=torch.float32, device=boxes.device)
 
 
 def in_view(xy: Tensor, view: dict) -> Tensor:
@@ -129,6 +137,7 @@ class DetectionHead(Head):
         frames = batch.box_frames()  # frames without box annotations are not scored
         pb, ps, pl = [dets[i]["boxes"] for i in frames], [dets[i]["scores"] for i in frames], [dets[i]["labels"] for i in frames]
         gb, gl = [batch.boxes[i] for i in frames], [batch.box_labels[i] for i in frames]
+        gd = [_difficulty(batch.meta[i] if i < len(batch.meta) else None, gb[j]) for j, i in enumerate(frames)]
         for j, i in enumerate(frames):
             meta = batch.meta[i] if i < len(batch.meta) else None
             view = meta.get("scored_view") if isinstance(meta, dict) else None
@@ -138,8 +147,9 @@ class DetectionHead(Head):
             pb[j], ps[j], pl[j] = pb[j][keep], ps[j][keep], pl[j][keep]
             keep = in_view(gb[j][:, :2], view)
             gb[j], gl[j] = gb[j][keep], gl[j][keep]
+            gd[j] = gd[j][keep] if gd[j] is not None else None
         if frames:
-            metrics.update(pb, ps, pl, gb, gl)
+            metrics.update(pb, ps, pl, gb, gl, gd)
 
     def columns(self, metrics) -> list[Headline]:
         """mAP_BEV, mAP_3D, then AP_BEV of each class by range (at the class's IoU)."""
@@ -176,7 +186,16 @@ class DetectionHead(Head):
         for c in classes:
             if f"heading_acc/{c}" in metrics:
                 rows.append([f"{c} matches facing the right way (%)", fmt(metrics.get(f"heading_acc/{c}"), 100), "", ""])
-        return [ReportTable(f"Object detection ({name}), AP %, R40", ["", *rbins], rows)]
+        tables = [ReportTable(f"Object detection ({name}), AP %, R40", ["", *rbins], rows)]
+        kitti = sorted({k.split("/")[1] for k in metrics if k.startswith("kitti_ap_bev/")})
+        if kitti:  # KITTI's own table: by difficulty, over the camera's view
+            krows = [[f"AP_{mode.upper()} {c} @{DEFAULT_IOU.get(c, 0.5):g}",
+                      *(fmt(metrics.get(f"kitti_ap_{mode}/{c}/{lv}"), 100) for lv in DIFFICULTIES)]
+                     for mode in ("3d", "bev") for c in kitti]
+            krows += [[f"{c} ground-truth objects", *(fmt(metrics.get(f"kitti_num_gt/{c}/{lv}"), 1, 0) for lv in DIFFICULTIES)]
+                      for c in kitti]
+            tables.append(ReportTable(f"KITTI ({name}), AP %, R40, by difficulty", ["", *DIFFICULTIES], krows))
+        return tables
 
     def export(self, prediction, batch: Batch, i: int, name: str) -> Export:
         d = {k: v.cpu().numpy() for k, v in prediction[i].items()}

@@ -15,6 +15,9 @@ from mtlfw.metrics.point import RANGE_BINS, bin_name
 DEFAULT_IOU = {"VEHICLE": 0.7, "PEDESTRIAN": 0.5, "CYCLIST": 0.5}
 #: the second, looser IoU threshold per class (KITTI's "moderate" overlap for easy comparison)
 LOOSE_IOU = {"VEHICLE": 0.5, "PEDESTRIAN": 0.25, "CYCLIST": 0.25}
+#: KITTI's difficulty levels; a box of level d counts at d and every harder level
+DIFFICULTIES = ("easy", "moderate", "hard")
+NO_DIFFICULTY = -2  # a box from a data set without difficulty levels (KITTI's own "none of them" is -1)
 
 
 def interpolated_ap(scores: Tensor, tp: Tensor, num_gt: int, recall_points: int = 40,
@@ -100,6 +103,14 @@ class DetectionAP(Metric):
     0.25) the same with the threshold in the key, ``ap_bev@0.5/VEHICLE/0-30m``, and
     ``map_{bev,3d}_loose``. ``loose_iou_thresholds=None`` leaves those out.
 
+    KITTI's table, where ground truth comes with KITTI difficulty levels (0 easy, 1 moderate,
+    2 hard, -1 none: ``gt_difficulty`` in :meth:`update`): ``kitti_ap_{bev,3d}/<class>/<level>``
+    over the whole range, at the class's IoU threshold (Car 0.7, Pedestrian and Cyclist 0.5),
+    R40; at level d the boxes of harder levels (and of none) are ignored as KITTI's evaluation
+    ignores them (not missed; a detection matched to one is neither true nor false). KITTI's
+    other rule, that detections less than the level's least 2D height are ignored, needs the
+    image boxes of the detections and is not applied.
+
     AP cannot see a box turned by 180 degrees (its IoU is the same), so the heading is scored
     apart, on the BEV matches at the class's IoU threshold: ``aos_bev/<class>/<bin>`` (KITTI's
     average orientation similarity: AP with each true positive counted by (1 + cos dyaw) / 2;
@@ -133,15 +144,22 @@ class DetectionAP(Metric):
         self.add_state("preds", default=[], dist_reduce_fx="cat")
         self.add_state("gts", default=[], dist_reduce_fx="cat")
         self.add_state("frame_sizes", default=[], dist_reduce_fx="cat")
+        self.add_state("graded", default=[], dist_reduce_fx="cat")  # per frame: 1 where its boxes have KITTI levels
 
     def update(self, pred_boxes: Sequence[Tensor], pred_scores: Sequence[Tensor], pred_labels: Sequence[Tensor],  # type: ignore[override]
-               gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor]) -> None:
-        for pb, ps, pl, gb, gl in zip(pred_boxes, pred_scores, pred_labels, gt_boxes, gt_labels):
+               gt_boxes: Sequence[Tensor], gt_labels: Sequence[Tensor],
+               gt_difficulty: Sequence[Tensor | None] | None = None) -> None:
+        """One entry per frame; ``gt_difficulty``: per frame, the KITTI difficulty of each box
+        (None: the frame's data set has none)."""
+        diffs = list(gt_difficulty) if gt_difficulty is not None else [None] * len(gt_boxes)
+        for pb, ps, pl, gb, gl, gd in zip(pred_boxes, pred_scores, pred_labels, gt_boxes, gt_labels, diffs, strict=True):
             if pb.ndim != 2 or pb.shape[1] != 7 or gb.ndim != 2 or gb.shape[1] != 7:
                 raise ValueError(f"DetectionAP: boxes must be (N, 7), got {tuple(pb.shape)} and {tuple(gb.shape)}")
+            d = gb.new_full((gb.shape[0],), float(NO_DIFFICULTY)) if gd is None else gd.to(gb.device).float()
             self.preds.append(torch.cat([pb.float(), ps.float()[:, None], pl.float()[:, None]], 1).reshape(-1))
-            self.gts.append(torch.cat([gb.float(), gl.float()[:, None]], 1).reshape(-1))
+            self.gts.append(torch.cat([gb.float(), gl.float()[:, None], d[:, None]], 1).reshape(-1))
             self.frame_sizes.append(torch.tensor([pb.shape[0], gb.shape[0]], device=pb.device))
+            self.graded.append(torch.tensor([float(gd is not None)], device=pb.device))
 
     def _frames(self):
         preds, gts, sizes = self.preds, self.gts, self.frame_sizes
@@ -150,12 +168,12 @@ class DetectionAP(Metric):
             p_all, g_all = preds, gts
             po = go = 0
             for np_, ng in sizes.tolist():
-                yield p_all[po : po + 9 * np_].view(-1, 9), g_all[go : go + 8 * ng].view(-1, 8)
+                yield p_all[po : po + 9 * np_].view(-1, 9), g_all[go : go + 9 * ng].view(-1, 9)
                 po += 9 * np_
-                go += 8 * ng
+                go += 9 * ng
         else:
             for p, g in zip(preds, gts):
-                yield p.view(-1, 9), g.view(-1, 8)
+                yield p.view(-1, 9), g.view(-1, 9)
 
     def compute(self) -> dict[str, Tensor]:
         frames = [(p.cpu(), g.cpu()) for p, g in self._frames()]
@@ -202,4 +220,30 @@ class DetectionAP(Metric):
                         out[f"heading_acc/{cname}"] = torch.tensor(right / matched if matched else float("nan"))
                 out[f"map_{mode}{map_suffix}"] = torch.tensor(sum(aps) / len(aps) if aps else float("nan"))
         out["maos_bev"] = torch.tensor(sum(aoss) / len(aoss) if aoss else float("nan"))
+        graded = self.graded.tolist() if isinstance(self.graded, Tensor) else [float(t) for t in self.graded]
+        if any(graded):
+            out.update(self._kitti([f for f, k in zip(frames, graded, strict=True) if k]))
+        return out
+
+    def _kitti(self, frames) -> dict[str, Tensor]:
+        """KITTI's AP per difficulty (see the class docstring), over the frames with difficulty levels."""
+        out: dict[str, Tensor] = {}
+        for mode, iou_fn in (("bev", box_iou_bev), ("3d", box_iou_3d)):
+            ious = [iou_fn(p[:, :7], g[:, :7]) for p, g in frames]
+            for ci, cname in enumerate(self.class_names):
+                for level, lname in enumerate(DIFFICULTIES):
+                    all_s, all_t, n_gt = [], [], 0
+                    for (p, g), iou in zip(frames, ious, strict=True):
+                        pm, gm = p[:, 8] == ci, g[:, 7] == ci
+                        pp, gg = p[pm], g[gm]
+                        gt_in = (gg[:, 8] >= 0) & (gg[:, 8] <= level)
+                        n_gt += int(gt_in.sum())
+                        s, t, _ = match_frame(pp[:, :7], pp[:, 7], gg[:, :7], iou[pm][:, gm], self.thr[cname],
+                                              torch.ones(pp.shape[0], dtype=torch.bool), gt_in)
+                        all_s += s
+                        all_t += t
+                    ap = interpolated_ap(torch.tensor(all_s), torch.tensor(all_t), n_gt, self.recall_points)
+                    out[f"kitti_ap_{mode}/{cname}/{lname}"] = torch.tensor(ap)
+                    if mode == "bev":
+                        out[f"kitti_num_gt/{cname}/{lname}"] = torch.tensor(float(n_gt))
         return out

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mtlfw.data.cache import cache_root, cached, load_frame, save_frame
+from mtlfw.data.cache import FRAME_SUFFIX, cache_root, cached, load_frame, save_frame
 from mtlfw.data.frame import Frame
 from mtlfw.data.semantic import SYNTHETIC_CLASSES
 from mtlfw.data.synthetic import LidarConfig, SpinningLidar, drive_poses, generate_frame, make_frame
@@ -40,7 +40,7 @@ def _cache_folder(cache_dir: str | Path | None, *parts: str) -> Path | None:
 class SyntheticDataset:
     """``num_frames`` frames, frame i of split s drawn from seed ``seed * 10^7 + offset(s) + i``
     (a fresh world each), so train/val/test never share a world. Frames are generated on
-    first access and cached as ``.npz`` under ``cache_dir`` (None: no cache)."""
+    first access and cached as ``.frame`` files under ``cache_dir`` (None: no cache)."""
 
     def __init__(self, num_frames: int, split: str = "train", seed: int = 0, beams: int = 64,
                  cache_dir: str | Path | None = "default", world: dict | None = None) -> None:
@@ -72,7 +72,7 @@ class SyntheticDataset:
         if not 0 <= i < self.num_frames:
             raise IndexError(f"SyntheticDataset index {i} out of range [0, {self.num_frames})")
         seed = self.frame_seed(i)
-        path = self.cache_dir / f"{seed}.npz" if self.cache_dir is not None else None
+        path = self.cache_dir / f"{seed}{FRAME_SUFFIX}" if self.cache_dir is not None else None
         return cached(path, lambda: generate_frame(seed, beams=self.beams, world_config=self.world_config))
 
 
@@ -110,7 +110,7 @@ class SyntheticDrive:
     def __getitem__(self, i: int) -> Frame:
         if not 0 <= i < self.num_frames:
             raise IndexError(f"SyntheticDrive index {i} out of range [0, {self.num_frames})")
-        path = self.cache_dir / f"{i}.npz" if self.cache_dir is not None else None
+        path = self.cache_dir / f"{i}{FRAME_SUFFIX}" if self.cache_dir is not None else None
 
         def make() -> Frame:
             lidar = SpinningLidar(LidarConfig(beams=self.beams))
