@@ -193,14 +193,21 @@ def test_training_on_kitti_learns_fg_and_skips_the_tasks_kitti_lacks(root, tmp_p
 def test_show_draws_a_kitti_and_a_semantickitti_frame_with_their_labels(root, tmp_path, capsys):
     from PIL import Image
 
-    from mtlfw.apps.show import main
+    from hydra import compose, initialize_config_module
+
+    from mtlfw.apps.show import show
 
     sk = REPO.parent / "shared" / "data" / "semantickitti"
-    main(["--source", "kitti", "--root", str(root), "--split", "val", "--extent", "40", "--out", str(tmp_path / "k.png")])
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        kitti = compose("show", overrides=["data=kitti", f"data.root={root}", "data.cache_dir=null", "split=val",
+                                           "extent=40", f"out={tmp_path / 'k.png'}"])
+        semantic = compose("show", overrides=["data=semantickitti", f"data.root={sk}", "data.cache_dir=null", "split=val",
+                                              f"out={tmp_path / 's.png'}"])
+    show(kitti)
     assert "21 boxes, labels ['fg', 'ip']" in capsys.readouterr().out
     assert Image.open(tmp_path / "k.png").size[0] > Image.open(tmp_path / "k.png").size[1]  # two panels side by side
     if (sk / "sequences").is_dir():
-        main(["--source", "semantickitti", "--root", str(sk), "--split", "val", "--out", str(tmp_path / "s.png")])
+        show(semantic)
         assert "labels ['da', 'fg', 'gc', 'gh', 'sem']" in capsys.readouterr().out
 
 

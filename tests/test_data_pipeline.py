@@ -150,9 +150,14 @@ def test_bev_picture(frame, tmp_path):
     assert img.size == (2 * 244, 3 * 244)  # five panels of 240 px, two per row
     arr = np.asarray(img)
     assert (arr[:240, 244:484] == [255, 80, 60]).all(axis=2).any()  # foreground colour drawn in the FG panel
-    from mtlfw.apps.show import main
+    from hydra import compose, initialize_config_module
 
-    main(["--seed", "2", "--beams", "32", "--out", str(tmp_path / "f.png"), "--extent", "20"])
+    from mtlfw.apps.show import show
+
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        cfg = compose("show", overrides=["index=2", "data.beams=32", f"data.cache_dir={tmp_path / 'c'}",
+                                         f"out={tmp_path / 'f.png'}", "extent=20"])
+    show(cfg)
     assert (tmp_path / "f.png").stat().st_size > 1000
 
 

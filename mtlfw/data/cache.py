@@ -3,17 +3,18 @@ killed writers removed. Used by the synthetic world and every real data set's re
 
 A cached frame is one ``.frame`` file: an 8-byte magic, the length of a JSON header (the frame's
 meta, classes, and per array its name, dtype, shape and offset), the header, then the arrays'
-raw bytes, 64-byte aligned (a float label that is unknown on most points, as IP off the objects,
-as the index and values of its known rows). It is read with one ``readinto`` and viewed in place (no zip member
+raw bytes, 64-byte aligned. It is read with one ``readinto`` and viewed in place (no zip member
 parsing, no CRC-32 over every byte, which made ``.npz`` frames 15x slower to read than their
 points alone); a file whose size or XOR-64 checksum of the data does not match its header is
-corrupt, and is made again."""
+corrupt, and is made again (the checksum is verified at a process's first read of a file, and
+again whenever the file changes)."""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import logging
+import math
 import os
 import time
 import zipfile
@@ -34,6 +35,10 @@ log = logging.getLogger("mtlfw.cache")
 
 #: cache folders that could not be written (read-only, full): said once, then run uncached
 _UNWRITABLE: set[Path] = set()
+#: cache files whose checksum this process has verified, as (path, inode, size, mtime): a file is
+#: only ever replaced (a new inode) or changed (a new mtime), so a later read of the same file
+#: skips the checksum (every epoch after the first reads each frame again)
+_VERIFIED: set[tuple[str, int, int, int]] = set()
 
 
 def cache_root() -> Path:
@@ -145,17 +150,9 @@ def save_frame(frame: Frame, path: Path) -> None:
         a = np.ascontiguousarray(a)
         if a.dtype.hasobject:
             raise ValueError(f"save_frame: array {name!r} holds Python objects ({a.dtype}); only numbers are cached")
-        entry = {"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": offset}
-        stored = [a]
-        if name.startswith("label_") and a.dtype.kind == "f" and a.ndim >= 1 and a.shape[0]:
-            known = np.flatnonzero(np.isfinite(a.reshape(a.shape[0], -1)).any(axis=1))
-            if known.size * 4 < a.shape[0]:  # mostly unknown (IP off the objects): the known rows and their index
-                entry["rows"] = int(known.size)
-                stored = [known.astype(np.int32), np.ascontiguousarray(a[known])]
-        for x in stored:
-            parts.append((offset, x))
-            offset += -(-x.nbytes // _ALIGN) * _ALIGN
-        entries.append(entry)
+        entries.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": offset})
+        parts.append((offset, a))
+        offset += -(-a.nbytes // _ALIGN) * _ALIGN
     data = bytearray(offset)
     for at, x in parts:
         data[at:at + x.nbytes] = x.tobytes()
@@ -175,10 +172,12 @@ def load_frame(path: Path) -> Frame:
     ValueError naming it."""
     path = Path(path)
     with open(path, "rb") as f:
-        size = os.fstat(f.fileno()).st_size
+        st = os.fstat(f.fileno())
+        size = st.st_size
         buf = np.empty(size, np.uint8)  # not a bytearray: no zero-filling before the read
         if f.readinto(memoryview(buf)) != size:
             raise ValueError(f"{path}: could not read its {size} bytes")
+    stamp = (str(path), st.st_ino, size, st.st_mtime_ns)
     if buf[: len(MAGIC)].tobytes() != MAGIC:
         raise ValueError(f"{path}: not a cached frame (no {MAGIC!r} magic)")
     n = int.from_bytes(buf[len(MAGIC): len(MAGIC) + 8].tobytes(), "little")
@@ -188,20 +187,13 @@ def load_frame(path: Path) -> Frame:
         raise ValueError(f"{path}: its header is not readable ({e})") from None
     start = -(-(len(MAGIC) + 8 + n) // _ALIGN) * _ALIGN
     data = memoryview(buf[start:])
-    if len(data) != header["data"] or _checksum(data) != header["check"]:
+    if len(data) != header["data"] or (stamp not in _VERIFIED and _checksum(data) != header["check"]):
         raise ValueError(f"{path}: torn or corrupt (its data does not match its header)")
+    _VERIFIED.add(stamp)
     arrays = {}
     for e in header["arrays"]:
-        dt, shape = np.dtype(e["dtype"]), tuple(e["shape"])
-        if "rows" in e:  # stored as (row index, known rows); the other rows are unknown (NaN)
-            rows = int(e["rows"])
-            idx = np.frombuffer(data, np.int32, rows, e["offset"])
-            at = e["offset"] + -(-idx.nbytes // _ALIGN) * _ALIGN
-            full = np.full(shape, np.nan, dt)
-            full[idx] = np.frombuffer(data, dt, rows * int(np.prod(shape[1:], dtype=np.int64)), at).reshape(rows, *shape[1:])
-            arrays[e["name"]] = full
-        else:
-            arrays[e["name"]] = np.frombuffer(data, dt, int(np.prod(shape, dtype=np.int64)), e["offset"]).reshape(shape)
+        shape = tuple(e["shape"])
+        arrays[e["name"]] = np.frombuffer(data, np.dtype(e["dtype"]), math.prod(shape), e["offset"]).reshape(shape)
     labels = {k[6:]: v for k, v in arrays.items() if k.startswith("label_")}
     attributes = {k[5:]: v for k, v in arrays.items() if k.startswith("attr_")}
     return Frame(points=arrays["points"], boxes=arrays["boxes"], box_labels=arrays["box_labels"], labels=labels,
