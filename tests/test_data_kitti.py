@@ -245,3 +245,37 @@ def test_detections_outside_the_camera_view_count_neither_way(root, monkeypatch)
     inside = car.clone()
     inside[0, 0] = 15.0  # the same box ahead, in view: a false positive scored first
     assert ap(inside) < 0.9
+
+
+def test_ground_truth_sampling_pastes_kitti_objects_into_kitti_frames(root, tmp_path):
+    """The database of the two shared frames' objects (5+ points each), pasted into frame 004747:
+    more boxes than it has, each pasted object's points foreground, its difficulty unknown (None:
+    pasted objects are only ever in training frames, which are not scored)."""
+    from mtlfw.registry import DATASETS
+    from mtlfw.registry.builtins import register_builtin
+
+    register_builtin()
+    kitti = tmp_path / "kitti"
+    (kitti / "ImageSets").mkdir(parents=True)
+    (kitti / "training").symlink_to(root / "training")
+    (kitti / "ImageSets" / "train.txt").write_text("004139\n004747\n")
+    (kitti / "ImageSets" / "val.txt").write_text("004139\n")
+    dm = DATASETS.build({"name": "kitti", "root": str(kitti), "cache_dir": str(tmp_path / "c"), "augment": False,
+                         "gt_sampling": {"sample": {"VEHICLE": 8, "PEDESTRIAN": 8}, "min_points": 5,
+                                         "database": str(tmp_path / "db.frame")}})
+    import torch
+
+    from mtlfw.geometry.boxes import points_in_boxes
+
+    pasted = 0
+    for e in range(3):
+        f = dm.dataset("train")[(1, e)]
+        assert len(f.meta["difficulty"]) == len(f.boxes)  # per-box facts stay aligned through paste and crop
+        new = np.array([d is None for d in f.meta["difficulty"]])
+        pasted += int(new.sum())
+        inside = points_in_boxes(torch.from_numpy(f.points[:, :3]), torch.from_numpy(f.boxes[new])).numpy() >= 0
+        # the objects' own points: foreground (or unknown where their source frame did not know, e.g. in a
+        # DontCare box there), never background: the frame's points inside a pasted box are removed
+        fg = f.labels["fg"][inside]
+        assert inside.sum() >= 5 * new.sum() and (fg != 0).all() and (fg == 1).mean() > 0.9
+    assert pasted >= 6, pasted  # measured: 3, 3 and 5 objects

@@ -17,7 +17,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from mtlfw.apps.common import build_datamodule, startup
 from mtlfw.viz import BoxLayer, label_layers, render_bev
@@ -26,8 +26,11 @@ from mtlfw.viz import BoxLayer, label_layers, render_bev
 def show(cfg: DictConfig) -> Path:
     """Write the picture of ``cfg``'s frame; returns its path."""
     startup(cfg.get("plugins") or [])
-    dm = build_datamodule(cfg)
     split = str(cfg.get("split") or "train")
+    data = OmegaConf.to_container(cfg.data, resolve=True)
+    if split != "train" and data.get(f"{split}_split") is not None and "train_split" in data:
+        data["train_split"] = data[f"{split}_split"]  # only the split shown need exist (a copy with val alone)
+    dm = build_datamodule(data)
     frames = {"train": dm.train_set, "val": dm.val_set, "test": dm.test_set}.get(split)
     if frames is None:
         raise SystemExit(f"show split={split}: {dm.name} has no such split (train, val, or test where it has one)")
