@@ -191,9 +191,8 @@ def test_training_on_kitti_learns_fg_and_skips_the_tasks_kitti_lacks(root, tmp_p
 
 
 def test_show_draws_a_kitti_and_a_semantickitti_frame_with_their_labels(root, tmp_path, capsys):
-    from PIL import Image
-
     from hydra import compose, initialize_config_module
+    from PIL import Image
 
     from mtlfw.apps.show import show
 

@@ -193,9 +193,8 @@ def test_corrupt_cached_frames_are_regenerated_and_stale_temporaries_removed(tmp
 def test_anything_found_in_the_cache_folder_is_moved_aside_and_the_frame_made_again(tmp_path, caplog):
     """A folder, a dangling link or a pipe where a cache file should be (it crashed the cache's
     own recovery with IsADirectoryError): moved aside with a warning, the frame made again."""
-    from mtlfw.data.synthetic.dataset import SyntheticDataset
-
     from mtlfw.data.cache import load_frame
+    from mtlfw.data.synthetic.dataset import SyntheticDataset
 
     ds = SyntheticDataset(3, "val", seed=9, beams=32, cache_dir=tmp_path)
     ds.cache_dir.mkdir(parents=True, exist_ok=True)
