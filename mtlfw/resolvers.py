@@ -14,12 +14,12 @@ def grid_shape(point_cloud_range, voxel_size) -> list[int]:
 
 
 def cpu_precision() -> str:
-    """Lightning's precision for a CPU run: ``bf16-mixed`` where the AMX bf16 sparse kernels run
-    on the CPU's matrix units (about twice as fast, same accuracy: see the README), else
-    ``32-true`` (also under the test-only software model of AMX, ``MTLFW_AMX_EMULATE=1``)."""
+    """Lightning's precision for a CPU run: ``bf16-mixed`` where the bf16 sparse kernels run on
+    the CPU's bf16 units (AMX, or AVX512-BF16's VDPBF16PS: :func:`mtlfw.ops.native.bf16_units`),
+    else ``32-true`` (also under the test-only software model of AMX, ``MTLFW_AMX_EMULATE=1``)."""
     from mtlfw.ops import native
 
-    return "bf16-mixed" if native.amx_available() and not native.amx_emulated() else "32-true"
+    return "bf16-mixed" if native.bf16_units() in ("amx", "avx512_bf16") else "32-true"
 
 
 def sem_classes(data_set: str) -> list[str] | None:

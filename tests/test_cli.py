@@ -32,7 +32,7 @@ def test_training_improves_fg_ap_gh_and_ip_rmse(tmp_path, cache_dir):
 
     L.seed_everything(0)
     dm = build_datamodule(cfg)
-    mc = OmegaConf.to_container(cfg.model)
+    mc = OmegaConf.to_container(cfg.model, resolve=True)
     mc["heads"] = OmegaConf.to_container(cfg.heads)
     module = MultiTaskLitModule(mc, OmegaConf.to_container(cfg.balancer), OmegaConf.to_container(cfg.optim))
     trainer = L.Trainer(**OmegaConf.to_container(cfg.trainer, resolve=True), logger=False, enable_checkpointing=False)

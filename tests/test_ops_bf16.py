@@ -18,7 +18,9 @@ from mtlfw.ops import native
 #: forward, input and weight gradients).
 BF16_TOL = 0.015
 
-needs_amx = pytest.mark.skipif(not native.amx_available(), reason="no AMX bf16 on this CPU (or no C compiler)")
+needs_amx = pytest.mark.skipif(not native.amx_available(), reason="no bf16 kernels on this CPU (or no C compiler)")
+needs_dp = pytest.mark.skipif(not native.available() or not native.dp_usable(torch.zeros(1, 2)),
+                              reason="no AVX512-BF16 kernels on this CPU (AMX runs bf16 there, or no bf16 units)")
 
 
 def _net(cin=4):
@@ -46,12 +48,13 @@ def _run(net, feats, idx, shape, dtype, g_out=None):
 @contextlib.contextmanager
 def _without_amx():
     """bf16 as on a CPU without AMX: the native fp32 kernels on the bf16 values."""
-    orig = native.usable_bf16
+    orig, orig_dp = native.usable_bf16, native.dp_usable
     native.usable_bf16 = lambda *t: False
+    native.dp_usable = lambda *t: False
     try:
         yield
     finally:
-        native.usable_bf16 = orig
+        native.usable_bf16, native.dp_usable = orig, orig_dp
 
 
 @pytest.mark.parametrize("path", ["amx", "fp32_kernels", "torch"])
@@ -133,6 +136,52 @@ def test_bf16_without_amx_is_the_amx_arithmetic_on_the_fp32_kernels(cin, cout, k
     assert rel_err(xg.grad, gx_ref) < 2.0**-8
 
 
+@needs_dp
+@pytest.mark.parametrize("cin,cout,k", [(4, 16, 3), (16, 16, 3), (32, 64, 3), (64, 64, 3), (64, 128, 3), (16, 24, 1), (8, 8, (3, 1, 1)),
+                                        (6, 20, 3)])
+def test_dp_kernels_equal_the_torch_bf16_path(cin, cout, k):
+    """The AVX512-BF16 plan kernels: the same bf16 inputs and fp32 sums as the torch path, up to
+    the order of the sums; the bf16 output the fp32 result rounded once; folded BN + ReLU."""
+    x, km, w2 = _layer_case(cin, cout, k)
+    g = torch.randn(x.shape[0], cout, generator=torch.Generator().manual_seed(5)).bfloat16()
+    out = native.dp_gather_gemm(x, km.table, w2.view(-1, cin, cout), torch.float32)
+    ref = conv_mod._gemm_rows(x.float(), km.table, w2.bfloat16().float())
+    assert rel_err(out, ref) < 1e-5
+    gw = native.dp_gather_wgrad(x, km.table, g).view(-1, cout)
+    assert rel_err(gw, conv_mod._weight_grad(x.float(), km.table, g.float())) < 1e-5
+    assert torch.equal(native.dp_gather_gemm(x, km.table, w2.view(-1, cin, cout)), out.bfloat16())
+    shift = torch.randn(cout, generator=torch.Generator().manual_seed(6))
+    fused = native.dp_gather_gemm(x, km.table, w2.view(-1, cin, cout), torch.float32, bias=shift, relu=True)
+    assert torch.equal(fused, torch.relu(out + shift))
+    # and through a layer's autograd: input and weight gradients on the kernels
+    xg, wg = x.clone().requires_grad_(True), w2.clone().requires_grad_(True)
+    conv_mod.gather_gemm(xg, wg, km).backward(g)
+    w2t = w2.bfloat16().float().view(-1, cin, cout).transpose(1, 2).reshape(-1, cin)
+    assert rel_err(xg.grad, conv_mod._gemm_rows(g.float(), km.table_t, w2t)) < 2.0**-8
+    assert rel_err(wg.grad, conv_mod._weight_grad(x.float(), km.table, g.float())) < 1e-5
+
+
+@needs_dp
+def test_dp_kernels_are_bitwise_reproducible_and_independent_of_threads():
+    shape = (10, 60, 60)
+    idx = random_sites(20000, shape, 2, torch.Generator().manual_seed(6))
+    x = torch.randn(idx.shape[0], 32, generator=torch.Generator().manual_seed(7)).bfloat16()
+    w = torch.randn(27, 32, 32)
+    g = torch.randn(idx.shape[0], 32).bfloat16()
+    table = ops.build_subm_map(idx, shape, (3, 3, 3)).table
+    n = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = native.dp_gather_gemm(x, table, w)
+        torch.set_num_threads(max(2, n))
+        outs = [native.dp_gather_gemm(x, table, w) for _ in range(3)]
+        gws = [native.dp_gather_wgrad(x, table, g) for _ in range(3)]
+    finally:
+        torch.set_num_threads(n)
+    assert all(torch.equal(o, one) for o in outs)
+    assert all(torch.equal(gw, gws[0]) for gw in gws)
+
+
 @needs_amx
 def test_amx_kernels_are_bitwise_reproducible_and_the_forward_independent_of_threads():
     shape = (10, 60, 60)
@@ -188,6 +237,7 @@ def test_bf16_without_the_amx_kernels_still_runs_and_says_so_once(monkeypatch, c
     import logging
 
     monkeypatch.setattr(native, "usable_bf16", lambda *t: False)
+    monkeypatch.setattr(native, "dp_usable", lambda *t: False)
     monkeypatch.setattr(conv_mod, "_said_slow_bf16", False)
     shape = (8, 20, 20)
     idx = random_sites(500, shape, 2, torch.Generator().manual_seed(10))
@@ -212,11 +262,12 @@ def _has_avx512bw_vl() -> bool:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(native.amx_available(), reason="this CPU has AMX: the AMX tests above run on it")
+@pytest.mark.skipif(native.bf16_units() == "amx", reason="this CPU has AMX: the AMX tests above run on it")
 def test_the_amx_kernels_on_a_software_model_of_the_tile_instructions(tmp_path):
-    """On a CPU without AMX the AMX kernels are built against amx_emulate.h (``MTLFW_AMX_EMULATE=1``)
-    and this file's AMX tests run on them in a subprocess: every one must run (none skipped) and
-    pass. (Dropping the last 32-element chunk of the two-column-tile loop fails five of them.)"""
+    """On a CPU without AMX the AMX kernels are built against amx_emulate.h and the AVX512-BF16
+    kernels against a model of VDPBF16PS (``MTLFW_AMX_EMULATE=1``), and this file's AMX and dp
+    tests run on them in a subprocess: every one must run (none skipped) and pass. (Dropping the
+    last 32-element chunk of the two-column-tile loop fails five of them.)"""
     import os
     import subprocess
     import sys
@@ -226,10 +277,10 @@ def test_the_amx_kernels_on_a_software_model_of_the_tile_instructions(tmp_path):
         pytest.skip("the model needs the native kernels on an x86-64 CPU with AVX-512 BW/VL")
     env = dict(os.environ, MTLFW_AMX_EMULATE="1", MTLFW_CACHE_DIR=str(tmp_path))
     res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs", str(Path(__file__)),
-                          "-k", "amx and not software_model"], env=env, cwd=Path(__file__).parents[1],
+                          "-k", "(amx or dp) and not software_model"], env=env, cwd=Path(__file__).parents[1],
                          capture_output=True, text=True, timeout=900, check=False)
     tail = res.stdout[-3000:] + res.stderr[-2000:]
     assert res.returncode == 0, tail
     summary = res.stdout.strip().splitlines()[-1]
     assert "skipped" not in summary and "passed" in summary, tail
-    assert int(summary.split()[0]) >= 10, summary  # the AMX forward/weight-gradient cases, reproducibility, ...
+    assert int(summary.split()[0]) >= 19, summary  # the AMX and dp forward/weight-gradient cases, reproducibility, ...

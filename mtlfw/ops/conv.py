@@ -78,6 +78,11 @@ def _use_amx(x: Tensor, table: Tensor) -> bool:
     return x.dtype == torch.bfloat16 and table.shape[1] <= AMX_MAX_OFFSETS and native.usable_bf16(x)
 
 
+def _use_dp(x: Tensor) -> bool:
+    """bf16 on AVX512-BF16 (no AMX): the plan kernels of dpbf16.c, where the channels pair up."""
+    return x.dtype == torch.bfloat16 and native.dp_usable(x)
+
+
 _said_slow_bf16 = False
 
 
@@ -111,6 +116,9 @@ def _forward(x: Tensor, table: Tensor, w2: Tensor, shift: Tensor | None = None, 
     table's :func:`native.plan` for the fp32 kernels (a kernel map's, kept across layers), called
     only when they run."""
     w3 = w2.view(table.shape[1], x.shape[1], w2.shape[1])
+    if _use_dp(x):
+        return native.dp_gather_gemm(x, table, w3, bias=shift, relu=relu, packed=packed,
+                                     plan=plan() if plan is not None else None)
     if _use_amx(x, table):
         return native.gather_gemm_bf16(x, table, w3, bias=shift, relu=relu, packed=packed)
     _say_slow_bf16(x, table)
@@ -163,7 +171,9 @@ class _GatherGemm(torch.autograd.Function):
             w2t = w2.view(k, cin, cout).transpose(1, 2).reshape(k * cout, cin)
             gx = _forward(g, table_t, w2t, plan=lambda: kmap.plan(not transpose))
         if ctx.needs_input_grad[1]:
-            if _use_amx(x, table):
+            if _use_dp(x):
+                gw = native.dp_gather_wgrad(x, table, g, plan=kmap.plan(transpose)).view(k * cin, cout)
+            elif _use_amx(x, table):
                 gw = native.gather_wgrad_bf16(x, table, g).view(k * cin, cout)
             elif _use_native(x):  # bf16 x and g: exact products in fp32, as the AMX kernel
                 gw = native.gather_wgrad(x.float(), table, g.float(), plan=kmap.plan(transpose)).view(k * cin, cout)

@@ -6,6 +6,9 @@ with ``MTLFW_NATIVE=0``, the PyTorch path runs and gives the same numbers (check
 """
 
 from mtlfw.ops.native.amx_bf16 import (
+    dp_gather_gemm,
+    dp_gather_wgrad,
+    dp_usable,
     gather_gemm_bf16,
     gather_wgrad_bf16,
     pack_weight_bf16,
@@ -16,6 +19,7 @@ from mtlfw.ops.native.build import (
     amx_available,
     amx_emulated,
     available,
+    bf16_units,
     build_error,
     compiler,
     get_lib,
@@ -37,9 +41,13 @@ __all__ = [
     "amx_available",
     "amx_emulated",
     "available",
+    "bf16_units",
     "build_error",
     "compiler",
     "conv_table",
+    "dp_gather_gemm",
+    "dp_gather_wgrad",
+    "dp_usable",
     "gather_gemm",
     "gather_gemm_bf16",
     "gather_wgrad",

@@ -32,9 +32,15 @@
 #include "amx_emulate.h"
 #elif defined(__x86_64__) && defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
 #define MTLFW_HAVE_AMX 1
+#define MTLFW_REAL_AMX 1
 #include <immintrin.h>
 #include <sys/syscall.h>
 #include <unistd.h>
+#elif defined(__x86_64__) && defined(__AVX512BF16__) && defined(__AVX512BW__) && defined(__AVX512VL__)
+/* no AMX, but VDPBF16PS: the same kernels on AVX512-BF16 (dpbf16_tiles.h) */
+#define MTLFW_HAVE_AMX 1
+#define MTLFW_DPBF16 1
+#include "dpbf16_tiles.h"
 #endif
 
 #ifdef MTLFW_HAVE_AMX
@@ -59,7 +65,7 @@ static void tile_config(void) {
 static int amx_state = -1; /* -1 unknown, 0 unusable, 1 usable */
 
 int mtlfw_amx_available(void) {
-#ifdef MTLFW_AMX_EMULATE
+#if defined(MTLFW_AMX_EMULATE) || defined(MTLFW_DPBF16)
     amx_state = 1;
 #else
     if (amx_state < 0) {
@@ -76,6 +82,17 @@ int mtlfw_amx_emulated(void) {
     return 1;
 #else
     return 0;
+#endif
+}
+
+/* which bf16 units run these kernels: 1 AMX, 2 AVX512-BF16 (VDPBF16PS), 3 the software model */
+int mtlfw_bf16_units(void) {
+#if defined(MTLFW_AMX_EMULATE)
+    return 3;
+#elif defined(MTLFW_DPBF16)
+    return 2;
+#else
+    return 1;
 #endif
 }
 
@@ -399,10 +416,11 @@ int mtlfw_gather_wgrad_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const 
     return par_run(nthreads, wgrad_thread, jobs, sizeof(wgrad_job_t)) ? -1 : 0;
 }
 
-#else /* no AMX at build time: the entry points exist and say so */
+#else /* no bf16 units at build time: the entry points exist and say so */
 
 int mtlfw_amx_available(void) { return 0; }
 int mtlfw_amx_emulated(void) { return 0; }
+int mtlfw_bf16_units(void) { return 0; }
 int mtlfw_gather_gemm_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out, int64_t k,
                            const uint16_t *wp, int64_t cout, int64_t kcp, int64_t cop, void *out, int out_f32,
                            const float *bias, int relu, int nthreads) {

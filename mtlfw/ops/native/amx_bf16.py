@@ -65,3 +65,56 @@ def gather_wgrad_bf16(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor) -> 
         raise RuntimeError("mtlfw AMX bf16 weight gradient failed (tile state refused or out of memory)")
     gw = bufs.sum(0) if nt > 1 else bufs[0]
     return gw[:cout, : k * cin].t().reshape(k, cin, cout)
+
+
+def dp_usable(x: torch.Tensor) -> bool:
+    """True when the AVX512-BF16 plan kernels (dpbf16.c) serve ``x``: a CPU tensor with an even
+    channel count, on a CPU whose bf16 units are AVX512-BF16's (no AMX), or in the test build's
+    software model (``MTLFW_AMX_EMULATE=1``)."""
+    from mtlfw.ops.native.build import bf16_units, get_lib
+
+    if x.device.type != "cpu" or x.shape[1] % 2 or bf16_units() not in ("avx512_bf16", "emulated"):
+        return False
+    return bool(get_lib().mtlfw_dp_available())  # the emulated build models VDPBF16PS too
+
+
+def dp_gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, out_dtype=torch.bfloat16,
+                   bias: torch.Tensor | None = None, relu: bool = False, packed=None, plan=None) -> torch.Tensor:
+    """bf16 ``gather_gemm`` on AVX512-BF16 through the table's plan (only valid pairs cost
+    products), fp32 sums: x (N_in, C_in) bf16 with C_in even, w3 (K, C_in, C_out) rounded to
+    bf16 (``packed``: :func:`pack_weight_bf16`'s, reused); out bf16 or fp32."""
+    from mtlfw.ops.native.gather_gemm import _plan_for
+
+    lib = require_lib()
+    x = x.to(torch.bfloat16).contiguous()
+    packed, _kcp, cop = packed if packed is not None else pack_weight_bf16(w3)
+    n_out, k = table.shape
+    cout = w3.shape[2]
+    p = _plan_for(table, x.shape[0], plan)
+    out = torch.empty(n_out, cout, dtype=out_dtype)
+    _keep, bp = _bias_arg(bias, cout)
+    rc = lib.mtlfw_dp_gather_gemm(_ptr(x), x.shape[1], _ptr(p.offs), _ptr(p.rows), _ptr(p.idx), n_out, k, _ptr(packed),
+                                  cout, cop, _ptr(out), int(out_dtype == torch.float32), bp, int(relu),
+                                  torch.get_num_threads())
+    if rc != 0:
+        raise RuntimeError(f"mtlfw AVX512-BF16 gather-GEMM failed ({'odd C_in' if rc == -2 else 'out of memory'})")
+    return out
+
+
+def dp_gather_wgrad(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor, plan=None) -> torch.Tensor:
+    """gw[k] = sum_j x[table[j, k]]^T g[j] on AVX512-BF16 (bf16 products, fp32 sums) through the
+    table's plan; returns (K, C_in, C_out) fp32."""
+    from mtlfw.ops.native.gather_gemm import _plan_for
+
+    lib = require_lib()
+    x = x.to(torch.bfloat16).contiguous()
+    g = g.to(torch.bfloat16).contiguous()
+    n_out, k = table.shape
+    p = _plan_for(table, x.shape[0], plan)
+    nt = lib.mtlfw_threads_used(torch.get_num_threads(), n_out)
+    bufs = torch.zeros(nt, k, x.shape[1], g.shape[1])
+    rc = lib.mtlfw_dp_gather_wgrad(_ptr(x), x.shape[1], _ptr(p.offs), _ptr(p.rows), _ptr(p.idx), n_out, k, _ptr(g),
+                                   g.shape[1], _ptr(bufs), torch.get_num_threads())
+    if rc != 0:
+        raise RuntimeError("mtlfw AVX512-BF16 weight gradient failed (out of memory)")
+    return bufs.sum(0) if nt > 1 else bufs[0]

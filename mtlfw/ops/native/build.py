@@ -25,8 +25,8 @@ import torch
 
 log = logging.getLogger("mtlfw.ops.native")
 
-_SRCS = [Path(__file__).with_name(n) for n in ("gather_gemm.c", "kernel_map.c", "amx_bf16.c", "boxes.c")]
-_HEADERS = [Path(__file__).with_name(n) for n in ("mtlfw_native.h", "parallel.h", "amx_emulate.h")]
+_SRCS = [Path(__file__).with_name(n) for n in ("gather_gemm.c", "kernel_map.c", "amx_bf16.c", "dpbf16.c", "boxes.c")]
+_HEADERS = [Path(__file__).with_name(n) for n in ("mtlfw_native.h", "parallel.h", "amx_emulate.h", "dpbf16_tiles.h")]
 _FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-pthread"]
 # the kernels' threads are OpenMP's, the team torch's CPU ops use (see parallel.h); a compiler
 # without OpenMP builds the pthreads version instead
@@ -47,6 +47,10 @@ SIGNATURES = {
     "mtlfw_threads_used": ([c_int, i64], c_int),
     "mtlfw_openmp": ([], c_int),
     "mtlfw_amx_available": ([], c_int),
+    "mtlfw_bf16_units": ([], c_int),
+    "mtlfw_dp_available": ([], c_int),
+    "mtlfw_dp_gather_gemm": ([p, i64, p, p, p, i64, i64, p, i64, i64, p, c_int, p, c_int, c_int], c_int),
+    "mtlfw_dp_gather_wgrad": ([p, i64, p, p, p, i64, i64, p, i64, p, c_int], c_int),
     "mtlfw_amx_emulated": ([], c_int),
     "mtlfw_gather_gemm_bf16": ([p, i64, i64, p, i64, i64, p, i64, i64, i64, p, c_int, p, c_int, c_int], c_int),
     "mtlfw_gather_wgrad_bf16": ([p, i64, i64, p, i64, i64, p, i64, i64, i64, p, c_int], c_int),
@@ -179,9 +183,25 @@ def threading_backend() -> str | None:
 
 
 def amx_available() -> bool:
-    """True when the library was built with AMX and the kernel grants this process the tile state."""
+    """True when the bf16 kernels run here: on AMX (the library built with it and the kernel
+    granting this process the tile state), on AVX512-BF16 (VDPBF16PS, :func:`bf16_units`) or on
+    the software model of the tile instructions."""
     lib = get_lib()
     return lib is not None and bool(lib.mtlfw_amx_available())
+
+
+#: what runs the bf16 kernels, by mtlfw_bf16_units()
+BF16_UNITS = {1: "amx", 2: "avx512_bf16", 3: "emulated"}
+
+
+def bf16_units() -> str | None:
+    """Which units run the bf16 sparse-convolution kernels: "amx" (the tile units),
+    "avx512_bf16" (the tile kernels on VDPBF16PS: CPUs with avx512_bf16 and no AMX), "emulated"
+    (the software model, ``MTLFW_AMX_EMULATE=1``), or None (no bf16 kernels: bf16 runs on the
+    fp32 kernels)."""
+    if not amx_available():
+        return None
+    return BF16_UNITS.get(int(get_lib().mtlfw_bf16_units()))
 
 
 def amx_emulated() -> bool:

@@ -37,15 +37,26 @@ int64_t mtlfw_voxelize(const float *pts, int64_t n, int64_t C, const int64_t *bi
                        const int64_t *grid, int64_t B, int64_t max_pts, int64_t max_vox, int64_t *keys_out,
                        float *feats, int32_t *counts_out, int64_t *p2v);
 
-/* amx_bf16.c: bf16 gather-GEMM on the AMX tile units (stubs returning "unavailable" elsewhere) */
+/* amx_bf16.c: bf16 gather-GEMM on the AMX tile units, or on AVX512-BF16 through dpbf16_tiles.h
+ * (stubs returning "unavailable" elsewhere) */
 int mtlfw_amx_available(void);
 int mtlfw_amx_emulated(void);
+int mtlfw_bf16_units(void);
 int mtlfw_gather_gemm_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out,
                            int64_t k, const uint16_t *wp, int64_t cout, int64_t kcp, int64_t cop, void *out,
                            int out_f32, const float *bias, int relu, int nthreads);
 int mtlfw_gather_wgrad_bf16(const uint16_t *x, int64_t n_in, int64_t cin, const int64_t *table, int64_t n_out,
                             int64_t k, const uint16_t *g, int64_t cout, int64_t kcp, int64_t cop, float *gw_bufs,
                             int nthreads);
+
+/* dpbf16.c: bf16 gather-GEMM through plans on AVX512-BF16 (stubs returning "unavailable" elsewhere) */
+int mtlfw_dp_available(void);
+int mtlfw_dp_gather_gemm(const uint16_t *x, int64_t cin, const int64_t *poffs, const uint8_t *prows, const int32_t *pidx,
+                         int64_t n_out, int64_t k, const uint16_t *wp, int64_t cout, int64_t cop, void *out, int out_f32,
+                         const float *bias, int relu, int nthreads);
+int mtlfw_dp_gather_wgrad(const uint16_t *x, int64_t cin, const int64_t *poffs, const uint8_t *prows,
+                          const int32_t *pidx, int64_t n_out, int64_t k, const uint16_t *g, int64_t cout,
+                          float *gw_bufs, int nthreads);
 
 /* boxes.c: the point -> box index of points in rotated boxes */
 int mtlfw_points_in_boxes(const float *xyz, int64_t n, int64_t stride, const float *boxes, const float *cs,
