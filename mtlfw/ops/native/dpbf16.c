@@ -6,10 +6,10 @@
  * Read through the fp32 kernels' plans (gather_gemm.c: a kernel map's valid pairs grouped by
  * tile of output rows and offset), so only valid (row, offset) pairs cost products, unlike
  * the AMX kernel, which multiplies gathered 16-row blocks whole (the tile units can afford
- * the zeros; a vector unit cannot). Per tile of rows, offset k and 16 output channels, RB
- * rows' accumulators stay in registers while the C_in / 2 pairs of input channels are added,
- * each weight row (16 channels x one pair, the packed weight's VNNI layout: see
- * amx_bf16.py's pack_weight_bf16) loaded once for RB rows. Each output row is computed whole
+ * the zeros; a vector unit cannot). Per tile of rows, offset k and 16, 32 or 64 output
+ * channels, the accumulators of 8 or 4 rows stay in registers while the C_in / 2 pairs of input
+ * channels are added, each weight row (16 channels x one pair, the packed weight's VNNI
+ * layout: see amx_bf16.py's pack_weight_bf16) loaded once for those rows. Each output row is computed whole
  * by one thread in a fixed order (offsets, then channel pairs), so the result does not
  * depend on the thread count.
  *
@@ -63,7 +63,6 @@ typedef __m512bh dp_bh_t;
 
 #ifdef MTLFW_DP
 
-#define RB 8
 #define MAX_THREADS 256
 
 typedef struct {
@@ -81,40 +80,60 @@ static inline const uint16_t *wrow(const dp_job_t *J, int64_t q, int64_t g) {
     return J->wp + (((q >> 4) * J->ntile + g) * 16 + (q & 15)) * 32;
 }
 
-static void dp_fwd_tile(const dp_job_t *J, int64_t t0, int64_t nt, int64_t g, float *buf, int *rows, const int32_t **xs) {
-    const int64_t hp = J->cin / 2, K = J->k, T = J->tile;
-    memset(buf, 0, sizeof(float) * 16 * nt);
-    for (int64_t k = 0; k < K; ++k) {
-        const int64_t s = J->poffs[(t0 / T) * K + k];
-        const int cnt = (int)(J->poffs[(t0 / T) * K + k + 1] - s);
-        if (!cnt) continue;
-        for (int q = 0; q < cnt; ++q) {
-            rows[q] = J->prows[s + q];
-            xs[q] = (const int32_t *)(J->x + (int64_t)J->pidx[s + q] * J->cin);
-        }
-        const int64_t q0 = k * hp;
-        int p = 0;
-        for (; p + RB <= cnt; p += RB) {
-            __m512 acc[RB];
-            for (int r = 0; r < RB; ++r) acc[r] = _mm512_loadu_ps(buf + rows[p + r] * 16);
-            for (int64_t q = 0; q < hp; ++q) {
-                const dp_bh_t w = BH(_mm512_loadu_si512(wrow(J, q0 + q, g)));
-                for (int r = 0; r < RB; ++r) acc[r] = DP(acc[r], BH(_mm512_set1_epi32(xs[p + r][q])), w);
-            }
-            for (int r = 0; r < RB; ++r) _mm512_storeu_ps(buf + rows[p + r] * 16, acc[r]);
-        }
-        for (; p < cnt; ++p) {
-            __m512 acc = _mm512_loadu_ps(buf + rows[p] * 16);
-            for (int64_t q = 0; q < hp; ++q)
-                acc = DP(acc, BH(_mm512_set1_epi32(xs[p][q])), BH(_mm512_loadu_si512(wrow(J, q0 + q, g))));
-            _mm512_storeu_ps(buf + rows[p] * 16, acc);
-        }
-    }
+static void dp_epilogue(const dp_job_t *J, int64_t t0, int64_t nt, int64_t g, const float *buf, int64_t ld);
+
+/* NG (1, 2 or 4) column tiles of 16 output channels at once, RB rows: each broadcast input pair
+ * serves NG weight rows, each weight row RB rows (RB x NG accumulators in registers) */
+#define DEFINE_FWD(NG, RB)                                                                                     \
+static void dp_fwd_tile_##NG(const dp_job_t *J, int64_t t0, int64_t nt, int64_t g, float *buf, int *rows,     \
+                             const int32_t **xs) {                                                             \
+    const int64_t hp = J->cin / 2, K = J->k, T = J->tile;                                                      \
+    memset(buf, 0, sizeof(float) * 16 * NG * nt);                                                              \
+    for (int64_t k = 0; k < K; ++k) {                                                                          \
+        const int64_t s = J->poffs[(t0 / T) * K + k];                                                          \
+        const int cnt = (int)(J->poffs[(t0 / T) * K + k + 1] - s);                                             \
+        if (!cnt) continue;                                                                                    \
+        for (int q = 0; q < cnt; ++q) {                                                                        \
+            rows[q] = J->prows[s + q];                                                                         \
+            xs[q] = (const int32_t *)(J->x + (int64_t)J->pidx[s + q] * J->cin);                                \
+        }                                                                                                      \
+        const int64_t q0 = k * hp;                                                                             \
+        int p = 0;                                                                                             \
+        for (; p + RB <= cnt; p += RB) {                                                                       \
+            __m512 acc[RB][NG];                                                                                \
+            for (int r = 0; r < RB; ++r)                                                                       \
+                for (int h = 0; h < NG; ++h) acc[r][h] = _mm512_loadu_ps(buf + (rows[p + r] * NG + h) * 16);    \
+            for (int64_t q = 0; q < hp; ++q) {                                                                 \
+                dp_bh_t w[NG];                                                                                 \
+                for (int h = 0; h < NG; ++h) w[h] = BH(_mm512_loadu_si512(wrow(J, q0 + q, g + h)));            \
+                for (int r = 0; r < RB; ++r) {                                                                 \
+                    const dp_bh_t a = BH(_mm512_set1_epi32(xs[p + r][q]));                                     \
+                    for (int h = 0; h < NG; ++h) acc[r][h] = DP(acc[r][h], a, w[h]);                           \
+                }                                                                                              \
+            }                                                                                                  \
+            for (int r = 0; r < RB; ++r)                                                                       \
+                for (int h = 0; h < NG; ++h) _mm512_storeu_ps(buf + (rows[p + r] * NG + h) * 16, acc[r][h]);    \
+        }                                                                                                      \
+        for (; p < cnt; ++p) {                                                                                 \
+            __m512 acc[NG];                                                                                    \
+            for (int h = 0; h < NG; ++h) acc[h] = _mm512_loadu_ps(buf + (rows[p] * NG + h) * 16);              \
+            for (int64_t q = 0; q < hp; ++q) {                                                                 \
+                const dp_bh_t a = BH(_mm512_set1_epi32(xs[p][q]));                                             \
+                for (int h = 0; h < NG; ++h) acc[h] = DP(acc[h], a, BH(_mm512_loadu_si512(wrow(J, q0 + q, g + h)))); \
+            }                                                                                                  \
+            for (int h = 0; h < NG; ++h) _mm512_storeu_ps(buf + (rows[p] * NG + h) * 16, acc[h]);              \
+        }                                                                                                      \
+    }                                                                                                          \
+    for (int h = 0; h < NG; ++h) dp_epilogue(J, t0, nt, g + h, buf + 16 * h, 16 * NG);                         \
+}
+
+/* a tile's fp32 sums (row stride ld floats) + bias, ReLU, to the output (fp32 or bf16) */
+static void dp_epilogue(const dp_job_t *J, int64_t t0, int64_t nt, int64_t g, const float *buf, int64_t ld) {
     const int64_t c0 = 16 * g, w = J->cout - c0 < 16 ? J->cout - c0 : 16;
     const __mmask16 m = w == 16 ? 0xffff : (__mmask16)((1u << w) - 1u);
     const __m512 bias = J->bias ? _mm512_maskz_loadu_ps(m, J->bias + c0) : _mm512_setzero_ps();
     for (int64_t j = 0; j < nt; ++j) {
-        __m512 v = _mm512_add_ps(_mm512_loadu_ps(buf + j * 16), bias);
+        __m512 v = _mm512_add_ps(_mm512_loadu_ps(buf + j * ld), bias);
         if (J->relu) v = _mm512_max_ps(v, _mm512_setzero_ps());
         if (J->out_f32) {
             _mm512_mask_storeu_ps((float *)J->out + (t0 + j) * J->cout + c0, m, v);
@@ -123,18 +142,24 @@ static void dp_fwd_tile(const dp_job_t *J, int64_t t0, int64_t nt, int64_t g, fl
         }
     }
 }
+DEFINE_FWD(1, 8)
+DEFINE_FWD(2, 8)
+DEFINE_FWD(4, 4)
 
 static void *dp_fwd_thread(void *p) {
     const dp_job_t *J = (const dp_job_t *)p;
     const int64_t T = J->tile;
-    float *buf = (float *)aligned_alloc(64, sizeof(float) * 16 * (size_t)T);
+    float *buf = (float *)aligned_alloc(64, sizeof(float) * 64 * (size_t)T);
     int *rows = (int *)malloc(sizeof(int) * (size_t)T);
     const int32_t **xs = (const int32_t **)malloc(sizeof(*xs) * (size_t)T);
     if (!buf || !rows || !xs) { free(buf); free(rows); free(xs); return (void *)1; }
     for (int64_t t0 = __atomic_fetch_add(J->next, T, __ATOMIC_RELAXED); t0 < J->n_out;
          t0 = __atomic_fetch_add(J->next, T, __ATOMIC_RELAXED)) {
         const int64_t nt = J->n_out - t0 < T ? J->n_out - t0 : T;
-        for (int64_t g = 0; g < J->ntile; ++g) dp_fwd_tile(J, t0, nt, g, buf, rows, xs);
+        int64_t g = 0;
+        for (; g + 4 <= J->ntile; g += 4) dp_fwd_tile_4(J, t0, nt, g, buf, rows, xs);
+        for (; g + 2 <= J->ntile; g += 2) dp_fwd_tile_2(J, t0, nt, g, buf, rows, xs);
+        for (; g < J->ntile; ++g) dp_fwd_tile_1(J, t0, nt, g, buf, rows, xs);
     }
     free(buf); free(rows); free(xs);
     return NULL;
