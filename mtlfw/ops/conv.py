@@ -75,7 +75,11 @@ AMX_MAX_OFFSETS = 64
 
 
 def _use_amx(x: Tensor, table: Tensor) -> bool:
-    return x.dtype == torch.bfloat16 and table.shape[1] <= AMX_MAX_OFFSETS and native.usable_bf16(x)
+    """bf16 on the tile kernels: AMX's units or their test model (on AVX512-BF16 the tile
+    kernels would multiply the gathered blocks' zeros too: an odd channel count, which the
+    plan kernels cannot pair, runs on the fp32 kernels there instead)."""
+    return (x.dtype == torch.bfloat16 and table.shape[1] <= AMX_MAX_OFFSETS and native.usable_bf16(x)
+            and native.bf16_units() != "avx512_bf16")
 
 
 def _use_dp(x: Tensor) -> bool:
@@ -86,12 +90,14 @@ def _use_dp(x: Tensor) -> bool:
 _said_slow_bf16 = False
 
 
-def _why_not_amx(table: Tensor) -> str:
+def _why_not_amx(table: Tensor, x: Tensor | None = None) -> str:
     if native.get_lib() is None:
         return f"no native kernels ({native.build_error() or 'disabled by MTLFW_NATIVE=0'})"
     if table.shape[1] > AMX_MAX_OFFSETS:
         return f"kernels of {table.shape[1]} offsets (the AMX kernels take up to {AMX_MAX_OFFSETS})"
-    return "this CPU has no AMX bf16 units (or the OS refused them)"
+    if native.bf16_units() == "avx512_bf16" and (x is None or native.usable_bf16(x)):
+        return "an odd channel count (the AVX512-BF16 kernels take channels in pairs)"
+    return "this CPU has no bf16 units (AMX or AVX512-BF16), or the OS refused them"
 
 
 def _say_slow_bf16(x: Tensor, table: Tensor) -> None:
@@ -102,10 +108,10 @@ def _say_slow_bf16(x: Tensor, table: Tensor) -> None:
     _said_slow_bf16 = True
     if native.get_lib() is None:
         log.warning("bf16 sparse convolutions on the PyTorch path (index_select + bf16 matmul), slower than the "
-                    "native kernels: %s", _why_not_amx(table))
+                    "native kernels: %s", _why_not_amx(table, x))
     else:
         log.warning("bf16 sparse convolutions on the native fp32 kernels (bf16 values, exact fp32 products, fp32 "
-                    "sums), at about fp32 speed rather than the AMX kernels' bf16 speed: %s", _why_not_amx(table))
+                    "sums), at about fp32 speed rather than the bf16 kernels' speed: %s", _why_not_amx(table, x))
 
 
 def _forward(x: Tensor, table: Tensor, w2: Tensor, shift: Tensor | None = None, relu: bool = False,
