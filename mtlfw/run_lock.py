@@ -1,4 +1,5 @@
-"""One writer per run folder: a lock file created with ``O_EXCL`` that names its holder (PID,
+"""One writer per run folder: a lock file, created whole and only where none exists (a record
+linked into place, or ``O_EXCL`` where the file system has no hard links), that names its holder (PID,
 host, start time, command). A second run into a held folder stops at once naming the holder; the
 lock of a process that died (a kill, a crash) is taken over, and said so."""
 
@@ -108,28 +109,53 @@ def acquire(folder: str | Path) -> bool:
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / LOCK_NAME
     me = _record()
-    for _ in range(3):
-        try:
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        except FileExistsError:
-            rec = read_holder(folder)
-            if rec is None:
-                continue  # released meanwhile: try again
-            if _joins_parent_run(rec):
-                return False
-            if holder_alive(rec):
-                raise RunFolderInUse(
-                    f"{folder} is in use by another run: {describe(rec)}. One run writes into a folder at a time: wait "
-                    f"for it to end, or choose another hydra.run.dir (if that process is gone, delete {path})") from None
-            _take_over(folder, rec)
-            continue
-        with os.fdopen(fd, "w") as f:
-            json.dump(me, f)
-            f.flush()
-            os.fsync(f.fileno())
-        _HELD[folder] = me
-        return True
+    # the record is written whole to a temporary file first and then linked into place (a link
+    # fails where the lock exists, as O_EXCL does): a lock file is never seen empty or half
+    # written, so no other taker mistakes a fresh lock for a dead holder's torn one
+    tmp = folder / f".{LOCK_NAME}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(me, f)
+        f.flush()
+        os.fsync(f.fileno())
+    try:
+        for _ in range(3):
+            try:
+                _create(tmp, path, me)
+            except FileExistsError:
+                rec = read_holder(folder)
+                if rec is None:
+                    continue  # released meanwhile: try again
+                if _joins_parent_run(rec):
+                    return False
+                if holder_alive(rec):
+                    raise RunFolderInUse(
+                        f"{folder} is in use by another run: {describe(rec)}. One run writes into a folder at a time: wait "
+                        f"for it to end, or choose another hydra.run.dir (if that process is gone, delete {path})") from None
+                _take_over(folder, rec)
+                continue
+            _HELD[folder] = me
+            return True
+    finally:
+        tmp.unlink(missing_ok=True)
     raise RunFolderInUse(f"{folder}: could not take its lock {path} (it kept changing hands)")
+
+
+def _create(tmp: Path, path: Path, me: dict[str, Any]) -> None:
+    """Put the lock record at ``path``, failing with FileExistsError where a lock is: a hard link
+    of the written ``tmp`` (atomic: never seen half written); on a file system without hard
+    links, ``O_EXCL`` and a write."""
+    try:
+        os.link(tmp, path)
+        return
+    except FileExistsError:
+        raise
+    except OSError:  # no hard links here (some network or FUSE file systems)
+        pass
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    with os.fdopen(fd, "w") as f:
+        json.dump(me, f)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def _take_over(folder: Path, rec: dict[str, Any]) -> None:
