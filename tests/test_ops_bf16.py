@@ -161,8 +161,8 @@ def test_dp_kernels_equal_the_torch_bf16_path(cin, cout, k):
     assert rel_err(wg.grad, conv_mod._weight_grad(x.float(), km.table, g.float())) < 1e-5
 
 
-@needs_dp
-def test_dp_kernels_are_bitwise_reproducible_and_independent_of_threads():
+def _check_reproducible(gemm, wgrad):
+    """The forward equal at 1 and at 2+ threads, and both kernels bitwise equal over repeats."""
     shape = (10, 60, 60)
     idx = random_sites(20000, shape, 2, torch.Generator().manual_seed(6))
     x = torch.randn(idx.shape[0], 32, generator=torch.Generator().manual_seed(7)).bfloat16()
@@ -172,35 +172,24 @@ def test_dp_kernels_are_bitwise_reproducible_and_independent_of_threads():
     n = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        one = native.dp_gather_gemm(x, table, w)
+        one = gemm(x, table, w)
         torch.set_num_threads(max(2, n))
-        outs = [native.dp_gather_gemm(x, table, w) for _ in range(3)]
-        gws = [native.dp_gather_wgrad(x, table, g) for _ in range(3)]
+        outs = [gemm(x, table, w) for _ in range(3)]
+        gws = [wgrad(x, table, g) for _ in range(3)]
     finally:
         torch.set_num_threads(n)
     assert all(torch.equal(o, one) for o in outs)
     assert all(torch.equal(gw, gws[0]) for gw in gws)
+
+
+@needs_dp
+def test_dp_kernels_are_bitwise_reproducible_and_independent_of_threads():
+    _check_reproducible(native.dp_gather_gemm, native.dp_gather_wgrad)
 
 
 @needs_amx
 def test_amx_kernels_are_bitwise_reproducible_and_the_forward_independent_of_threads():
-    shape = (10, 60, 60)
-    idx = random_sites(20000, shape, 2, torch.Generator().manual_seed(6))
-    x = torch.randn(idx.shape[0], 32, generator=torch.Generator().manual_seed(7)).bfloat16()
-    w = torch.randn(27, 32, 32)
-    g = torch.randn(idx.shape[0], 32).bfloat16()
-    table = ops.build_subm_map(idx, shape, (3, 3, 3)).table
-    n = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        one = native.gather_gemm_bf16(x, table, w)
-        torch.set_num_threads(max(2, n))
-        outs = [native.gather_gemm_bf16(x, table, w) for _ in range(3)]
-        gws = [native.gather_wgrad_bf16(x, table, g) for _ in range(3)]
-    finally:
-        torch.set_num_threads(n)
-    assert all(torch.equal(o, one) for o in outs)
-    assert all(torch.equal(gw, gws[0]) for gw in gws)
+    _check_reproducible(native.gather_gemm_bf16, native.gather_wgrad_bf16)
 
 
 def test_bf16_training_follows_the_fp32_loss_curve():
