@@ -53,11 +53,9 @@ def dataset_identity(ds) -> str:
 
 
 def _dataset_cache_dir(ds) -> Path | None:
-    from torch.utils.data import Subset
+    from mtlfw.data.datamodule import source_attr
 
-    while isinstance(ds, Subset):
-        ds = ds.dataset
-    d = getattr(ds, "cache_dir", None)
+    d = source_attr(ds, "cache_dir")
     return Path(d) if d is not None else None
 
 
