@@ -33,7 +33,8 @@ from pathlib import Path
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-from mtlfw.timing import interleaved, median_time
+from mtlfw import ops
+from mtlfw.timing import host_info, interleaved, median_time
 
 PAPER = ["od_head=paper", "data.voxel_size=[0.1,0.1,0.1]"]
 MODELS = {
@@ -227,6 +228,12 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str) -> dict:
         loss.backward()
         opt.step()
 
+    kernels = {}
+    for what, fn in (("inference", infer), ("train_step", train_step)):
+        for prec, bf16 in (("fp32", False), ("bf16", True)):
+            with ops.kernels_used() as used:
+                fn(bf16)
+            kernels[f"{what} {prec}"] = dict(sorted(used.items()))
     inf = interleaved({"fp32": lambda: infer(False), "bf16": lambda: infer(True)}, reps)
     trn = interleaved({"fp32": lambda: train_step(False), "bf16": lambda: train_step(True)}, reps)
     gflop = count_gflop(model, batch)
@@ -238,6 +245,7 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str) -> dict:
         "inference_ms": 1e3 * inf["fp32"], "inference_bf16_ms": 1e3 * inf["bf16"],
         "train_step_ms": 1e3 * trn["fp32"], "train_step_bf16_ms": 1e3 * trn["bf16"],
         "gflop": gflop, "stage_ms": {"fp32": st32, "bf16": st16}, "backbone_parts_ms": {"fp32": parts32, "bf16": parts16},
+        **host_info(), "kernels": kernels,
     }
 
 
@@ -249,6 +257,17 @@ def table(rows: list[dict]) -> str:
                      f"{r['inference_ms']:.0f} ms | {r['inference_bf16_ms']:.0f} ms | "
                      f"{r['inference_ms'] / r['inference_bf16_ms']:.2f}x | {r['train_step_ms']:.0f} ms | "
                      f"{r['train_step_bf16_ms']:.0f} ms | {r['train_step_ms'] / r['train_step_bf16_ms']:.2f}x |")
+    return "\n".join(lines)
+
+
+def kernel_table(rows: list[dict]) -> str:
+    """Which kernels each run's sparse convolutions took (:func:`mtlfw.ops.kernels_used`), per model."""
+    cols = ["inference fp32", "inference bf16", "train_step fp32", "train_step bf16"]
+    lines = ["| model | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for r in rows:
+        k = r.get("kernels", {})
+        cells = [", ".join(f"{n} x{c}" for n, c in k.get(col, {}).items()) or "-" for col in cols]
+        lines.append(f"| {r['model']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -290,7 +309,6 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     ap.add_argument("--models", nargs="*", default=None, help="only the models whose name contains one of these")
     args = ap.parse_args(argv)
-    from mtlfw.ops import native
 
     models = {k: v for k, v in MODELS.items() if not args.models or any(m in k for m in args.models)}
     peak = matmul_peak()
@@ -299,12 +317,12 @@ def main(argv=None):
         for name, ov in models.items():
             rows.append(bench(name, ov, args.reps, args.cache_dir or tmp))
             print(f"done: {name}", flush=True)
-    meta = {"torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.machine(),
-            "amx_bf16_kernels": native.amx_available(), "reps": args.reps, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            "matmul_peak_gflops": peak}
+    meta = {"torch": torch.__version__, "machine": platform.machine(), **host_info(), "reps": args.reps,
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "matmul_peak_gflops": peak}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "models.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
-    md = (table(rows) + "\n\n## GFLOP and achieved GFLOP/s per stage (inference forward)\n\n" + stage_table(rows, peak)
+    md = (table(rows) + "\n\n## Kernels the sparse convolutions ran on (calls per step)\n\n" + kernel_table(rows)
+          + "\n\n## GFLOP and achieved GFLOP/s per stage (inference forward)\n\n" + stage_table(rows, peak)
           + "\n\n## The backbone's inference time by part\n\nKernel maps: building the gather tables (and the fp32 "
           "kernels' plans); sparse convs: the convolutions' arithmetic (its GFLOP/s: the backbone's GFLOP over it); "
           "rest: everything else in the stage (BatchNorm outside fused layers, adds, concatenations, height "

@@ -29,8 +29,7 @@ sys.path.insert(0, str(REPO))
 
 from mtlfw import ops
 from mtlfw.backbones.unet3d import UNet3D
-from mtlfw.ops import native
-from mtlfw.timing import cpu_name, interleaved, median_time
+from mtlfw.timing import host_info, interleaved, median_time
 
 FRONT_RANGE = (0.0, -40.0, -1.5, 70.4, 40.0, 4.0)
 FULL_RANGE = (-70.4, -70.4, -1.5, 70.4, 70.4, 4.0)
@@ -216,6 +215,13 @@ def _bf16(fn):
         return fn()
 
 
+def _kernels(fn) -> dict[str, int]:
+    """Which kernels one call of ``fn`` ran its sparse convolutions on (:func:`mtlfw.ops.kernels_used`)."""
+    with ops.kernels_used() as used:
+        fn()
+    return dict(sorted(used.items()))
+
+
 def _row(data, layer, n, t, t_fb, t_map):
     ours, ref, bf = t["ours"], t.get("spconv"), t.get("ours_bf16")
     return {
@@ -249,11 +255,24 @@ def bench_unet(sp, name, feats, coords, shape, reps, rows):
     t_fb = median_time(lambda: train(ops.SparseTensor(fg, coords, shape, 1, validate=False)).voxel.features.sum().backward(),
                        max(2, reps // 2))
     row = _row(name, "UNet3D (backbone)", coords.shape[0], t, t_fb, t_map)
+    row["kernels"] = {"fp32": _kernels(fns["ours"]), "bf16": _kernels(fns["ours_bf16"]),
+                      "fwd_bwd fp32": _kernels(lambda: train(ops.SparseTensor(fg, coords, shape, 1, validate=False))
+                                               .voxel.features.sum().backward())}
     row["ours_peak_mb_fwd"] = peak_mb("ours", False, feats, coords, shape)
     if ref is not None:
         row["spconv_peak_mb_fwd"] = peak_mb("spconv", False, feats, coords, shape)
     row["ours_peak_mb_fwd_bwd"] = peak_mb("ours", True, feats, coords, shape)
     rows.append(row)
+
+
+def _kernel_names(r) -> str:
+    """The forward kernels a row's fp32 and bf16 runs used, e.g. ``native_fp32 / dpbf16``."""
+    k = r.get("kernels")
+    if not k:
+        return "-"
+    names = [", ".join(sorted({n.split(":", 1)[1] for n in k.get(p, {}) if n.startswith("fwd:")})) or "-"
+             for p in ("fp32", "bf16")]
+    return " / ".join(names)
 
 
 def fmt(v, unit="ms"):
@@ -265,7 +284,7 @@ def fmt(v, unit="ms"):
 def table(rows):
     head = ("| threads | data | op | voxels | ours fwd ms | spconv fwd ms | spconv/ours | ours bf16 fwd ms | "
             "spconv/ours bf16 | ours fwd+bwd ms | map build ms | dense conv3d fwd+bwd ms | "
-            "peak MB fwd ours / spconv / ours fwd+bwd |")
+            "peak MB fwd ours / spconv / ours fwd+bwd | kernels fp32 / bf16 |")
     lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
     for r in rows:
         r.setdefault("ours_fwd_s", None)
@@ -279,7 +298,7 @@ def table(rows):
             f"| {r['threads']} | {r['data']} | {r['op']} | {r['voxels']} | {fmt(r['ours_fwd_s'])} | {fmt(r['spconv_fwd_s'])} | "
             f"{fmt(r['ratio_fwd'], 'x')} | {fmt(r.get('ours_bf16_fwd_s'))} | {fmt(r.get('ratio_fwd_bf16'), 'x')} | "
             f"{fmt(r['ours_fwd_bwd_s'])} | {fmt(r['ours_map_build_s'])} | "
-            f"{fmt(r.get('dense_conv3d_fwd_bwd_s'))} | {peak} |"
+            f"{fmt(r.get('dense_conv3d_fwd_bwd_s'))} | {peak} | {_kernel_names(r)} |"
         )
     return "\n".join(lines)
 
@@ -316,12 +335,11 @@ def main(argv=None):
                 if name.startswith("av2"):
                     bench_dense_crop(name, feats, coords, shape, reps, rows)
             for r in rows[start:]:
-                r["threads"] = th
+                r.update(host_info())
             print(f"done: {name} at {th} thread(s)", flush=True)
     meta = {
         "torch": torch.__version__, "spconv": getattr(sys.modules.get("spconv"), "__version__", None),
-        "native_kernels": native.available(), "machine": platform.machine(), "processor": cpu_name(),
-        "reps": reps, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "machine": platform.machine(), **host_info(), "reps": reps, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "ops.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))

@@ -43,3 +43,34 @@ def cpu_name() -> str:
     except OSError:
         pass
     return platform.processor()
+
+
+def cpu_kind() -> str:
+    """The CPU's class for bf16 work, from its flags (``/proc/cpuinfo``): "AMX" (amx_bf16),
+    "AVX512-BF16" (avx512_bf16, no AMX), "AVX-512" (avx512f, no bf16 units), "AVX2", or the
+    machine's architecture where none of these applies."""
+    flags: set[str] = set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    break
+    except OSError:
+        pass
+    for flag, kind in (("amx_bf16", "AMX"), ("avx512_bf16", "AVX512-BF16"), ("avx512f", "AVX-512"), ("avx2", "AVX2")):
+        if flag in flags:
+            return kind
+    return platform.machine()
+
+
+def host_info() -> dict:
+    """What every benchmark row names: the CPU, its class (:func:`cpu_kind`), the units that run
+    the bf16 sparse kernels (:func:`mtlfw.ops.native.bf16_units`: None where bf16 runs on the
+    fp32 kernels) and the threads torch uses."""
+    import torch
+
+    from mtlfw.ops import native
+
+    return {"cpu": cpu_name(), "cpu_kind": cpu_kind(), "bf16_units": native.bf16_units(),
+            "native_kernels": native.available(), "threads": torch.get_num_threads()}

@@ -79,14 +79,15 @@ def single_thread():
 
 @contextlib.contextmanager
 def pytorch_path():
-    """The sparse convolutions on the pure-PyTorch path (index_select + matmul): the native fp32
-    and AMX bf16 kernels off."""
+    """The sparse convolutions on the pure-PyTorch path (index_select + matmul): the native fp32,
+    AMX and AVX512-BF16 kernels off."""
     import mtlfw.ops.conv as conv_mod
 
-    orig = conv_mod._use_native, conv_mod._use_amx
+    orig = conv_mod._use_native, conv_mod._use_amx, conv_mod._use_dp
     conv_mod._use_native = lambda x: False
     conv_mod._use_amx = lambda x, table: False
+    conv_mod._use_dp = lambda x: False
     try:
         yield
     finally:
-        conv_mod._use_native, conv_mod._use_amx = orig
+        conv_mod._use_native, conv_mod._use_amx, conv_mod._use_dp = orig

@@ -70,8 +70,13 @@ def test_bf16_sparse_convs_match_fp64_within_the_bf16_tolerance(path):
     ref_out, ref_dx, ref_dw, g = _run(net.double(), feats, idx, shape, torch.float64)
     net = net.float()
     paths = {"torch": pytorch_path, "fp32_kernels": _without_amx, "amx": contextlib.nullcontext}
-    with paths[path]():
+    with paths[path](), ops.kernels_used() as used:
         out, dx, dw, _ = _run(net, feats, idx, shape, torch.bfloat16, g)
+    # the path asked for is the one that ran, for every product: 4 forwards, 4 input gradients
+    # (the first layer's too: x requires grad), 4 weight gradients
+    kernel = {"torch": "torch", "fp32_kernels": "native_fp32_on_bf16",
+              "amx": "dpbf16" if native.bf16_units() == "avx512_bf16" else "amx_bf16"}[path]
+    assert dict(used) == {f"fwd:{kernel}": 8, f"wgrad:{kernel}": 4}
     assert out.dtype == torch.bfloat16 and dx.dtype == torch.float32
     assert all(w.dtype == torch.float32 for w in dw)  # fp32 parameters get fp32 gradients
     assert rel_err(out, ref_out) < BF16_TOL
@@ -80,6 +85,22 @@ def test_bf16_sparse_convs_match_fp64_within_the_bf16_tolerance(path):
         assert rel_err(a, b) < BF16_TOL
     # and bf16 is not secretly fp32: the error is of bf16's size, not fp32's
     assert rel_err(out, ref_out) > 1e-4
+
+
+def test_kernels_used_counts_each_kernel_and_nested_blocks_add_to_the_outer_one():
+    shape = (8, 20, 20)
+    idx = random_sites(500, shape, 1, torch.Generator().manual_seed(0))
+    conv = ops.SubMConv3d(4, 8, 3, indice_key="s")
+    x = ops.SparseTensor(torch.randn(idx.shape[0], 4), idx, shape, 1)
+    fp32 = "native_fp32" if native.available() else "torch"
+    with ops.kernels_used() as outer:
+        conv(x)
+        with ops.kernels_used() as inner:
+            conv(x).features.sum().backward()  # forward and weight gradient (x needs none)
+        assert dict(inner) == {f"fwd:{fp32}": 1, f"wgrad:{fp32}": 1}
+    assert dict(outer) == {f"fwd:{fp32}": 2, f"wgrad:{fp32}": 1}
+    conv(x)  # outside any block: nothing counts
+    assert dict(outer) == {f"fwd:{fp32}": 2, f"wgrad:{fp32}": 1}
 
 
 def _layer_case(cin, cout, k):

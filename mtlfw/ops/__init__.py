@@ -20,6 +20,7 @@ from mtlfw.ops.conv import (
     SparseSequential,
     SubMConv3d,
     gather_gemm,
+    kernels_used,
 )
 from mtlfw.ops.dense import (
     height_compression,
@@ -50,6 +51,7 @@ __all__ = [
     "build_subm_map",
     "gather_gemm",
     "height_compression",
+    "kernels_used",
     "load_spconv_state_dict",
     "lowest_in_neighbourhood",
     "pillar_scatter",

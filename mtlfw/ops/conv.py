@@ -10,16 +10,20 @@ and run in parallel on any device torch supports.
 Precision follows the features: fp32 features give fp32 results (the native fp32 kernel on
 the CPU); bf16 features, or fp32 features under ``torch.autocast`` with bf16, compute in
 bf16 with fp32 accumulation and give bf16 features. On a CPU with AMX that is the native AMX
-kernel; on a CPU without it, the native fp32 kernel on the bf16 values (a product of two bf16
-numbers is exact in fp32, so it is the same arithmetic, up to the order of the fp32 sums, and
-far faster than a bf16 matmul the CPU has to emulate). Weights stay fp32 parameters and their
+kernel; on one with AVX512-BF16 and no AMX, the plan kernels on VDPBF16PS (dpbf16.c); on a CPU
+with neither, the native fp32 kernel on the bf16 values (a product of two bf16 numbers is exact
+in fp32, so it is the same arithmetic, up to the order of the fp32 sums, and far faster than a
+bf16 matmul the CPU has to emulate). :func:`kernels_used` says which ran. Weights stay fp32 parameters and their
 gradients are fp32.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+from collections import Counter
+from collections.abc import Iterator
 from typing import Any
 
 import torch
@@ -89,6 +93,32 @@ def _use_dp(x: Tensor) -> bool:
 
 _said_slow_bf16 = False
 
+#: while :func:`kernels_used` is open: how many times each kernel ran (None: not counting)
+_kernel_counts: Counter | None = None
+
+
+@contextlib.contextmanager
+def kernels_used() -> Iterator[Counter]:
+    """Count which kernels the sparse convolutions run on inside the block, by name:
+    ``fwd:<kernel>`` for a forward or input-gradient product, ``wgrad:<kernel>`` for a weight
+    gradient; kernels ``dpbf16`` (AVX512-BF16's VDPBF16PS), ``amx_bf16`` (AMX tiles, or their
+    software model), ``native_fp32`` (the native fp32 kernels), ``native_fp32_on_bf16`` (bf16
+    values on the fp32 kernels), ``torch`` (index_select + matmul). Benchmarks record it beside
+    each timing; counting costs one check per convolution and nothing when no block is open."""
+    global _kernel_counts
+    outer, _kernel_counts = _kernel_counts, Counter()
+    try:
+        yield _kernel_counts
+    finally:
+        inner, _kernel_counts = _kernel_counts, outer
+        if outer is not None:
+            outer.update(inner)
+
+
+def _ran(kind: str, kernel: str) -> None:
+    if _kernel_counts is not None:
+        _kernel_counts[f"{kind}:{kernel}"] += 1
+
 
 def _why_not_amx(table: Tensor, x: Tensor | None = None) -> str:
     if native.get_lib() is None:
@@ -123,16 +153,21 @@ def _forward(x: Tensor, table: Tensor, w2: Tensor, shift: Tensor | None = None, 
     only when they run."""
     w3 = w2.view(table.shape[1], x.shape[1], w2.shape[1])
     if _use_dp(x):
+        _ran("fwd", "dpbf16")
         return native.dp_gather_gemm(x, table, w3, bias=shift, relu=relu, packed=packed,
                                      plan=plan() if plan is not None else None)
     if _use_amx(x, table):
+        _ran("fwd", "amx_bf16")
         return native.gather_gemm_bf16(x, table, w3, bias=shift, relu=relu, packed=packed)
     _say_slow_bf16(x, table)
     if _use_native(x):
         p = plan() if plan is not None else None
         if x.dtype == torch.bfloat16:  # the AMX kernel's arithmetic on the fp32 kernel: bf16 values, fp32 sums
+            _ran("fwd", "native_fp32_on_bf16")
             return native.gather_gemm(x.float(), table, w3.bfloat16().float(), bias=shift, relu=relu, plan=p).bfloat16()
+        _ran("fwd", "native_fp32")
         return native.gather_gemm(x, table, w3.float(), bias=shift, relu=relu, plan=p)
+    _ran("fwd", "torch")
     f = _gemm_rows(x, table, w2.to(x.dtype))
     if shift is not None:
         f = f + shift.to(f.dtype)
@@ -178,12 +213,16 @@ class _GatherGemm(torch.autograd.Function):
             gx = _forward(g, table_t, w2t, plan=lambda: kmap.plan(not transpose))
         if ctx.needs_input_grad[1]:
             if _use_dp(x):
+                _ran("wgrad", "dpbf16")
                 gw = native.dp_gather_wgrad(x, table, g, plan=kmap.plan(transpose)).view(k * cin, cout)
             elif _use_amx(x, table):
+                _ran("wgrad", "amx_bf16")
                 gw = native.gather_wgrad_bf16(x, table, g).view(k * cin, cout)
             elif _use_native(x):  # bf16 x and g: exact products in fp32, as the AMX kernel
+                _ran("wgrad", "native_fp32_on_bf16" if x.dtype == torch.bfloat16 else "native_fp32")
                 gw = native.gather_wgrad(x.float(), table, g.float(), plan=kmap.plan(transpose)).view(k * cin, cout)
             else:
+                _ran("wgrad", "torch")
                 gw = _weight_grad(x, table, g)
             gw = gw.to(w2.dtype)
         return gx, gw, None, None
