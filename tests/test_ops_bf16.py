@@ -18,7 +18,8 @@ from mtlfw.ops import native
 #: forward, input and weight gradients).
 BF16_TOL = 0.015
 
-needs_amx = pytest.mark.skipif(not native.amx_available(), reason="no bf16 kernels on this CPU (or no C compiler)")
+needs_amx = pytest.mark.skipif(not native.amx_available(), reason="no AMX on this CPU (or no C compiler): the "
+                               "software-model test below runs these kernels")
 needs_dp = pytest.mark.skipif(not native.available() or not native.dp_usable(torch.zeros(1, 2)),
                               reason="no AVX512-BF16 kernels on this CPU (AMX runs bf16 there, or no bf16 units)")
 
@@ -57,10 +58,10 @@ def _without_amx():
         native.usable_bf16, native.dp_usable = orig, orig_dp
 
 
-@pytest.mark.parametrize("path", ["amx", "fp32_kernels", "torch"])
+@pytest.mark.parametrize("path", ["bf16_kernels", "fp32_kernels", "torch"])
 def test_bf16_sparse_convs_match_fp64_within_the_bf16_tolerance(path):
-    if path == "amx" and not native.amx_available():
-        pytest.skip("no AMX bf16 on this CPU")
+    if path == "bf16_kernels" and native.bf16_units() is None:
+        pytest.skip("no bf16 units (AMX or AVX512-BF16) on this CPU")
     if path == "fp32_kernels" and not native.available():
         pytest.skip("no native kernels (no C compiler)")
     shape = (12, 40, 40)
@@ -69,13 +70,13 @@ def test_bf16_sparse_convs_match_fp64_within_the_bf16_tolerance(path):
     net = _net()
     ref_out, ref_dx, ref_dw, g = _run(net.double(), feats, idx, shape, torch.float64)
     net = net.float()
-    paths = {"torch": pytorch_path, "fp32_kernels": _without_amx, "amx": contextlib.nullcontext}
+    paths = {"torch": pytorch_path, "fp32_kernels": _without_amx, "bf16_kernels": contextlib.nullcontext}
     with paths[path](), ops.kernels_used() as used:
         out, dx, dw, _ = _run(net, feats, idx, shape, torch.bfloat16, g)
     # the path asked for is the one that ran, for every product: 4 forwards, 4 input gradients
     # (the first layer's too: x requires grad), 4 weight gradients
     kernel = {"torch": "torch", "fp32_kernels": "native_fp32_on_bf16",
-              "amx": "dpbf16" if native.bf16_units() == "avx512_bf16" else "amx_bf16"}[path]
+              "bf16_kernels": "dpbf16" if native.bf16_units() == "avx512_bf16" else "amx_bf16"}[path]
     assert dict(used) == {f"fwd:{kernel}": 8, f"wgrad:{kernel}": 4}
     assert out.dtype == torch.bfloat16 and dx.dtype == torch.float32
     assert all(w.dtype == torch.float32 for w in dw)  # fp32 parameters get fp32 gradients

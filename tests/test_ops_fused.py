@@ -98,6 +98,31 @@ def test_bitmap_strided_map_equals_the_hash_and_the_torch_builders(ks, stride, p
         assert torch.equal(bitmap.out_indices.long(), other.out_indices.long())
 
 
+@pytest.mark.parametrize("ks,sites,shape", [((3, 3, 3), 1200, (6, 9, 11)), ((1, 3, 3), 1200, (6, 9, 11)),
+                                             ((3, 1, 1), 1200, (6, 9, 11)), ((3, 3, 1), 1200, (6, 9, 11)),
+                                             ((5, 5, 5), 1200, (6, 9, 11)), ((1, 1, 1), 1200, (6, 9, 11)),
+                                             ((3, 5, 7), 1200, (6, 9, 11)),
+                                             # enough sites for two threads, whose ranges split z slices
+                                             ((3, 3, 3), 12000, (9, 40, 50))])
+def test_native_submanifold_map_equals_the_torch_builder_on_sorted_and_unsorted_sites(ks, sites, shape, monkeypatch):
+    """The native builder's dense planes and merge-join (sorted sites) and its hash table
+    (unsorted sites) against the searchsorted builder, at every face of the grid."""
+    if not native.available():
+        pytest.skip("no native kernels")
+    # dense enough (10-40 % of the cells) that every face and offset is hit
+    idx = random_sites(sites, shape, 2, torch.Generator().manual_seed(4))
+    shuffled = idx[torch.randperm(idx.shape[0], generator=torch.Generator().manual_seed(5))]
+    native_maps = [kernel_map.build_subm_map(x, shape, ks) for x in (idx, shuffled)]  # planes, hash table
+    monkeypatch.setattr(native.kernel_map, "SUBM_PLANE_MAX_BYTES", 0)
+    native_maps.append(kernel_map.build_subm_map(idx, shape, ks))  # the merge-join over sorted keys
+    monkeypatch.setattr(native, "usable", lambda *t: False)
+    for x, got in zip((idx, shuffled, idx), native_maps):
+        ref = kernel_map.build_subm_map(x, shape, ks)
+        assert torch.equal(got.table, ref.table)
+        assert torch.equal(got.table_t, ref.table_t)
+        assert (got.table < x.shape[0]).float().mean() > 0.1  # neighbours found, not only "none"
+
+
 def _trained_bev2d():
     from mtlfw.backbones.bev2d import BEVBackbone2D
 

@@ -135,15 +135,28 @@ def test_native_kernels_equal_torch_path(cin, cout, monkeypatch):
 
 
 @pytest.mark.skipif(not native.available(), reason="native kernels unavailable")
-@pytest.mark.parametrize("n_out,k,n_in,valid", [(3 * 128 + 37, 27, 500, 0.2), (128, 5, 40, 0.9), (90, 1, 7, 1.0), (0, 27, 10, 0.5),
-                                                 (300, 27, 300, 0.0)])
-def test_plan_holds_every_pair_of_the_table_grouped_by_tile_and_offset(n_out, k, n_in, valid):
+@pytest.mark.parametrize("n_out,k,n_in,valid,threads", [
+    (3 * 128 + 37, 27, 500, 0.2, 2), (128, 5, 40, 0.9, 2), (90, 1, 7, 1.0, 2), (0, 27, 10, 0.5, 2), (300, 27, 300, 0.0, 2),
+    # tiles enough to split over threads: each thread's run of groups moved down to its place
+    (50 * 128 + 5, 27, 3000, 0.3, 3), (41 * 128, 3, 100, 0.02, 2), (40 * 128 + 1, 8, 64, 1.0, 4)])
+def test_plan_holds_every_pair_of_the_table_grouped_by_tile_and_offset(n_out, k, n_in, valid, threads):
     """The kernels' plan: group (tile, offset) lists the tile's rows with an input at that offset,
-    ascending, with that input; nothing else. Tail tiles, one offset, no rows, no pairs."""
+    ascending, with that input; nothing else. Tail tiles, one offset, no rows, no pairs, and
+    the same plan built on one thread or several."""
     g = torch.Generator().manual_seed(n_out + k)
     table = torch.randint(0, n_in, (n_out, k), generator=g)
     table[torch.rand(n_out, k, generator=g) >= valid] = n_in + torch.randint(0, 3, (1,), generator=g).item()  # none: >= n_in
-    p = native.plan(table, n_in)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = native.plan(table, n_in)
+        torch.set_num_threads(threads)
+        p = native.plan(table, n_in)
+    finally:
+        torch.set_num_threads(before)
+    pairs = int(p.offs[-1])
+    assert torch.equal(one.offs, p.offs)
+    assert torch.equal(one.rows[:pairs], p.rows[:pairs]) and torch.equal(one.idx[:pairs], p.idx[:pairs])
     tile = native.get_lib().mtlfw_tile_rows()
     tiles = -(-n_out // tile)
     assert p.offs.shape == (tiles * k + 1,) and p.offs[0] == 0

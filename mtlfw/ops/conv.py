@@ -79,11 +79,9 @@ AMX_MAX_OFFSETS = 64
 
 
 def _use_amx(x: Tensor, table: Tensor) -> bool:
-    """bf16 on the tile kernels: AMX's units or their test model (on AVX512-BF16 the tile
-    kernels would multiply the gathered blocks' zeros too: an odd channel count, which the
-    plan kernels cannot pair, runs on the fp32 kernels there instead)."""
-    return (x.dtype == torch.bfloat16 and table.shape[1] <= AMX_MAX_OFFSETS and native.usable_bf16(x)
-            and native.bf16_units() != "avx512_bf16")
+    """bf16 on the tile kernels: AMX's units or their test model (on AVX512-BF16 without AMX an
+    odd channel count, which the plan kernels cannot pair, runs on the fp32 kernels)."""
+    return x.dtype == torch.bfloat16 and table.shape[1] <= AMX_MAX_OFFSETS and native.usable_bf16(x)
 
 
 def _use_dp(x: Tensor) -> bool:
@@ -125,7 +123,7 @@ def _why_not_amx(table: Tensor, x: Tensor | None = None) -> str:
         return f"no native kernels ({native.build_error() or 'disabled by MTLFW_NATIVE=0'})"
     if table.shape[1] > AMX_MAX_OFFSETS:
         return f"kernels of {table.shape[1]} offsets (the AMX kernels take up to {AMX_MAX_OFFSETS})"
-    if native.bf16_units() == "avx512_bf16" and (x is None or native.usable_bf16(x)):
+    if native.bf16_units() == "avx512_bf16" and x is not None and x.shape[1] % 2:
         return "an odd channel count (the AVX512-BF16 kernels take channels in pairs)"
     return "this CPU has no bf16 units (AMX or AVX512-BF16), or the OS refused them"
 

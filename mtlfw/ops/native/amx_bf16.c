@@ -36,12 +36,8 @@
 #include <immintrin.h>
 #include <sys/syscall.h>
 #include <unistd.h>
-#elif defined(__x86_64__) && defined(__AVX512BF16__) && defined(__AVX512BW__) && defined(__AVX512VL__)
-/* no AMX, but VDPBF16PS: the same kernels on AVX512-BF16 (dpbf16_tiles.h) */
-#define MTLFW_HAVE_AMX 1
-#define MTLFW_DPBF16 1
-#include "dpbf16_tiles.h"
 #endif
+/* (a CPU with AVX512-BF16 and no AMX runs bf16 on dpbf16.c's plan kernels instead) */
 
 #ifdef MTLFW_HAVE_AMX
 
@@ -65,7 +61,7 @@ static void tile_config(void) {
 static int amx_state = -1; /* -1 unknown, 0 unusable, 1 usable */
 
 int mtlfw_amx_available(void) {
-#if defined(MTLFW_AMX_EMULATE) || defined(MTLFW_DPBF16)
+#if defined(MTLFW_AMX_EMULATE)
     amx_state = 1;
 #else
     if (amx_state < 0) {
@@ -85,12 +81,10 @@ int mtlfw_amx_emulated(void) {
 #endif
 }
 
-/* which bf16 units run these kernels: 1 AMX, 2 AVX512-BF16 (VDPBF16PS), 3 the software model */
+/* which units run these kernels: 1 AMX, 3 the software model (2, AVX512-BF16, is dpbf16.c's) */
 int mtlfw_bf16_units(void) {
 #if defined(MTLFW_AMX_EMULATE)
     return 3;
-#elif defined(MTLFW_DPBF16)
-    return 2;
 #else
     return 1;
 #endif

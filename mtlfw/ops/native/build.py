@@ -26,7 +26,7 @@ import torch
 log = logging.getLogger("mtlfw.ops.native")
 
 _SRCS = [Path(__file__).with_name(n) for n in ("gather_gemm.c", "kernel_map.c", "amx_bf16.c", "dpbf16.c", "boxes.c")]
-_HEADERS = [Path(__file__).with_name(n) for n in ("mtlfw_native.h", "parallel.h", "amx_emulate.h", "dpbf16_tiles.h")]
+_HEADERS = [Path(__file__).with_name(n) for n in ("mtlfw_native.h", "parallel.h", "amx_emulate.h")]
 _FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-pthread"]
 # the kernels' threads are OpenMP's, the team torch's CPU ops use (see parallel.h); a compiler
 # without OpenMP builds the pthreads version instead
@@ -42,8 +42,7 @@ SIGNATURES = {
     "mtlfw_gather_gemm": ([p, i64, p, p, p, i64, i64, p, i64, p, p, c_int, c_int], None),
     "mtlfw_gather_wgrad": ([p, i64, p, p, p, i64, i64, p, i64, p, c_int], None),
     "mtlfw_tile_rows": ([], c_int),
-    "mtlfw_plan_count": ([p, i64, i64, i64, p, c_int], i64),
-    "mtlfw_plan_fill": ([p, i64, i64, i64, p, p, p, c_int], c_int),
+    "mtlfw_plan_build": ([p, i64, i64, i64, p, p, p, c_int], i64),
     "mtlfw_threads_used": ([c_int, i64], c_int),
     "mtlfw_openmp": ([], c_int),
     "mtlfw_amx_available": ([], c_int),
@@ -58,7 +57,7 @@ SIGNATURES = {
     "mtlfw_conv_fill": ([p, i64, i64, i64, p, c_int], None),
     "mtlfw_keys_to_coords": ([p, i64, i64, i64, i64, p], None),
     "mtlfw_voxelize": ([p, i64, i64, p, p, p, p, i64, i64, i64, p, p, p, p], i64),
-    "mtlfw_subm_table": ([p, i64, p, p, p, p, c_int], c_int),
+    "mtlfw_subm_table": ([p, i64, p, p, p, p, i64, c_int], c_int),
     "mtlfw_conv_table": ([p, i64, p, p, p, p, p, p, p], i64),
     "mtlfw_conv_finish": ([p, i64, i64, p, i64, p], None),
     "mtlfw_points_in_boxes": ([p, i64, i64, p, p, p, p, p, i64, p], c_int),
@@ -183,25 +182,29 @@ def threading_backend() -> str | None:
 
 
 def amx_available() -> bool:
-    """True when the bf16 kernels run here: on AMX (the library built with it and the kernel
-    granting this process the tile state), on AVX512-BF16 (VDPBF16PS, :func:`bf16_units`) or on
-    the software model of the tile instructions."""
+    """True when the AMX tile kernels (amx_bf16.c) run here: the library built with AMX and the
+    kernel granting this process the tile state, or the software model of the tile
+    instructions (``MTLFW_AMX_EMULATE=1``). A CPU with AVX512-BF16 and no AMX runs bf16 on
+    the plan kernels of dpbf16.c instead (:func:`bf16_units`)."""
     lib = get_lib()
     return lib is not None and bool(lib.mtlfw_amx_available())
 
 
-#: what runs the bf16 kernels, by mtlfw_bf16_units()
-BF16_UNITS = {1: "amx", 2: "avx512_bf16", 3: "emulated"}
+#: what runs the AMX kernels, by mtlfw_bf16_units()
+BF16_UNITS = {1: "amx", 3: "emulated"}
 
 
 def bf16_units() -> str | None:
     """Which units run the bf16 sparse-convolution kernels: "amx" (the tile units),
-    "avx512_bf16" (the tile kernels on VDPBF16PS: CPUs with avx512_bf16 and no AMX), "emulated"
-    (the software model, ``MTLFW_AMX_EMULATE=1``), or None (no bf16 kernels: bf16 runs on the
-    fp32 kernels)."""
-    if not amx_available():
+    "avx512_bf16" (dpbf16.c's plan kernels on VDPBF16PS: CPUs with avx512_bf16 and no AMX),
+    "emulated" (the software model of both, ``MTLFW_AMX_EMULATE=1``), or None (no bf16
+    kernels: bf16 runs on the fp32 kernels)."""
+    lib = get_lib()
+    if lib is None:
         return None
-    return BF16_UNITS.get(int(get_lib().mtlfw_bf16_units()))
+    if lib.mtlfw_amx_available():
+        return BF16_UNITS.get(int(lib.mtlfw_bf16_units()))
+    return "avx512_bf16" if lib.mtlfw_dp_available() else None
 
 
 def amx_emulated() -> bool:

@@ -3,7 +3,7 @@
  * out[j, :] = sum_k sum_c X[table[j, k], c] * W[k, c, :]     (table entries >= n_in: none)
  *
  * No im2col block is materialised and only the valid (j, k) pairs cost FLOPs. The kernels
- * read the table as a plan (mtlfw_plan_count / mtlfw_plan_fill, below): its valid pairs
+ * read the table as a plan (mtlfw_plan_build, below): its valid pairs
  * grouped by tile of output rows and offset, built once per kernel map and direction. Output
  * channels are processed in register blocks of 16/32/64 so the accumulators stay in
  * vector registers; rows are split over threads. Results equal the pure-PyTorch path
@@ -30,7 +30,7 @@ static inline void st16(float *p, vf16 v) { memcpy(p, &v, sizeof v); }
 
 typedef struct {
     const float *x; int64_t cin;
-    /* the map as a plan (see mtlfw_plan_count): pairs grouped by (tile, offset), only valid ones */
+    /* the map as a plan (see mtlfw_plan_build): pairs grouped by (tile, offset), only valid ones */
     const int64_t *poffs; const uint8_t *prows; const int32_t *pidx; int64_t k;
     const float *w; int64_t cout;
     float *out; int64_t row0, row1;
@@ -305,35 +305,27 @@ int mtlfw_threads_used(int nthreads, int64_t n_rows) {
  * result is bit for bit the same). offs[(t * K + k)] .. offs[t * K + k + 1] is group (t, k);
  * rows[] holds the row within the tile, idx[] the input row (int32: the caller checks that
  * n_in < 2^31). Built once per map and direction and used by every convolution through it
- * (forward, weight gradient), in two passes over the table, split over threads by tile:
- * mtlfw_plan_count fills offs (ntiles * K + 1 entries, zeroed by the caller) and returns the
- * number of pairs; mtlfw_plan_fill writes the pairs. */
+ * (forward, weight gradient), in one pass over the table split over threads by tile: each
+ * thread writes its tiles' groups from the start of its worst-case share of rows[] / idx[]
+ * (TILE * K slots a tile: the caller gives n_out * K of each) and counts them into offs;
+ * after the prefix sum over offs each thread's run is moved down to its place (a pass over
+ * the pairs, cheaper than the table-wide counting pass it replaces). */
 typedef struct {
     const int64_t *table; int64_t n_out, K, n_in, tile0, tile1;
     int64_t *offs; uint8_t *rows; int32_t *idx;
 } plan_job_t;
 
-static void *plan_count_thread(void *p) {
-    const plan_job_t *P = (const plan_job_t *)p;
-    for (int64_t t = P->tile0; t < P->tile1; ++t) {
-        int64_t *c = P->offs + 1 + t * P->K;
-        const int64_t j1 = (t + 1) * TILE < P->n_out ? (t + 1) * TILE : P->n_out;
-        for (int64_t j = t * TILE; j < j1; ++j)
-            for (int64_t k = 0; k < P->K; ++k) c[k] += P->table[j * P->K + k] < P->n_in;
-    }
-    return NULL;
-}
-
 /* Each tile's groups are built in a buffer of TILE slots per offset without a branch (every
  * entry is written, the cursor advances on valid ones: an unpredictable branch per entry cost
- * more than the writes), then copied to their place. */
-static void *plan_fill_thread(void *p) {
+ * more than the writes), then copied out. */
+static void *plan_build_thread(void *p) {
     const plan_job_t *P = (const plan_job_t *)p;
     const int64_t K = P->K > 0 ? P->K : 1;
     int64_t *cnt = (int64_t *)malloc((size_t)K * sizeof(int64_t));
     uint8_t *rr = (uint8_t *)malloc((size_t)K * TILE);
     int32_t *ii = (int32_t *)malloc((size_t)K * TILE * sizeof(int32_t));
     if (!cnt || !rr || !ii) { free(cnt); free(rr); free(ii); return (void *)1; }
+    int64_t at = P->tile0 * TILE * P->K;  /* this thread's share starts here */
     for (int64_t t = P->tile0; t < P->tile1; ++t) {
         memset(cnt, 0, (size_t)K * sizeof(int64_t));
         const int64_t j0 = t * TILE, j1 = j0 + TILE < P->n_out ? j0 + TILE : P->n_out;
@@ -346,45 +338,47 @@ static void *plan_fill_thread(void *p) {
                 cnt[k] = c + (i < P->n_in);
             }
         }
-        const int64_t *o = P->offs + t * P->K;
+        int64_t *o = P->offs + 1 + t * P->K;
         for (int64_t k = 0; k < P->K; ++k) {
-            memcpy(P->rows + o[k], rr + k * TILE, (size_t)cnt[k]);
-            memcpy(P->idx + o[k], ii + k * TILE, (size_t)cnt[k] * sizeof(int32_t));
+            memcpy(P->rows + at, rr + k * TILE, (size_t)cnt[k]);
+            memcpy(P->idx + at, ii + k * TILE, (size_t)cnt[k] * sizeof(int32_t));
+            at += cnt[k];
+            o[k] = cnt[k];
         }
     }
     free(cnt); free(rr); free(ii);
     return NULL;
 }
 
-static int plan_run(plan_job_t *base, int nthreads, void *(*fn)(void *)) {
-    const int64_t ntiles = (base->n_out + TILE - 1) / TILE;
+int mtlfw_tile_rows(void) { return TILE; }
+
+/* offs: ntiles * K + 1 entries; rows, idx: n_out * K each. Returns the number of pairs (the
+ * first offs[end] entries of rows and idx), or -1 when a thread's tile buffers could not be
+ * allocated. */
+int64_t mtlfw_plan_build(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in, int64_t *offs, uint8_t *rows,
+                         int32_t *idx, int nthreads) {
+    const int64_t ntiles = (n_out + TILE - 1) / TILE;
     if (nthreads < 1) nthreads = 1;
     if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
     if (ntiles < 8 * nthreads) nthreads = 1;
     plan_job_t jobs[MAX_THREADS];
     for (int t = 0; t < nthreads; ++t) {
-        jobs[t] = *base;
-        jobs[t].tile0 = ntiles * t / nthreads;
-        jobs[t].tile1 = ntiles * (t + 1) / nthreads;
+        plan_job_t P = {table, n_out, K, n_in, ntiles * t / nthreads, ntiles * (t + 1) / nthreads, offs, rows, idx};
+        jobs[t] = P;
     }
-    return par_run(nthreads, fn, jobs, sizeof(plan_job_t));
-}
-
-int mtlfw_tile_rows(void) { return TILE; }
-
-int64_t mtlfw_plan_count(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in, int64_t *offs, int nthreads) {
-    plan_job_t P = {table, n_out, K, n_in, 0, 0, offs, NULL, NULL};
-    plan_run(&P, nthreads, plan_count_thread);
-    const int64_t groups = (n_out + TILE - 1) / TILE * K;
+    offs[0] = 0;
+    if (par_run(nthreads, plan_build_thread, jobs, sizeof(plan_job_t))) return -1;
+    const int64_t groups = ntiles * K;
     for (int64_t q = 0; q < groups; ++q) offs[q + 1] += offs[q];
+    for (int t = 1; t < nthreads; ++t) {  /* each run down to its place: destinations never pass their sources */
+        const int64_t from = jobs[t].tile0 * TILE * K, to = offs[jobs[t].tile0 * K];
+        const int64_t len = offs[jobs[t].tile1 * K] - to;
+        if (from != to && len > 0) {
+            memmove(rows + to, rows + from, (size_t)len);
+            memmove(idx + to, idx + from, (size_t)len * sizeof(int32_t));
+        }
+    }
     return offs[groups];
-}
-
-/* 0 on success, -1 when a thread's tile buffers could not be allocated */
-int mtlfw_plan_fill(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in, const int64_t *offs, uint8_t *rows,
-                    int32_t *idx, int nthreads) {
-    plan_job_t P = {table, n_out, K, n_in, 0, 0, (int64_t *)offs, rows, idx};
-    return plan_run(&P, nthreads, plan_fill_thread) ? -1 : 0;
 }
 
 void mtlfw_gather_gemm(const float *x, int64_t cin, const int64_t *poffs, const uint8_t *prows,

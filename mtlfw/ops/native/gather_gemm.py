@@ -27,22 +27,22 @@ class Plan(NamedTuple):
 
 def plan(table: torch.Tensor, n_in: int) -> Plan:
     """The plan of a (N_out, K) int64 gather table whose entries >= ``n_in`` mean none. Built in
-    two threaded passes over the table (about 1 ms for a 30k-row 3x3x3 map on 2 threads); a kernel map
-    keeps its plans, so every convolution through the map reads the pairs without rescanning
-    the table."""
+    one threaded pass over the table; a kernel map keeps its plans, so every convolution
+    through the map reads the pairs without rescanning the table. The pairs are views of
+    (N_out * K)-slot buffers (the most a table can hold), not copies."""
     lib = require_lib()
     table = table.contiguous()
     n_out, k = table.shape
     if n_in >= 2**31:
         raise ValueError(f"native kernels take fewer than 2^31 input rows, got a table over {n_in}")
     tiles = -(-n_out // lib.mtlfw_tile_rows())
-    offs = torch.zeros(tiles * k + 1, dtype=torch.long)
-    nt = torch.get_num_threads()
-    pairs = lib.mtlfw_plan_count(_ptr(table), n_out, k, n_in, _ptr(offs), nt)
-    rows = torch.empty(max(pairs, 1), dtype=torch.uint8)
-    idx = torch.empty(max(pairs, 1), dtype=torch.int32)
-    if lib.mtlfw_plan_fill(_ptr(table), n_out, k, n_in, _ptr(offs), _ptr(rows), _ptr(idx), nt) != 0:
+    offs = torch.empty(tiles * k + 1, dtype=torch.long)
+    rows = torch.empty(max(n_out * k, 1), dtype=torch.uint8)
+    idx = torch.empty(max(n_out * k, 1), dtype=torch.int32)
+    pairs = lib.mtlfw_plan_build(_ptr(table), n_out, k, n_in, _ptr(offs), _ptr(rows), _ptr(idx), torch.get_num_threads())
+    if pairs < 0:
         raise MemoryError(f"mtlfw native plan: allocation failed for a table of shape {tuple(table.shape)}")
+    rows, idx = rows[: max(pairs, 1)], idx[: max(pairs, 1)]
     return Plan(offs, rows, idx, n_out, k, n_in)
 
 

@@ -7,6 +7,7 @@
 #include "mtlfw_native.h"
 #include "parallel.h"
 #include <math.h>
+#include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -79,6 +80,7 @@ typedef struct {
     const int32_t *coords; const int64_t *keys; int64_t n; int64_t D, H, W;
     int64_t kz, ky, kx; int64_t *table, *table_t; const hmap_t *h;
     int64_t j0, j1;
+    int planes;  /* sorted sites and planes that fit: subm_rows_planes */
 } subm_job_t;
 
 static int64_t lower_bound(const int64_t *a, int64_t n, int64_t q) {
@@ -88,45 +90,181 @@ static int64_t lower_bound(const int64_t *a, int64_t n, int64_t q) {
 }
 
 #define MAX_K 343 /* up to 7x7x7 kernels */
-static void subm_rows(const subm_job_t *S) {
+/* Sorted sites: the kx offsets of one (dz, dy) row of the kernel are kx consecutive keys, so
+ * one search position per row (kz * ky of them, not K) walks forward with j, and the row's
+ * kx neighbours are read from there on; keys are unique and increasing, so each offset of
+ * the row is at most a step or two past the one before. */
+static void subm_rows_sorted(const subm_job_t *S) {
+    const int64_t kx = S->kx, R = S->kz * S->ky, K = R * kx, n = S->n, hx = S->kx / 2;
+    int64_t dz[MAX_K], dy[MAX_K], roff[MAX_K], p[MAX_K];
+    for (int64_t r = 0; r < R; ++r) {
+        dz[r] = r / S->ky - S->kz / 2;
+        dy[r] = r % S->ky - S->ky / 2;
+        roff[r] = (dz[r] * S->H + dy[r]) * S->W - hx;  /* the key offset of the row's first tap */
+        p[r] = S->j0 >= n ? n : lower_bound(S->keys, n, S->keys[S->j0] + roff[r]);
+    }
+    for (int64_t j = S->j0; j < S->j1; ++j) {
+        const int32_t *c = S->coords + 4 * j;
+        const int64_t key = S->keys[j];
+        int64_t *t = S->table + j * K, *tt = S->table_t ? S->table_t + j * K : NULL;
+        for (int64_t r = 0; r < R; ++r) {
+            const int64_t q0 = key + roff[r];
+            int64_t pk = p[r];
+            while (pk < n && S->keys[pk] < q0) ++pk;  /* q0 grows with j: only forward */
+            p[r] = pk;
+            const int64_t z = c[1] + dz[r], y = c[2] + dy[r];
+            const int zy = z >= 0 && z < S->D && y >= 0 && y < S->H;
+            for (int64_t d = 0; d < kx; ++d) {
+                const int64_t q = q0 + d, x = c[3] + d - hx;
+                int64_t res = n;
+                while (pk < n && S->keys[pk] < q) ++pk;
+                if (zy && x >= 0 && x < S->W && pk < n && S->keys[pk] == q) res = pk;
+                t[r * kx + d] = res;
+                if (tt) tt[K - 1 - (r * kx + d)] = res;
+            }
+        }
+    }
+}
+
+/* Unsorted sites: a hash lookup per (site, offset). */
+static void subm_rows_hash(const subm_job_t *S) {
     const int64_t K = S->kz * S->ky * S->kx, n = S->n;
-    int64_t dz[MAX_K], dy[MAX_K], dx[MAX_K], off[MAX_K], p[MAX_K];
+    int64_t dz[MAX_K], dy[MAX_K], dx[MAX_K], off[MAX_K];
     for (int64_t k = 0; k < K; ++k) {
         dz[k] = k / (S->ky * S->kx) - S->kz / 2;
         dy[k] = (k / S->kx) % S->ky - S->ky / 2;
         dx[k] = k % S->kx - S->kx / 2;
         off[k] = (dz[k] * S->H + dy[k]) * S->W + dx[k];
-        p[k] = (S->h || S->j0 >= n) ? 0 : lower_bound(S->keys, n, S->keys[S->j0] + off[k]);
     }
     for (int64_t j = S->j0; j < S->j1; ++j) {
         const int32_t *c = S->coords + 4 * j;
         int64_t *t = S->table + j * K, *tt = S->table_t ? S->table_t + j * K : NULL;
         for (int64_t k = 0; k < K; ++k) {
-            const int64_t q = S->keys[j] + off[k];
             int64_t r = n;
-            if (!S->h) {  /* q grows with j: the search position only moves forward */
-                int64_t pk = p[k];
-                while (pk < n && S->keys[pk] < q) ++pk;
-                p[k] = pk;
-            }
             const int64_t z = c[1] + dz[k], y = c[2] + dy[k], x = c[3] + dx[k];
             if (z >= 0 && z < S->D && y >= 0 && y < S->H && x >= 0 && x < S->W) {
-                if (S->h) {
-                    const int64_t f = hmap_find(S->h, q);
-                    r = f < 0 ? n : f;
-                } else if (p[k] < n && S->keys[p[k]] == q) {
-                    r = p[k];
-                }
+                const int64_t f = hmap_find(S->h, S->keys[j] + off[k]);
+                r = f < 0 ? n : f;
             }
             t[k] = r;
             if (tt) tt[K - 1 - k] = r;
         }
     }
 }
+
+/* Sorted sites, a grid whose (y, x) planes are small enough (the caller's plane_max bytes): the sites of
+ * kz consecutive z slices are scattered into dense planes of the (y, x) grid padded by the
+ * kernel's half-width (entry: site + 1, 0 = none), so each of the K neighbours is one load,
+ * without a search or a bounds test on y and x (a site's slices come one after another in
+ * key order, so each slice is scattered into a plane once per thread and cleared after).
+ * The planes come from a pool kept by the process and handed back all zero: their pages are
+ * touched once, not once per map. */
+#define SUBM_POOL 64
+static struct { int32_t *buf; size_t cap; int busy; } subm_pool[SUBM_POOL];
+static pthread_mutex_t subm_pool_lock = PTHREAD_MUTEX_INITIALIZER;
+
+/* an all-zero buffer of at least n int32 from the pool, or NULL (the caller searches instead) */
+static int32_t *plane_take(size_t n) {
+    int32_t *got = NULL;
+    pthread_mutex_lock(&subm_pool_lock);
+    int free_slot = -1;
+    for (int i = 0; i < SUBM_POOL && !got; ++i) {
+        if (subm_pool[i].busy) continue;
+        if (subm_pool[i].cap >= n) { subm_pool[i].busy = 1; got = subm_pool[i].buf; }
+        else if (free_slot < 0) free_slot = i;
+    }
+    if (!got && free_slot >= 0) {
+        int32_t *b = (int32_t *)calloc(n, sizeof(int32_t));
+        if (b) {
+            free(subm_pool[free_slot].buf);
+            subm_pool[free_slot].buf = b; subm_pool[free_slot].cap = n; subm_pool[free_slot].busy = 1;
+            got = b;
+        }
+    }
+    pthread_mutex_unlock(&subm_pool_lock);
+    return got;
+}
+static void plane_give(int32_t *b) {
+    pthread_mutex_lock(&subm_pool_lock);
+    for (int i = 0; i < SUBM_POOL; ++i)
+        if (subm_pool[i].buf == b) subm_pool[i].busy = 0;
+    pthread_mutex_unlock(&subm_pool_lock);
+}
+
+/* the sites [lo, hi) of one slice written into (v = 1: site + 1) or cleared from (v = 0) a plane */
+static void plane_put(int32_t *pl, const int32_t *coords, int64_t lo, int64_t hi, int64_t pw, int64_t hy, int64_t hx, int v) {
+    for (int64_t i = lo; i < hi; ++i) {
+        const int32_t *c = coords + 4 * i;
+        pl[(c[2] + hy) * pw + c[3] + hx] = v ? (int32_t)(i + 1) : 0;
+    }
+}
+
+static int subm_rows_planes(const subm_job_t *S) {
+    const int64_t kz = S->kz, ky = S->ky, kx = S->kx, hz = kz / 2, hy = ky / 2, hx = kx / 2, n = S->n;
+    const int64_t K = kz * ky * kx, pw = S->W + 2 * hx, ps = (S->H + 2 * hy) * pw, hw = S->H * S->W;
+    if (S->j0 >= S->j1) return 0;
+    int32_t *ring = plane_take((size_t)(kz * ps));
+    if (!ring) return -1;
+    int64_t tag[MAX_K], lo[MAX_K], hi[MAX_K];
+    for (int64_t q = 0; q < kz; ++q) tag[q] = -1;
+    const int32_t *pa[MAX_K];  /* per kernel z tap: the plane of that slice, NULL outside the grid */
+    int64_t end = -1;           /* first key past the current slice */
+    for (int64_t j = S->j0; j < S->j1; ++j) {
+        const int32_t *c = S->coords + 4 * j;
+        if (S->keys[j] >= end) {  /* a new slice: its kz neighbouring slices into the ring */
+            const int64_t sl = S->keys[j] / hw;  /* b * D + z: one division a slice, not a site */
+            end = (sl + 1) * hw;
+            for (int64_t a = 0; a < kz; ++a) {
+                const int64_t z2 = c[1] + a - hz, s2 = sl + a - hz;
+                pa[a] = NULL;
+                if (z2 < 0 || z2 >= S->D) continue;
+                const int64_t slot = s2 % kz;
+                int32_t *pl = ring + slot * ps;
+                pa[a] = pl;
+                if (tag[slot] == s2) continue;
+                if (tag[slot] >= 0) plane_put(pl, S->coords, lo[slot], hi[slot], pw, hy, hx, 0);
+                lo[slot] = lower_bound(S->keys, n, s2 * hw);
+                hi[slot] = lower_bound(S->keys, n, (s2 + 1) * hw);
+                plane_put(pl, S->coords, lo[slot], hi[slot], pw, hy, hx, 1);
+                tag[slot] = s2;
+            }
+        }
+        int64_t *t = S->table + j * K, *tt = S->table_t ? S->table_t + j * K : NULL;
+        const int64_t at = (int64_t)c[2] * pw + c[3];
+        if (ky == 3 && kx == 3) {  /* the common 3 x 3 rows, unrolled */
+            for (int64_t a = 0; a < kz; ++a, t += 9) {
+                if (!pa[a]) { for (int q = 0; q < 9; ++q) t[q] = n; continue; }
+                const int32_t *pl = pa[a] + at;
+                for (int b = 0; b < 3; ++b, pl += pw)
+                    for (int d = 0; d < 3; ++d) t[b * 3 + d] = pl[d] ? (int64_t)pl[d] - 1 : n;
+            }
+            t -= K;
+        } else {
+            for (int64_t a = 0; a < kz; ++a) {
+                int64_t *ta = t + a * ky * kx;
+                if (!pa[a]) { for (int64_t q = 0; q < ky * kx; ++q) ta[q] = n; continue; }
+                const int32_t *pl = pa[a] + at;
+                for (int64_t b = 0; b < ky; ++b, pl += pw)
+                    for (int64_t d = 0; d < kx; ++d) ta[b * kx + d] = pl[d] ? (int64_t)pl[d] - 1 : n;
+            }
+        }
+        if (tt)
+            for (int64_t k = 0; k < K; ++k) tt[K - 1 - k] = t[k];
+    }
+    for (int64_t q = 0; q < kz; ++q)
+        if (tag[q] >= 0) plane_put(ring + q * ps, S->coords, lo[q], hi[q], pw, hy, hx, 0);
+    plane_give(ring);
+    return 0;
+}
+
+static void subm_rows(const subm_job_t *S) {
+    if (S->h) subm_rows_hash(S);
+    else if (!S->planes || subm_rows_planes(S) != 0) subm_rows_sorted(S);
+}
 static void *subm_thread(void *p) { subm_rows((const subm_job_t *)p); return NULL; }
 
 int mtlfw_subm_table(const int32_t *coords, int64_t n, const int64_t *shape /* D,H,W */,
-                     const int64_t *ksize, int64_t *table, int64_t *table_t, int nthreads) {
+                     const int64_t *ksize, int64_t *table, int64_t *table_t, int64_t plane_max, int nthreads) {
     const int64_t D = shape[0], H = shape[1], W = shape[2];
     const int64_t K = ksize[0] * ksize[1] * ksize[2];
     if (K > MAX_K) return -2;
@@ -150,11 +288,13 @@ int mtlfw_subm_table(const int32_t *coords, int64_t n, const int64_t *shape /* D
     }
     if (nthreads < 1) nthreads = 1;
     if (n < 4096) nthreads = 1;
+    const uint64_t plane_bytes = (uint64_t)ksize[0] * (uint64_t)(H + 2 * (ksize[1] / 2)) * (uint64_t)(W + 2 * (ksize[2] / 2)) * 4u;
+    const int planes = !use_hash && n > 0 && plane_bytes <= (uint64_t)(plane_max > 0 ? plane_max : 0) && n < INT32_MAX;
     subm_job_t jobs[64];
     if (nthreads > 64) nthreads = 64;
     for (int t = 0; t < nthreads; ++t) {
         subm_job_t S = {coords, keys, n, D, H, W, ksize[0], ksize[1], ksize[2], table, table_t,
-                        use_hash ? &h : NULL, n * t / nthreads, n * (t + 1) / nthreads};
+                        use_hash ? &h : NULL, n * t / nthreads, n * (t + 1) / nthreads, planes};
         jobs[t] = S;
     }
     par_run(nthreads, subm_thread, jobs, sizeof(subm_job_t));
@@ -218,8 +358,13 @@ void mtlfw_conv_finish(int64_t *table_t, int64_t n, int64_t K, const int64_t *ra
  * numbered in key order directly. Fills table_t (n, K) with output ranks, m = none;
  * out_keys (capacity n*K) with the sorted output keys; returns m, or -1 when the bitmap
  * cannot be allocated (the caller falls back to the hash-table builder). Marking and
- * ranking are split over threads by input row (a bit is set with an atomic OR; the result
- * does not depend on the thread count). */
+ * ranking are split over threads by input row: each thread marks a bitmap of its own (plain
+ * ORs: an atomic OR per tap was most of the marking pass), OR-ed into the first one after,
+ * or, where one bitmap per thread would take more than BM_PRIVATE_BYTES, all mark one with
+ * atomic ORs. The result does not depend on the thread count. */
+/* the most memory one bitmap per thread may take (beyond it: one bitmap, atomic ORs) */
+#define BM_PRIVATE_BYTES (64ull << 20)
+
 typedef struct {
     const int32_t *coords; int64_t i0, i1, K, kz, ky, kx, OD, OH, OW;
     const int64_t *stride, *pad;
@@ -289,19 +434,28 @@ int64_t mtlfw_conv_table_bitmap(const int32_t *coords, int64_t n, int64_t batch_
     const int64_t K = ksize[0] * ksize[1] * ksize[2];
     const int64_t cells = batch_size * OD * OH * OW, words = (cells + 63) / 64;
     if (ksize[0] > MAX_K || ksize[1] > MAX_K || ksize[2] > MAX_K) return -1;  /* bm_mark's per-axis tap buffers */
-    uint64_t *bits = (uint64_t *)calloc((size_t)(words > 0 ? words : 1), sizeof(uint64_t));
-    int64_t *base = (int64_t *)malloc((size_t)(words + 1) * sizeof(int64_t));
-    if (!bits || !base) { free(bits); free(base); return -1; }
     if (nthreads < 1) nthreads = 1;
     if (nthreads > 64) nthreads = 64;
     if (n < 4096) nthreads = 1;
+    const int64_t wcap = words > 0 ? words : 1;
+    const int private_maps = nthreads > 1 && (uint64_t)wcap * 8u * (uint64_t)nthreads <= BM_PRIVATE_BYTES;
+    const int nmaps = private_maps ? nthreads : 1;
+    uint64_t *bits = (uint64_t *)calloc((size_t)(wcap * nmaps), sizeof(uint64_t));
+    int64_t *base = (int64_t *)malloc((size_t)(words + 1) * sizeof(int64_t));
+    if (!bits || !base) { free(bits); free(base); return -1; }
     bm_job_t jobs[64];
     for (int t = 0; t < nthreads; ++t) {
         bm_job_t J = {coords, n * t / nthreads, n * (t + 1) / nthreads, K, ksize[0], ksize[1], ksize[2], OD, OH, OW,
-                      stride, pad, table_t, bits, base, 0, 0, nthreads > 1};
+                      stride, pad, table_t, private_maps ? bits + t * wcap : bits, base, 0, 0,
+                      nthreads > 1 && !private_maps};
         jobs[t] = J;
     }
     bm_run(jobs, nthreads);
+    for (int t = 1; t < nmaps; ++t) {
+        const uint64_t *b = bits + t * wcap;
+        for (int64_t w = 0; w < words; ++w) bits[w] |= b[w];
+    }
+    for (int t = 0; t < nthreads; ++t) jobs[t].bits = bits;
     int64_t m = 0;
     for (int64_t w = 0; w < words; ++w) {
         base[w] = m;

@@ -12,15 +12,26 @@ def _i64(vals) -> torch.Tensor:
     return torch.tensor(list(vals), dtype=torch.long)
 
 
+#: the most memory the submanifold builder's dense (y, x) planes may take per thread (kz planes
+#: of the grid padded by the kernel: 6.8 MB for the paper's 0.1 m front view); beyond it, or for
+#: unsorted sites, it searches the sorted keys (or a hash table) instead. The planes are kept
+#: by the process for the next map, all zero.
+SUBM_PLANE_MAX_BYTES = 64 << 20
+
+
 def subm_table(indices: torch.Tensor, spatial_shape, kernel_size) -> torch.Tensor:
-    """(N, K) int64 submanifold gather table (see mtlfw.ops.kernel_map), N = none."""
+    """(N, K) int64 submanifold gather table (see mtlfw.ops.kernel_map), N = none. Sorted sites
+    (the voxelizer's and every strided map's outputs) are looked up in dense planes of the
+    grid's (y, x) slices where they fit :data:`SUBM_PLANE_MAX_BYTES`, else merge-joined
+    against the sorted keys; unsorted ones through a hash table."""
     lib = require_lib()
     coords = indices.to(torch.int32).contiguous()
     n = coords.shape[0]
     k = kernel_size[0] * kernel_size[1] * kernel_size[2]
     table = torch.empty(n, k, dtype=torch.long)
     shape, ks = _i64(spatial_shape), _i64(kernel_size)
-    rc = lib.mtlfw_subm_table(_ptr(coords), n, _ptr(shape), _ptr(ks), _ptr(table), None, torch.get_num_threads())
+    rc = lib.mtlfw_subm_table(_ptr(coords), n, _ptr(shape), _ptr(ks), _ptr(table), None, SUBM_PLANE_MAX_BYTES,
+                              torch.get_num_threads())
     if rc == -2:
         raise ValueError(f"submanifold kernel {tuple(kernel_size)} has more than 343 offsets")
     if rc != 0:

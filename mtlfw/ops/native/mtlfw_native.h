@@ -11,9 +11,8 @@
 /* gather_gemm.c: fp32 gather-GEMM through plans (a kernel map's pairs grouped by output tile and offset) */
 int mtlfw_threads_used(int nthreads, int64_t n_rows);
 int mtlfw_tile_rows(void);
-int64_t mtlfw_plan_count(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in, int64_t *offs, int nthreads);
-int mtlfw_plan_fill(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in, const int64_t *offs, uint8_t *rows,
-                    int32_t *idx, int nthreads);
+int64_t mtlfw_plan_build(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in, int64_t *offs, uint8_t *rows,
+                         int32_t *idx, int nthreads);
 void mtlfw_gather_gemm(const float *x, int64_t cin, const int64_t *poffs, const uint8_t *prows, const int32_t *pidx,
                        int64_t n_out, int64_t k, const float *w, int64_t cout, float *out, const float *bias, int relu,
                        int nthreads);
@@ -23,7 +22,7 @@ int mtlfw_openmp(void);
 
 /* kernel_map.c: submanifold and strided kernel maps, and the voxelizer */
 int mtlfw_subm_table(const int32_t *coords, int64_t n, const int64_t *shape, const int64_t *ksize, int64_t *table,
-                     int64_t *table_t, int nthreads);
+                     int64_t *table_t, int64_t plane_max, int nthreads);
 int64_t mtlfw_conv_table(const int32_t *coords, int64_t n, const int64_t *in_shape, const int64_t *out_shape,
                          const int64_t *ksize, const int64_t *stride, const int64_t *pad, int64_t *table_t,
                          int64_t *out_keys);
@@ -37,8 +36,8 @@ int64_t mtlfw_voxelize(const float *pts, int64_t n, int64_t C, const int64_t *bi
                        const int64_t *grid, int64_t B, int64_t max_pts, int64_t max_vox, int64_t *keys_out,
                        float *feats, int32_t *counts_out, int64_t *p2v);
 
-/* amx_bf16.c: bf16 gather-GEMM on the AMX tile units, or on AVX512-BF16 through dpbf16_tiles.h
- * (stubs returning "unavailable" elsewhere) */
+/* amx_bf16.c: bf16 gather-GEMM on the AMX tile units or their software model (stubs returning
+ * "unavailable" elsewhere; AVX512-BF16 without AMX runs dpbf16.c's kernels) */
 int mtlfw_amx_available(void);
 int mtlfw_amx_emulated(void);
 int mtlfw_bf16_units(void);
