@@ -15,14 +15,13 @@ def grid_shape(point_cloud_range, voxel_size) -> list[int]:
 
 def cpu_precision() -> str:
     """Lightning's precision for a CPU run: ``bf16-mixed`` where the bf16 sparse kernels run on
-    the CPU's AMX units (about twice as fast, same accuracy: see the README), else ``32-true``
-    (also under the test-only software model, ``MTLFW_AMX_EMULATE=1``). On AVX512-BF16 hosts the
-    bf16 kernels (:func:`mtlfw.ops.native.bf16_units`) make a training step about 1.4-1.8x
-    faster, but the default run's metrics in bf16 there are not yet checked against fp32's, so
-    ``trainer.precision=bf16-mixed`` is the user's choice, not the default."""
+    the CPU's bf16 units (:func:`mtlfw.ops.native.bf16_units`: AMX, or AVX512-BF16's VDPBF16PS
+    without AMX), where a training step is 1.4-2.4x faster and the default run's metrics match
+    fp32's (see docs/results.md), else ``32-true`` (also under the test-only software model,
+    ``MTLFW_AMX_EMULATE=1``)."""
     from mtlfw.ops import native
 
-    return "bf16-mixed" if native.bf16_units() == "amx" else "32-true"
+    return "bf16-mixed" if native.bf16_units() in ("amx", "avx512_bf16") else "32-true"
 
 
 def sem_classes(data_set: str) -> list[str] | None:

@@ -93,8 +93,8 @@ PRECISIONS = {"fp32": "32-true", "bf16": "bf16-mixed"}
 
 
 def inference_precision(cfg: DictConfig | dict) -> str:
-    """``cfg.precision``: fp32, bf16, or auto (default: bf16 where the AMX bf16 sparse kernels
-    run, as training's ``${cpu_precision:}``, else fp32), checked."""
+    """``cfg.precision``: fp32, bf16, or auto (default: bf16 where the bf16 sparse kernels run on
+    AMX or AVX512-BF16, as training's ``${cpu_precision:}``, else fp32), checked."""
     p = str(cfg.get("precision") or "auto")
     if p == "auto":
         from mtlfw.resolvers import cpu_precision

@@ -15,8 +15,8 @@ plugins: []
 trust_checkpoint: false
 # exact AP (every score kept); false bins the scores into 1001 levels
 exact: true
-# fp32, bf16 (autocast to bfloat16; outputs stay fp32) or auto: bf16 where the AMX bf16 sparse
-# kernels run (as training's default), else fp32
+# fp32, bf16 (autocast to bfloat16; outputs stay fp32) or auto: bf16 where the bf16 sparse
+# kernels run on AMX or AVX512-BF16 (as training's default), else fp32
 precision: auto
 # where the JSON/markdown tables go; default: next to the checkpoint
 out_dir: null

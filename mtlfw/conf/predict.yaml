@@ -14,8 +14,8 @@ max_frames: 8
 # unlabelled frames)
 split: val
 draw: true
-# fp32, bf16 (autocast to bfloat16; outputs stay fp32) or auto: bf16 where the AMX bf16 sparse
-# kernels run (as training's default), else fp32
+# fp32, bf16 (autocast to bfloat16; outputs stay fp32) or auto: bf16 where the bf16 sparse
+# kernels run on AMX or AVX512-BF16 (as training's default), else fp32
 precision: auto
 hydra:
   job:
