@@ -98,6 +98,37 @@ def test_bitmap_strided_map_equals_the_hash_and_the_torch_builders(ks, stride, p
         assert torch.equal(bitmap.out_indices.long(), other.out_indices.long())
 
 
+@pytest.mark.parametrize("ks,stride,pad", [((3, 3, 3), (2, 2, 2), (1, 1, 1)), ((3, 1, 1), (2, 1, 1), (0, 0, 0)),
+                                           ((5, 3, 4), (3, 1, 2), (2, 0, 3))])
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_a_strided_maps_plan_from_its_transpose_equals_the_plan_of_its_table(ks, stride, pad, threads):
+    """The forward plan read down table_t (no table built) is the table's plan, pair for pair, on
+    any thread count; for inputs out of key order it is refused (None) and the map takes the
+    table's plan instead."""
+    if not native.available():
+        pytest.skip("no native kernels")
+    shape = (20, 64, 64)
+    idx = random_sites(9000, shape, 3, torch.Generator().manual_seed(7))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(threads)
+        km = kernel_map.build_conv_map(idx, shape, ks, stride, pad)
+        assert km._table is None  # the native builder leaves it to first use
+        got = km.plan()
+        assert km._table is None  # ... which the plan did not need
+        want = native.plan(km.table, idx.shape[0])
+        pairs = int(want.offs[-1])
+        assert torch.equal(got.offs, want.offs) and pairs > 0
+        assert torch.equal(got.rows[:pairs], want.rows[:pairs]) and torch.equal(got.idx[:pairs], want.idx[:pairs])
+        shuffled = idx[torch.randperm(idx.shape[0], generator=torch.Generator().manual_seed(8))]
+        km2 = kernel_map.build_conv_map(shuffled, shape, ks, stride, pad)
+        assert native.plan_from_transposed(km2.table_t, km2.out_indices.shape[0]) is None
+        p2 = km2.plan()
+        assert torch.equal(p2.offs, native.plan(km2.table, shuffled.shape[0]).offs)
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.mark.parametrize("ks,sites,shape", [((3, 3, 3), 1200, (6, 9, 11)), ((1, 3, 3), 1200, (6, 9, 11)),
                                              ((3, 1, 1), 1200, (6, 9, 11)), ((3, 3, 1), 1200, (6, 9, 11)),
                                              ((5, 5, 5), 1200, (6, 9, 11)), ((1, 1, 1), 1200, (6, 9, 11)),

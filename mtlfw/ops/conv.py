@@ -78,10 +78,11 @@ def _use_native(x: Tensor) -> bool:
 AMX_MAX_OFFSETS = 64
 
 
-def _use_amx(x: Tensor, table: Tensor) -> bool:
-    """bf16 on the tile kernels: AMX's units or their test model (on AVX512-BF16 without AMX an
-    odd channel count, which the plan kernels cannot pair, runs on the fp32 kernels)."""
-    return x.dtype == torch.bfloat16 and table.shape[1] <= AMX_MAX_OFFSETS and native.usable_bf16(x)
+def _use_amx(x: Tensor, k: int) -> bool:
+    """bf16 on the tile kernels (``k`` kernel offsets): AMX's units or their test model (on
+    AVX512-BF16 without AMX an odd channel count, which the plan kernels cannot pair, runs on
+    the fp32 kernels)."""
+    return x.dtype == torch.bfloat16 and k <= AMX_MAX_OFFSETS and native.usable_bf16(x)
 
 
 def _use_dp(x: Tensor) -> bool:
@@ -118,17 +119,17 @@ def _ran(kind: str, kernel: str) -> None:
         _kernel_counts[f"{kind}:{kernel}"] += 1
 
 
-def _why_not_amx(table: Tensor, x: Tensor | None = None) -> str:
+def _why_not_amx(k: int, x: Tensor | None = None) -> str:
     if native.get_lib() is None:
         return f"no native kernels ({native.build_error() or 'disabled by MTLFW_NATIVE=0'})"
-    if table.shape[1] > AMX_MAX_OFFSETS:
-        return f"kernels of {table.shape[1]} offsets (the AMX kernels take up to {AMX_MAX_OFFSETS})"
+    if k > AMX_MAX_OFFSETS:
+        return f"kernels of {k} offsets (the AMX kernels take up to {AMX_MAX_OFFSETS})"
     if native.bf16_units() == "avx512_bf16" and x is not None and x.shape[1] % 2:
         return "an odd channel count (the AVX512-BF16 kernels take channels in pairs)"
     return "this CPU has no bf16 units (AMX or AVX512-BF16), or the OS refused them"
 
 
-def _say_slow_bf16(x: Tensor, table: Tensor) -> None:
+def _say_slow_bf16(x: Tensor, k: int) -> None:
     """Say once, on the CPU, that bf16 sparse convolutions run without the AMX kernels, and on what."""
     global _said_slow_bf16
     if _said_slow_bf16 or x.device.type != "cpu" or x.dtype != torch.bfloat16:
@@ -136,37 +137,42 @@ def _say_slow_bf16(x: Tensor, table: Tensor) -> None:
     _said_slow_bf16 = True
     if native.get_lib() is None:
         log.warning("bf16 sparse convolutions on the PyTorch path (index_select + bf16 matmul), slower than the "
-                    "native kernels: %s", _why_not_amx(table, x))
+                    "native kernels: %s", _why_not_amx(k, x))
     else:
         log.warning("bf16 sparse convolutions on the native fp32 kernels (bf16 values, exact fp32 products, fp32 "
-                    "sums), at about fp32 speed rather than the bf16 kernels' speed: %s", _why_not_amx(table, x))
+                    "sums), at about fp32 speed rather than the bf16 kernels' speed: %s", _why_not_amx(k, x))
 
 
-def _forward(x: Tensor, table: Tensor, w2: Tensor, shift: Tensor | None = None, relu: bool = False,
+def _forward(x: Tensor, table, w2: Tensor, shift: Tensor | None = None, relu: bool = False,
              packed=None, plan=None) -> Tensor:
     """relu?(x @ w2 + shift) through the table; w2 in any float dtype, the result in x's dtype.
-    ``shift`` and ``relu`` are the epilogue of a folded BatchNorm (+ ReLU); ``packed``: w2 already
-    packed for the AMX kernel (:func:`native.pack_weight_bf16`); ``plan``: a callable giving the
-    table's :func:`native.plan` for the fp32 kernels (a kernel map's, kept across layers), called
-    only when they run."""
-    w3 = w2.view(table.shape[1], x.shape[1], w2.shape[1])
+    ``table``: the gather table, or a callable giving it (a kernel map's, which a strided map
+    builds on first use: the plan kernels read only the plan). ``shift`` and ``relu`` are the
+    epilogue of a folded BatchNorm (+ ReLU); ``packed``: w2 already packed for the bf16 kernels
+    (:func:`native.pack_weight_bf16`); ``plan``: a callable giving the table's
+    :func:`native.plan` (a kernel map's, kept across layers), called only when the plan kernels
+    run."""
+    get = table if callable(table) else (lambda: table)
+    w3 = w2.view(-1, x.shape[1], w2.shape[1])
     if _use_dp(x):
         _ran("fwd", "dpbf16")
-        return native.dp_gather_gemm(x, table, w3, bias=shift, relu=relu, packed=packed,
-                                     plan=plan() if plan is not None else None)
-    if _use_amx(x, table):
+        p = plan() if plan is not None else None
+        return native.dp_gather_gemm(x, None if p is not None else get(), w3, bias=shift, relu=relu, packed=packed,
+                                     plan=p)
+    if _use_amx(x, w3.shape[0]):
         _ran("fwd", "amx_bf16")
-        return native.gather_gemm_bf16(x, table, w3, bias=shift, relu=relu, packed=packed)
-    _say_slow_bf16(x, table)
+        return native.gather_gemm_bf16(x, get(), w3, bias=shift, relu=relu, packed=packed)
+    _say_slow_bf16(x, w3.shape[0])
     if _use_native(x):
         p = plan() if plan is not None else None
+        t = None if p is not None else get()
         if x.dtype == torch.bfloat16:  # the AMX kernel's arithmetic on the fp32 kernel: bf16 values, fp32 sums
             _ran("fwd", "native_fp32_on_bf16")
-            return native.gather_gemm(x.float(), table, w3.bfloat16().float(), bias=shift, relu=relu, plan=p).bfloat16()
+            return native.gather_gemm(x.float(), t, w3.bfloat16().float(), bias=shift, relu=relu, plan=p).bfloat16()
         _ran("fwd", "native_fp32")
-        return native.gather_gemm(x, table, w3.float(), bias=shift, relu=relu, plan=p)
+        return native.gather_gemm(x, t, w3.float(), bias=shift, relu=relu, plan=p)
     _ran("fwd", "torch")
-    f = _gemm_rows(x, table, w2.to(x.dtype))
+    f = _gemm_rows(x, get(), w2.to(x.dtype))
     if shift is not None:
         f = f + shift.to(f.dtype)
     return torch.relu_(f) if relu else f
@@ -193,35 +199,34 @@ class _GatherGemm(torch.autograd.Function):
         ctx.save_for_backward(x, w2)
         ctx.kmap, ctx.transpose = kmap, transpose
         with torch.autocast(x.device.type, enabled=False):
-            return _forward(x, kmap.table_t if transpose else kmap.table, w2, plan=lambda: kmap.plan(transpose))
+            return _forward(x, lambda: kmap.gather_table(transpose), w2, plan=lambda: kmap.plan(transpose))
 
     @staticmethod
     def backward(ctx: Any, g: Tensor):  # type: ignore[override]
         x, w2 = ctx.saved_tensors
         kmap, transpose = ctx.kmap, ctx.transpose
-        table, table_t = (kmap.table_t, kmap.table) if transpose else (kmap.table, kmap.table_t)
         g = g.contiguous()
         gx = gw = None
-        k = table.shape[1]
+        k = kmap.num_offsets
         cin, cout = x.shape[1], g.shape[1]
         g = g.to(x.dtype)
         if ctx.needs_input_grad[0]:
             # dx[i] = sum_k g[table_t[i, k]] @ W_k^T
             w2t = w2.view(k, cin, cout).transpose(1, 2).reshape(k * cout, cin)
-            gx = _forward(g, table_t, w2t, plan=lambda: kmap.plan(not transpose))
+            gx = _forward(g, lambda: kmap.gather_table(not transpose), w2t, plan=lambda: kmap.plan(not transpose))
         if ctx.needs_input_grad[1]:
             if _use_dp(x):
                 _ran("wgrad", "dpbf16")
-                gw = native.dp_gather_wgrad(x, table, g, plan=kmap.plan(transpose)).view(k * cin, cout)
-            elif _use_amx(x, table):
+                gw = native.dp_gather_wgrad(x, None, g, plan=kmap.plan(transpose)).view(k * cin, cout)
+            elif _use_amx(x, k):
                 _ran("wgrad", "amx_bf16")
-                gw = native.gather_wgrad_bf16(x, table, g).view(k * cin, cout)
+                gw = native.gather_wgrad_bf16(x, kmap.gather_table(transpose), g).view(k * cin, cout)
             elif _use_native(x):  # bf16 x and g: exact products in fp32, as the AMX kernel
                 _ran("wgrad", "native_fp32_on_bf16" if x.dtype == torch.bfloat16 else "native_fp32")
-                gw = native.gather_wgrad(x.float(), table, g.float(), plan=kmap.plan(transpose)).view(k * cin, cout)
+                gw = native.gather_wgrad(x.float(), None, g.float(), plan=kmap.plan(transpose)).view(k * cin, cout)
             else:
                 _ran("wgrad", "torch")
-                gw = _weight_grad(x, table, g)
+                gw = _weight_grad(x, kmap.gather_table(transpose), g)
             gw = gw.to(w2.dtype)
         return gx, gw, None, None
 
@@ -348,7 +353,7 @@ class _SparseConvBase(SparseModule):
             feats = feats.to(low)
         if bn is not None or relu:
             w2, shift, packed = self._folded(bn, feats.dtype)
-            f = _forward(feats, kmap.table_t if transpose else kmap.table, w2, shift, relu, packed,
+            f = _forward(feats, lambda: kmap.gather_table(transpose), w2, shift, relu, packed,
                          plan=lambda: kmap.plan(transpose))
             return SparseTensor(f, out_idx, out_shape, x.batch_size, x.indice_dict, validate=False)
         w2 = self.weight2d()

@@ -16,6 +16,7 @@ vectorised, on whatever device the indices live.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -55,10 +56,13 @@ class KernelMap:
 
     ``table_t`` may be left None for submanifold maps: it is then derived on first use (the
     offsets are symmetric, so it is ``table`` with the offsets reversed), which keeps
-    inference from paying for it.
+    inference from paying for it. ``table`` may be left None for a strided map whose
+    ``table_t`` is given: it is filled from ``table_t`` on first use, and its plan is built
+    from ``table_t`` directly where the inputs' order allows it
+    (:func:`native.plan_from_transposed`), so the native kernels never need the table.
     """
 
-    table: Tensor  # (N_out, K) int64, N_in = none
+    _table: Tensor | None  # (N_out, K) int64, N_in = none
     _table_t: Tensor | None  # (N_in, K) int64, N_out = none
     in_indices: Tensor  # (N_in, 4) int32
     out_indices: Tensor  # (N_out, 4) int32
@@ -71,23 +75,53 @@ class KernelMap:
     _plans: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
+    def table(self) -> Tensor:
+        if self._table is None:
+            n_out = self.out_indices.shape[0]
+            if native.usable(self._table_t):
+                self._table = native.conv_fill(self._table_t, n_out)
+            else:
+                k = self._table_t.shape[1]
+                n_in = self._table_t.shape[0]
+                self._table = torch.full((n_out, k), n_in, dtype=torch.long, device=self._table_t.device)
+                i_idx, k_idx = (self._table_t < n_out).nonzero(as_tuple=True)
+                self._table[self._table_t[i_idx, k_idx], k_idx] = i_idx
+        return self._table
+
+    @property
     def table_t(self) -> Tensor:
         if self._table_t is None:
             self._table_t = self.table.flip(1).contiguous()
         return self._table_t
 
     def plan(self, transposed: bool = False) -> native.Plan:
-        """``table`` (or ``table_t``) as the native fp32 kernels read it (:func:`native.plan`),
-        built on first use and kept: every layer through this map, forward and weight gradient,
-        reads its pairs from it."""
+        """``table`` (or ``table_t``) as the native kernels read it (:func:`native.plan`), built
+        on first use and kept: every layer through this map, forward and weight gradient, reads
+        its pairs from it."""
         if transposed not in self._plans:
-            table, n_in = (self.table_t, self.out_indices.shape[0]) if transposed else (self.table, self.in_indices.shape[0])
-            self._plans[transposed] = native.plan(table, n_in)
+            if transposed:
+                p = native.plan(self.table_t, self.out_indices.shape[0])
+            elif self._table is None:
+                p = native.plan_from_transposed(self._table_t, self.out_indices.shape[0])
+                if p is None:  # inputs out of key order: through the table
+                    p = native.plan(self.table, self.in_indices.shape[0])
+            else:
+                p = native.plan(self._table, self.in_indices.shape[0])
+            self._plans[transposed] = p
         return self._plans[transposed]
+
+    def gather_table(self, transposed: bool = False) -> Tensor:
+        """The gather table of a convolution through this map: ``table``, or ``table_t`` for the
+        inverse direction."""
+        return self.table_t if transposed else self.table
+
+    def rows(self, transposed: bool = False) -> int:
+        """Output rows of a convolution through this map (its inputs' for the inverse)."""
+        return (self.in_indices if transposed else self.out_indices).shape[0]
 
     @property
     def num_offsets(self) -> int:
-        return self.table.shape[1]
+        return math.prod(self.kernel_size)
 
     def num_pairs(self) -> int:
         """Number of (input, output, offset) triples, i.e. the multiply-adds per channel pair."""
@@ -171,6 +205,7 @@ def build_conv_map(
 
 
 def _build_conv_map_native(indices, spatial_shape, out_shape, kernel_size, stride, padding) -> KernelMap:
-    table, table_t, keys = native.conv_table(indices, spatial_shape, out_shape, kernel_size, stride, padding)
+    table, table_t, keys = native.conv_table(indices, spatial_shape, out_shape, kernel_size, stride, padding,
+                                             with_table=False)
     return KernelMap(table, table_t, indices, keys_to_indices(keys, out_shape), spatial_shape, out_shape,
                      kernel_size, stride, padding, False)

@@ -26,9 +26,10 @@ from mtlfw.ops.native.build import (
     threading_backend,
     usable,
 )
-from mtlfw.ops.native.gather_gemm import Plan, gather_gemm, gather_wgrad, plan
+from mtlfw.ops.native.gather_gemm import Plan, gather_gemm, gather_wgrad, plan, plan_from_transposed
 from mtlfw.ops.native.kernel_map import (
     BITMAP_MAX_CELLS,
+    conv_fill,
     conv_table,
     keys_to_coords,
     subm_table,
@@ -44,6 +45,7 @@ __all__ = [
     "bf16_units",
     "build_error",
     "compiler",
+    "conv_fill",
     "conv_table",
     "dp_gather_gemm",
     "dp_gather_wgrad",
@@ -56,6 +58,7 @@ __all__ = [
     "keys_to_coords",
     "pack_weight_bf16",
     "plan",
+    "plan_from_transposed",
     "points_in_boxes",
     "subm_table",
     "threading_backend",

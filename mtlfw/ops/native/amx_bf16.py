@@ -78,7 +78,7 @@ def dp_usable(x: torch.Tensor) -> bool:
     return bool(get_lib().mtlfw_dp_available())  # the emulated build models VDPBF16PS too
 
 
-def dp_gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, out_dtype=torch.bfloat16,
+def dp_gather_gemm(x: torch.Tensor, table: torch.Tensor | None, w3: torch.Tensor, out_dtype=torch.bfloat16,
                    bias: torch.Tensor | None = None, relu: bool = False, packed=None, plan=None) -> torch.Tensor:
     """bf16 ``gather_gemm`` on AVX512-BF16 through the table's plan (only valid pairs cost
     products), fp32 sums: x (N_in, C_in) bf16 with C_in even, w3 (K, C_in, C_out) rounded to
@@ -88,9 +88,9 @@ def dp_gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, out_d
     lib = require_lib()
     x = x.to(torch.bfloat16).contiguous()
     packed, _kcp, cop = packed if packed is not None else pack_weight_bf16(w3)
-    n_out, k = table.shape
     cout = w3.shape[2]
     p = _plan_for(table, x.shape[0], plan)
+    n_out, k = p.n_out, p.k
     out = torch.empty(n_out, cout, dtype=out_dtype)
     _keep, bp = _bias_arg(bias, cout)
     rc = lib.mtlfw_dp_gather_gemm(_ptr(x), x.shape[1], _ptr(p.offs), _ptr(p.rows), _ptr(p.idx), n_out, k, _ptr(packed),
@@ -101,7 +101,7 @@ def dp_gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, out_d
     return out
 
 
-def dp_gather_wgrad(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor, plan=None) -> torch.Tensor:
+def dp_gather_wgrad(x: torch.Tensor, table: torch.Tensor | None, g: torch.Tensor, plan=None) -> torch.Tensor:
     """gw[k] = sum_j x[table[j, k]]^T g[j] on AVX512-BF16 (bf16 products, fp32 sums) through the
     table's plan; returns (K, C_in, C_out) fp32."""
     from mtlfw.ops.native.gather_gemm import _plan_for
@@ -109,8 +109,8 @@ def dp_gather_wgrad(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor, plan=
     lib = require_lib()
     x = x.to(torch.bfloat16).contiguous()
     g = g.to(torch.bfloat16).contiguous()
-    n_out, k = table.shape
     p = _plan_for(table, x.shape[0], plan)
+    n_out, k = p.n_out, p.k
     nt = lib.mtlfw_threads_used(torch.get_num_threads(), n_out)
     bufs = torch.zeros(nt, k, x.shape[1], g.shape[1])
     rc = lib.mtlfw_dp_gather_wgrad(_ptr(x), x.shape[1], _ptr(p.offs), _ptr(p.rows), _ptr(p.idx), n_out, k, _ptr(g),

@@ -43,6 +43,7 @@ SIGNATURES = {
     "mtlfw_gather_wgrad": ([p, i64, p, p, p, i64, i64, p, i64, p, c_int], None),
     "mtlfw_tile_rows": ([], c_int),
     "mtlfw_plan_build": ([p, i64, i64, i64, p, p, p, c_int], i64),
+    "mtlfw_plan_from_transposed": ([p, i64, i64, i64, p, p, p, c_int], i64),
     "mtlfw_threads_used": ([c_int, i64], c_int),
     "mtlfw_openmp": ([], c_int),
     "mtlfw_amx_available": ([], c_int),

@@ -381,6 +381,96 @@ int64_t mtlfw_plan_build(const int64_t *table, int64_t n_out, int64_t K, int64_t
     return offs[groups];
 }
 
+/* The plan of the table whose transpose is table_t (n rows, K offsets; entries >= m: none)
+ * without building that table: its pairs are (r = table_t[i, k], k, i). A plan lists a
+ * group's rows ascending; scanning i ascending gives that wherever r grows with i at every
+ * offset, as it does for a strided map over sorted sites (at a fixed offset an input's output
+ * is an exact affine function of its coordinates, and outputs are numbered in key order).
+ * That is checked, not assumed: -2 where it does not hold (the caller builds the table and
+ * its plan), -1 when memory could not be allocated, else the number of pairs. Two passes over
+ * table_t split over threads by input rows (counts per thread and group, then each thread's
+ * pairs scattered after those of the threads before it), so the plan does not depend on the
+ * thread count. offs: ceil(m / TILE) * K + 1 entries; rows, idx: the pair count's worth
+ * (n * K at most). */
+typedef struct {
+    const int64_t *table_t; int64_t n, K, m, i0, i1, groups;
+    int64_t *cnt, *first, *last; uint8_t *rows; int32_t *idx; int bad, phase;
+} tplan_job_t;
+
+static void *tplan_thread(void *p) {
+    tplan_job_t *J = (tplan_job_t *)p;
+    const int64_t K = J->K, m = J->m;
+    if (J->phase == 0) {
+        for (int64_t k = 0; k < K; ++k) { J->first[k] = -1; J->last[k] = -1; }
+        for (int64_t i = J->i0; i < J->i1; ++i) {
+            const int64_t *row = J->table_t + i * K;
+            for (int64_t k = 0; k < K; ++k) {
+                const int64_t r = row[k];
+                if (r < 0 || r >= m) continue;
+                if (r <= J->last[k]) J->bad = 1;
+                if (J->first[k] < 0) J->first[k] = r;
+                J->last[k] = r;
+                ++J->cnt[(r / TILE) * K + k];
+            }
+        }
+        return NULL;
+    }
+    for (int64_t i = J->i0; i < J->i1; ++i) {  /* phase 1: cnt now holds this thread's cursors */
+        const int64_t *row = J->table_t + i * K;
+        for (int64_t k = 0; k < K; ++k) {
+            const int64_t r = row[k];
+            if (r < 0 || r >= m) continue;
+            const int64_t at = J->cnt[(r / TILE) * K + k]++;
+            J->rows[at] = (uint8_t)(r % TILE);
+            J->idx[at] = (int32_t)i;
+        }
+    }
+    return NULL;
+}
+
+int64_t mtlfw_plan_from_transposed(const int64_t *table_t, int64_t n, int64_t K, int64_t m, int64_t *offs,
+                                   uint8_t *rows, int32_t *idx, int nthreads) {
+    const int64_t groups = (m + TILE - 1) / TILE * K;
+    if (nthreads < 1) nthreads = 1;
+    if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
+    if (n < 4096) nthreads = 1;
+    int64_t *mem = (int64_t *)calloc((size_t)nthreads * (size_t)(groups + 2 * K + 1), sizeof(int64_t));
+    if (!mem) return -1;
+    tplan_job_t jobs[MAX_THREADS];
+    for (int t = 0; t < nthreads; ++t) {
+        int64_t *base = mem + (size_t)t * (size_t)(groups + 2 * K + 1);
+        tplan_job_t J = {table_t, n, K, m, n * t / nthreads, n * (t + 1) / nthreads, groups, base, base + groups,
+                         base + groups + K, rows, idx, 0, 0};
+        jobs[t] = J;
+    }
+    par_run(nthreads, tplan_thread, jobs, sizeof(tplan_job_t));
+    int bad = 0;
+    for (int t = 0; t < nthreads; ++t) bad |= jobs[t].bad;
+    for (int64_t k = 0; k < K && !bad; ++k) {  /* and across the threads' row ranges */
+        int64_t prev = -1;
+        for (int t = 0; t < nthreads; ++t) {
+            if (jobs[t].first[k] < 0) continue;
+            if (jobs[t].first[k] <= prev) bad = 1;
+            prev = jobs[t].last[k];
+        }
+    }
+    if (bad) { free(mem); return -2; }
+    int64_t at = 0;
+    for (int64_t g = 0; g < groups; ++g) {
+        offs[g] = at;
+        for (int t = 0; t < nthreads; ++t) {
+            const int64_t c = jobs[t].cnt[g];
+            jobs[t].cnt[g] = at;
+            at += c;
+        }
+    }
+    offs[groups] = at;
+    for (int t = 0; t < nthreads; ++t) jobs[t].phase = 1;
+    par_run(nthreads, tplan_thread, jobs, sizeof(tplan_job_t));
+    free(mem);
+    return at;
+}
+
 void mtlfw_gather_gemm(const float *x, int64_t cin, const int64_t *poffs, const uint8_t *prows,
                        const int32_t *pidx, int64_t n_out, int64_t k, const float *w, int64_t cout, float *out,
                        const float *bias, int relu, int nthreads) {

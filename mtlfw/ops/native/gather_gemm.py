@@ -46,25 +46,53 @@ def plan(table: torch.Tensor, n_in: int) -> Plan:
     return Plan(offs, rows, idx, n_out, k, n_in)
 
 
-def _plan_for(table: torch.Tensor, n_in: int, p: Plan | None) -> Plan:
+def plan_from_transposed(table_t: torch.Tensor, n_out: int) -> Plan | None:
+    """The plan of the (n_out, K) table whose transpose is ``table_t`` (N_in, K; entries >=
+    ``n_out``: none), without building that table: a strided map's forward plan. None where the
+    pairs are not in row order at some offset when read down ``table_t`` (inputs that were not
+    sorted): the caller then builds the table and its :func:`plan`."""
+    lib = require_lib()
+    table_t = table_t.contiguous()
+    n_in, k = table_t.shape
+    if n_in >= 2**31:
+        raise ValueError(f"native kernels take fewer than 2^31 input rows, got a table over {n_in}")
+    tiles = -(-n_out // lib.mtlfw_tile_rows())
+    offs = torch.empty(tiles * k + 1, dtype=torch.long)
+    rows = torch.empty(max(n_in * k, 1), dtype=torch.uint8)
+    idx = torch.empty(max(n_in * k, 1), dtype=torch.int32)
+    pairs = lib.mtlfw_plan_from_transposed(_ptr(table_t), n_in, k, n_out, _ptr(offs), _ptr(rows), _ptr(idx),
+                                           torch.get_num_threads())
+    if pairs == -2:
+        return None
+    if pairs < 0:
+        raise MemoryError(f"mtlfw native plan: allocation failed for a table of shape ({n_out}, {k})")
+    return Plan(offs, rows[: max(pairs, 1)], idx[: max(pairs, 1)], n_out, k, n_in)
+
+
+def _plan_for(table: torch.Tensor | None, n_in: int, p: Plan | None) -> Plan:
+    """``p``, checked against the table it is used for (or, without the table, against the
+    input rows), or the table's plan when none is given."""
     if p is None:
+        if table is None:
+            raise ValueError("native kernels need a gather table or its plan")
         return plan(table, n_in)
-    if (p.n_out, p.k, p.n_in) != (*table.shape, n_in):
+    shape = tuple(table.shape) if table is not None else (p.n_out, p.k)
+    if (p.n_out, p.k, p.n_in) != (*shape, n_in):
         raise ValueError(f"plan of a ({p.n_out}, {p.k}) table over {p.n_in} inputs used for a table of shape "
-                         f"{tuple(table.shape)} over {n_in} inputs")
+                         f"{shape} over {n_in} inputs")
     return p
 
 
-def gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, bias: torch.Tensor | None = None,
+def gather_gemm(x: torch.Tensor, table: torch.Tensor | None, w3: torch.Tensor, bias: torch.Tensor | None = None,
                 relu: bool = False, plan: Plan | None = None) -> torch.Tensor:
     """out[j] = sum_k x[table[j, k]] @ w3[k] (+ bias, then ReLU when asked: the epilogue of a folded
     eval-mode BatchNorm + ReLU); x (N_in, C_in) f32, table (N_out, K) i64, w3 (K, C_in, C_out).
-    ``plan``: the table's :func:`plan` (built here when not given)."""
+    ``plan``: the table's :func:`plan` (built here when not given; with a plan the table may be None)."""
     lib = require_lib()
     x = x.contiguous()
     w3 = w3.contiguous()
-    n_out, k = table.shape
     p = _plan_for(table, x.shape[0], plan)
+    n_out, k = p.n_out, p.k
     out = x.new_empty(n_out, w3.shape[2])
     _keep, bp = _bias_arg(bias, w3.shape[2])  # _keep holds the buffer bp points into
     lib.mtlfw_gather_gemm(_ptr(x), x.shape[1], _ptr(p.offs), _ptr(p.rows), _ptr(p.idx), n_out, k, _ptr(w3),
@@ -72,13 +100,13 @@ def gather_gemm(x: torch.Tensor, table: torch.Tensor, w3: torch.Tensor, bias: to
     return out
 
 
-def gather_wgrad(x: torch.Tensor, table: torch.Tensor, g: torch.Tensor, plan: Plan | None = None) -> torch.Tensor:
+def gather_wgrad(x: torch.Tensor, table: torch.Tensor | None, g: torch.Tensor, plan: Plan | None = None) -> torch.Tensor:
     """gw[k] = sum_j x[table[j, k]]^T g[j]; returns (K, C_in, C_out). ``plan``: as in :func:`gather_gemm`."""
     lib = require_lib()
     x = x.contiguous()
     g = g.contiguous()
-    n_out, k = table.shape
     p = _plan_for(table, x.shape[0], plan)
+    n_out, k = p.n_out, p.k
     nt = lib.mtlfw_threads_used(torch.get_num_threads(), n_out)
     bufs = x.new_zeros(nt, k, x.shape[1], g.shape[1])
     lib.mtlfw_gather_wgrad(_ptr(x), x.shape[1], _ptr(p.offs), _ptr(p.rows), _ptr(p.idx), n_out, k, _ptr(g),

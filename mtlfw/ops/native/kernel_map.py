@@ -77,11 +77,23 @@ def voxelize(points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int, poi
     return feats[:m].clone(), keys[:m].clone(), counts[:m].clone(), p2v
 
 
-def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, stride, padding):
+def conv_fill(table_t: torch.Tensor, n_out: int) -> torch.Tensor:
+    """The (n_out, K) gather table whose transpose is ``table_t`` (N, K; entries >= n_out: none):
+    the input row per (output, offset), N = none."""
+    lib = require_lib()
+    table_t = table_t.contiguous()
+    n, k = table_t.shape
+    table = torch.empty(n_out, k, dtype=torch.long)
+    lib.mtlfw_conv_fill(_ptr(table_t), n, k, n_out, _ptr(table), torch.get_num_threads())
+    return table
+
+
+def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, stride, padding, with_table: bool = True):
     """Strided-conv tables: (table (M, K), table_t (N, K), sorted output keys (M,)), with
     outputs numbered in key order. Built with a bitmap over the output grid (outputs ranked
     by popcount, no sort) where the grid fits :data:`BITMAP_MAX_CELLS`, else with a hash table
-    and a sort."""
+    and a sort. ``with_table=False``: the bitmap builder leaves the table (None) to
+    :func:`conv_fill`, for a caller that may need only its plan."""
     lib = require_lib()
     coords = indices.to(torch.int32).contiguous()
     n = coords.shape[0]
@@ -95,9 +107,7 @@ def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, str
         m = lib.mtlfw_conv_table_bitmap(_ptr(coords), n, batch, *(_ptr(a) for a in args), _ptr(table_t), _ptr(keys),
                                          torch.get_num_threads())
         if m >= 0:
-            table = torch.empty(m, k, dtype=torch.long)
-            lib.mtlfw_conv_fill(_ptr(table_t), n, k, m, _ptr(table), torch.get_num_threads())
-            return table, table_t, keys[:m].clone()
+            return conv_fill(table_t, m) if with_table else None, table_t, keys[:m].clone()
     args = [_i64(spatial_shape), _i64(out_shape), _i64(kernel_size), _i64(stride), _i64(padding)]
     m = lib.mtlfw_conv_table(_ptr(coords), n, *(_ptr(a) for a in args), _ptr(table_t), _ptr(keys))
     if m < 0:

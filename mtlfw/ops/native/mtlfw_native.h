@@ -13,6 +13,8 @@ int mtlfw_threads_used(int nthreads, int64_t n_rows);
 int mtlfw_tile_rows(void);
 int64_t mtlfw_plan_build(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in, int64_t *offs, uint8_t *rows,
                          int32_t *idx, int nthreads);
+int64_t mtlfw_plan_from_transposed(const int64_t *table_t, int64_t n, int64_t K, int64_t m, int64_t *offs,
+                                   uint8_t *rows, int32_t *idx, int nthreads);
 void mtlfw_gather_gemm(const float *x, int64_t cin, const int64_t *poffs, const uint8_t *prows, const int32_t *pidx,
                        int64_t n_out, int64_t k, const float *w, int64_t cout, float *out, const float *bias, int relu,
                        int nthreads);
