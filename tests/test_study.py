@@ -4,6 +4,7 @@ import json
 
 import pytest
 from conftest import run_app as _run
+from omegaconf import OmegaConf
 
 
 @pytest.mark.slow
@@ -289,3 +290,18 @@ def test_the_pool_waits_for_a_job_another_live_process_trains(tmp_path, capsys):
     assert pool.held(job) is None and holder.wait(timeout=30) == 0
     assert f"job {job.name} is being trained by pid {holder.pid} on " in capsys.readouterr().out
     assert pool.held(job) is None
+
+
+def test_the_cpu_preset_trains_every_network_on_the_default_runs_schedule_with_two_seeds():
+    from hydra import compose, initialize_config_module
+
+    from mtlfw.studies.base import compose_train
+
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        study = compose("study", overrides=["name=stl_vs_mtl", "preset=cpu"])
+        default = compose_train(["+task=all"])
+        job = compose_train(["+task=all", *study.preset.overrides, *study.preset.train])
+    assert study.preset.name == "cpu" and study.seeds == 2
+    for key in ("trainer.max_epochs", "data.train_frames", "data.gt_sampling", "optim", "model", "od_head"):
+        assert OmegaConf.select(job, key) == OmegaConf.select(default, key), key
+    assert default.trainer.max_epochs == 6 and default.data.train_frames == 96

@@ -1,0 +1,11 @@
+# @package _global_
+# the studies at the default run's schedule (python -m mtlfw.train +task=all: the CPU model, 6
+# epochs of 96 worlds with GT sampling), where its six tasks have learned (FG/DA/GC AP 0.99, GH
+# 7.6 cm); the `quick` preset's 72 steps leave them half-trained, and its comparisons say so,
+# not what multi-task learning does. Two seeds (seeds=3 where a study ranks); about 2 hours of 2
+# cores a study, sharing jobs through the pool (outputs/study/jobs)
+preset:
+  name: cpu
+  overrides: []
+  train: [trainer.enable_progress_bar=false]
+seeds: 2
