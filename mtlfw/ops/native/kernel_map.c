@@ -270,11 +270,12 @@ int mtlfw_subm_table(const int32_t *coords, int64_t n, const int64_t *shape /* D
     if (K > MAX_K) return -2;
     int64_t *keys = (int64_t *)malloc((n > 0 ? n : 1) * sizeof(int64_t));
     if (!keys) return -1;
-    int sorted = 1;
+    int sorted = 1, inside = 1;  /* inside: every site on the grid (the planes are written at the sites) */
     for (int64_t i = 0; i < n; ++i) {
         const int32_t *c = coords + 4 * i;
-        keys[i] = ((c[0] * D + c[1]) * H + c[2]) * W + c[3];
+        keys[i] = (((int64_t)c[0] * D + c[1]) * H + c[2]) * W + c[3];
         if (i && keys[i] <= keys[i - 1]) sorted = 0;
+        inside &= c[0] >= 0 && c[1] >= 0 && c[1] < D && c[2] >= 0 && c[2] < H && c[3] >= 0 && c[3] < W;
     }
     hmap_t h;
     int use_hash = !sorted;
@@ -289,7 +290,7 @@ int mtlfw_subm_table(const int32_t *coords, int64_t n, const int64_t *shape /* D
     if (nthreads < 1) nthreads = 1;
     if (n < 4096) nthreads = 1;
     const uint64_t plane_bytes = (uint64_t)ksize[0] * (uint64_t)(H + 2 * (ksize[1] / 2)) * (uint64_t)(W + 2 * (ksize[2] / 2)) * 4u;
-    const int planes = !use_hash && n > 0 && plane_bytes <= (uint64_t)(plane_max > 0 ? plane_max : 0) && n < INT32_MAX;
+    const int planes = !use_hash && inside && n > 0 && plane_bytes <= (uint64_t)(plane_max > 0 ? plane_max : 0) && n < INT32_MAX;
     subm_job_t jobs[64];
     if (nthreads > 64) nthreads = 64;
     for (int t = 0; t < nthreads; ++t) {
