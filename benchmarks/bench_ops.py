@@ -252,12 +252,12 @@ def bench_unet(sp, name, feats, coords, shape, reps, rows):
     t_map = median_time(maps_only, reps)
     train = UNet3D(bev=False, sparse_ops=ops).train()
     fg = feats.clone().requires_grad_(True)
-    t_fb = median_time(lambda: train(ops.SparseTensor(fg, coords, shape, 1, validate=False)).voxel.features.sum().backward(),
-                       max(2, reps // 2))
+    def fwd_bwd():
+        train(ops.SparseTensor(fg, coords, shape, 1, validate=False)).voxel.features.sum().backward()
+
+    t_fb = median_time(fwd_bwd, max(2, reps // 2))
     row = _row(name, "UNet3D (backbone)", coords.shape[0], t, t_fb, t_map)
-    row["kernels"] = {"fp32": _kernels(fns["ours"]), "bf16": _kernels(fns["ours_bf16"]),
-                      "fwd_bwd fp32": _kernels(lambda: train(ops.SparseTensor(fg, coords, shape, 1, validate=False))
-                                               .voxel.features.sum().backward())}
+    row["kernels"] = {"fp32": _kernels(fns["ours"]), "bf16": _kernels(fns["ours_bf16"]), "fwd_bwd fp32": _kernels(fwd_bwd)}
     row["ours_peak_mb_fwd"] = peak_mb("ours", False, feats, coords, shape)
     if ref is not None:
         row["spconv_peak_mb_fwd"] = peak_mb("spconv", False, feats, coords, shape)

@@ -33,31 +33,28 @@ def interleaved(fns: dict[str, Callable[[], object]], reps: int) -> dict[str, fl
     return {k: statistics.median(v) for k, v in ts.items()}
 
 
-def cpu_name() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), which every benchmark result names."""
+def _cpuinfo(field: str) -> str | None:
+    """The value of the first ``field`` line of ``/proc/cpuinfo`` (None where there is none)."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
-                if line.startswith("model name"):
+                if line.startswith(field):
                     return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return platform.processor()
+    return None
+
+
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), which every benchmark result names."""
+    return _cpuinfo("model name") or platform.processor()
 
 
 def cpu_kind() -> str:
     """The CPU's class for bf16 work, from its flags (``/proc/cpuinfo``): "AMX" (amx_bf16),
     "AVX512-BF16" (avx512_bf16, no AMX), "AVX-512" (avx512f, no bf16 units), "AVX2", or the
     machine's architecture where none of these applies."""
-    flags: set[str] = set()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    break
-    except OSError:
-        pass
+    flags = set((_cpuinfo("flags") or "").split())
     for flag, kind in (("amx_bf16", "AMX"), ("avx512_bf16", "AVX512-BF16"), ("avx512f", "AVX-512"), ("avx2", "AVX2")):
         if flag in flags:
             return kind

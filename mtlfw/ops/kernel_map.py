@@ -76,16 +76,8 @@ class KernelMap:
 
     @property
     def table(self) -> Tensor:
-        if self._table is None:
-            n_out = self.out_indices.shape[0]
-            if native.usable(self._table_t):
-                self._table = native.conv_fill(self._table_t, n_out)
-            else:
-                k = self._table_t.shape[1]
-                n_in = self._table_t.shape[0]
-                self._table = torch.full((n_out, k), n_in, dtype=torch.long, device=self._table_t.device)
-                i_idx, k_idx = (self._table_t < n_out).nonzero(as_tuple=True)
-                self._table[self._table_t[i_idx, k_idx], k_idx] = i_idx
+        if self._table is None:  # only the native strided builder leaves it: filled by the native kernel
+            self._table = native.conv_fill(self._table_t, self.out_indices.shape[0])
         return self._table
 
     @property
@@ -114,10 +106,6 @@ class KernelMap:
         """The gather table of a convolution through this map: ``table``, or ``table_t`` for the
         inverse direction."""
         return self.table_t if transposed else self.table
-
-    def rows(self, transposed: bool = False) -> int:
-        """Output rows of a convolution through this map (its inputs' for the inverse)."""
-        return (self.in_indices if transposed else self.out_indices).shape[0]
 
     @property
     def num_offsets(self) -> int:

@@ -25,25 +25,33 @@ class Plan(NamedTuple):
     n_in: int
 
 
+def _build(fn, src: torch.Tensor, none: int, n_out: int, n_in: int) -> Plan | None:
+    """The plan of an (n_out, K) table over n_in inputs from one of gather_gemm.c's builders,
+    ``fn(src, rows of src, K, none, offs, rows, idx, threads)``, reading ``src`` (the table, or
+    its transpose) whose entries >= ``none`` mean none, into buffers with a slot for every entry
+    of ``src`` (the most pairs it can hold); the pairs are views of them, not copies. None where
+    the builder refuses (-2), MemoryError where it could not allocate."""
+    lib = require_lib()
+    src = src.contiguous()
+    rows_src, k = src.shape
+    if n_in >= 2**31:
+        raise ValueError(f"native kernels take fewer than 2^31 input rows, got a table over {n_in}")
+    offs = torch.empty(-(-n_out // lib.mtlfw_tile_rows()) * k + 1, dtype=torch.long)
+    rows = torch.empty(max(rows_src * k, 1), dtype=torch.uint8)
+    idx = torch.empty(max(rows_src * k, 1), dtype=torch.int32)
+    pairs = fn(_ptr(src), rows_src, k, none, _ptr(offs), _ptr(rows), _ptr(idx), torch.get_num_threads())
+    if pairs == -2:
+        return None
+    if pairs < 0:
+        raise MemoryError(f"mtlfw native plan: allocation failed for a table of shape ({n_out}, {k})")
+    return Plan(offs, rows[: max(pairs, 1)], idx[: max(pairs, 1)], n_out, k, n_in)
+
+
 def plan(table: torch.Tensor, n_in: int) -> Plan:
     """The plan of a (N_out, K) int64 gather table whose entries >= ``n_in`` mean none. Built in
     one threaded pass over the table; a kernel map keeps its plans, so every convolution
-    through the map reads the pairs without rescanning the table. The pairs are views of
-    (N_out * K)-slot buffers (the most a table can hold), not copies."""
-    lib = require_lib()
-    table = table.contiguous()
-    n_out, k = table.shape
-    if n_in >= 2**31:
-        raise ValueError(f"native kernels take fewer than 2^31 input rows, got a table over {n_in}")
-    tiles = -(-n_out // lib.mtlfw_tile_rows())
-    offs = torch.empty(tiles * k + 1, dtype=torch.long)
-    rows = torch.empty(max(n_out * k, 1), dtype=torch.uint8)
-    idx = torch.empty(max(n_out * k, 1), dtype=torch.int32)
-    pairs = lib.mtlfw_plan_build(_ptr(table), n_out, k, n_in, _ptr(offs), _ptr(rows), _ptr(idx), torch.get_num_threads())
-    if pairs < 0:
-        raise MemoryError(f"mtlfw native plan: allocation failed for a table of shape {tuple(table.shape)}")
-    rows, idx = rows[: max(pairs, 1)], idx[: max(pairs, 1)]
-    return Plan(offs, rows, idx, n_out, k, n_in)
+    through the map reads the pairs without rescanning the table."""
+    return _build(require_lib().mtlfw_plan_build, table, n_in, table.shape[0], n_in)
 
 
 def plan_from_transposed(table_t: torch.Tensor, n_out: int) -> Plan | None:
@@ -51,22 +59,7 @@ def plan_from_transposed(table_t: torch.Tensor, n_out: int) -> Plan | None:
     ``n_out``: none), without building that table: a strided map's forward plan. None where the
     pairs are not in row order at some offset when read down ``table_t`` (inputs that were not
     sorted): the caller then builds the table and its :func:`plan`."""
-    lib = require_lib()
-    table_t = table_t.contiguous()
-    n_in, k = table_t.shape
-    if n_in >= 2**31:
-        raise ValueError(f"native kernels take fewer than 2^31 input rows, got a table over {n_in}")
-    tiles = -(-n_out // lib.mtlfw_tile_rows())
-    offs = torch.empty(tiles * k + 1, dtype=torch.long)
-    rows = torch.empty(max(n_in * k, 1), dtype=torch.uint8)
-    idx = torch.empty(max(n_in * k, 1), dtype=torch.int32)
-    pairs = lib.mtlfw_plan_from_transposed(_ptr(table_t), n_in, k, n_out, _ptr(offs), _ptr(rows), _ptr(idx),
-                                           torch.get_num_threads())
-    if pairs == -2:
-        return None
-    if pairs < 0:
-        raise MemoryError(f"mtlfw native plan: allocation failed for a table of shape ({n_out}, {k})")
-    return Plan(offs, rows[: max(pairs, 1)], idx[: max(pairs, 1)], n_out, k, n_in)
+    return _build(require_lib().mtlfw_plan_from_transposed, table_t, n_out, n_out, table_t.shape[0])
 
 
 def _plan_for(table: torch.Tensor | None, n_in: int, p: Plan | None) -> Plan:
