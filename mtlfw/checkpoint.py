@@ -1,22 +1,24 @@
 """Reading and writing checkpoints safely: a checkpoint is data, never code (read with
 ``torch.load(weights_only=True)`` and an allow-list of the few globals mtlfw, Lightning and
 numpy store), a clear error for a file that is not one, and writes that never leave a torn
-file behind."""
+file behind. Nothing here imports Lightning: an inference process reads checkpoints without it
+(the Lightning side, :class:`mtlfw.lit.SafeCheckpointIO`, builds on these functions)."""
 
 from __future__ import annotations
 
 import logging
-import math
 import pickle
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import torch
-from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
-from lightning.pytorch.callbacks import ModelCheckpoint
 
 log = logging.getLogger("mtlfw.checkpoint")
+
+
+#: the layout of what mtlfw writes into a checkpoint (1: before ``data_spec``; 2: with it)
+CHECKPOINT_FORMAT = 2
 
 
 class CheckpointError(ValueError):
@@ -137,40 +139,11 @@ def atomic_torch_save(obj: Any, path: str | Path) -> None:
         torch.save(obj, f)
 
 
-class SafeCheckpointIO(TorchCheckpointIO):
-    """Lightning's checkpoint IO, writing local files through :func:`atomic_torch_save` (a
-    temporary file in the same folder, fsynced, renamed over the old one) and reading them
-    through :func:`read_checkpoint` (data, never code; ``trust`` as there). Lightning's own
-    write stages the file in the system temp folder and, when that is another file system,
-    copies it over the old checkpoint, so a kill or a full disk during the copy tears it."""
-
-    def __init__(self, trust: bool = False) -> None:
-        super().__init__()
-        self.trust = trust
-
-    def load_checkpoint(self, path, map_location=None, weights_only=None) -> dict[str, Any]:
-        if "://" in str(path):
-            return super().load_checkpoint(path, map_location=map_location, weights_only=not self.trust)
-        return read_checkpoint(path, self.trust)
-
-    def save_checkpoint(self, checkpoint, path, storage_options=None) -> None:
-        if "://" in str(path):
-            return super().save_checkpoint(checkpoint, path, storage_options)
-        if storage_options is not None:
-            raise TypeError("SafeCheckpointIO.save_checkpoint takes no storage_options")
-        atomic_torch_save(checkpoint, path)
-
-
-class FiniteModelCheckpoint(ModelCheckpoint):
-    """A ModelCheckpoint whose monitored value must be finite: a NaN or infinite objective (an
-    epoch with nothing to score) never becomes "best" (Lightning ranks NaN as the worst value,
-    but still saves it when no checkpoint exists yet)."""
-
-    def _save_topk_checkpoint(self, trainer, monitor_candidates) -> None:
-        if self.monitor is not None and self.monitor in monitor_candidates:
-            v = float(monitor_candidates[self.monitor])
-            if not math.isfinite(v):
-                log.warning("%s = %s at epoch %d: not saved as %s", self.monitor, v, trainer.current_epoch,
-                            self.filename or "best")
-                return
-        super()._save_topk_checkpoint(trainer, monitor_candidates)
+def check_format(checkpoint: dict[str, Any], path: str | Path | None = None) -> None:
+    """A checkpoint written by a newer mtlfw (its ``mtlfw_format`` above :data:`CHECKPOINT_FORMAT`)
+    raises a ValueError saying so (and naming ``path`` when given)."""
+    fmt = checkpoint.get("mtlfw_format", 1)
+    if fmt > CHECKPOINT_FORMAT:
+        where = f"{path}: " if path is not None else ""
+        raise ValueError(f"{where}checkpoint format {fmt} was written by a newer mtlfw; this version reads formats "
+                         f"1..{CHECKPOINT_FORMAT}: upgrade mtlfw")

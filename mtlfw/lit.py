@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Mapping
 from typing import Any
 
 import lightning as L
 import torch
+from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
+from lightning.pytorch.callbacks import ModelCheckpoint
 from torch import nn
 
+from mtlfw.checkpoint import CHECKPOINT_FORMAT, atomic_torch_save, check_format, read_checkpoint
 from mtlfw.data.batch import Batch
 from mtlfw.model import MultiTaskModel
 from mtlfw.registry import BALANCERS, config_dict
@@ -18,8 +22,6 @@ from mtlfw.registry.builtins import register_builtin
 
 log = logging.getLogger("mtlfw.train")
 
-#: the checkpoint format this version writes; older formats (no ``mtlfw_format`` key: 1) load
-CHECKPOINT_FORMAT = 2
 
 
 class NonFiniteLoss(FloatingPointError):
@@ -116,10 +118,7 @@ class MultiTaskLitModule(L.LightningModule):
         checkpoint["mtlfw_train_seconds"] = self.train_seconds
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        fmt = checkpoint.get("mtlfw_format", 1)
-        if fmt > CHECKPOINT_FORMAT:
-            raise ValueError(f"checkpoint format {fmt} was written by a newer mtlfw; this version reads formats "
-                             f"1..{CHECKPOINT_FORMAT}: upgrade mtlfw")
+        check_format(checkpoint)
         self.train_seconds = float(checkpoint.get("mtlfw_train_seconds", 0.0))
 
     def forward(self, batch: Batch):
@@ -298,3 +297,42 @@ class MultiTaskLitModule(L.LightningModule):
                                                     base_momentum=0.85, max_momentum=0.95)
             return {"optimizer": opt, "lr_scheduler": {"scheduler": s, "interval": "step"}}
         raise ValueError(f"optim.scheduler.name must be none, step or onecycle, got {kind!r}")
+
+
+class SafeCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint IO, writing local files through :func:`atomic_torch_save` (a
+    temporary file in the same folder, fsynced, renamed over the old one) and reading them
+    through :func:`read_checkpoint` (data, never code; ``trust`` as there). Lightning's own
+    write stages the file in the system temp folder and, when that is another file system,
+    copies it over the old checkpoint, so a kill or a full disk during the copy tears it."""
+
+    def __init__(self, trust: bool = False) -> None:
+        super().__init__()
+        self.trust = trust
+
+    def load_checkpoint(self, path, map_location=None, weights_only=None) -> dict[str, Any]:
+        if "://" in str(path):
+            return super().load_checkpoint(path, map_location=map_location, weights_only=not self.trust)
+        return read_checkpoint(path, self.trust)
+
+    def save_checkpoint(self, checkpoint, path, storage_options=None) -> None:
+        if "://" in str(path):
+            return super().save_checkpoint(checkpoint, path, storage_options)
+        if storage_options is not None:
+            raise TypeError("SafeCheckpointIO.save_checkpoint takes no storage_options")
+        atomic_torch_save(checkpoint, path)
+
+
+class FiniteModelCheckpoint(ModelCheckpoint):
+    """A ModelCheckpoint whose monitored value must be finite: a NaN or infinite objective (an
+    epoch with nothing to score) never becomes "best" (Lightning ranks NaN as the worst value,
+    but still saves it when no checkpoint exists yet)."""
+
+    def _save_topk_checkpoint(self, trainer, monitor_candidates) -> None:
+        if self.monitor is not None and self.monitor in monitor_candidates:
+            v = float(monitor_candidates[self.monitor])
+            if not math.isfinite(v):
+                logging.getLogger("mtlfw.checkpoint").warning("%s = %s at epoch %d: not saved as %s", self.monitor, v, trainer.current_epoch,
+                            self.filename or "best")
+                return
+        super()._save_topk_checkpoint(trainer, monitor_candidates)

@@ -154,7 +154,7 @@ def test_no_point_in_range_stops_with_an_error_and_writes_no_best_checkpoint(tmp
 
 
 def test_a_nan_objective_never_becomes_best(tmp_path):
-    from mtlfw.checkpoint import FiniteModelCheckpoint
+    from mtlfw.lit import FiniteModelCheckpoint
 
     class _Trainer:
         current_epoch = 0
@@ -310,7 +310,7 @@ def test_unreadable_checkpoints_are_named(tmp_path):
 
 
 def test_a_failed_checkpoint_write_leaves_the_previous_file_intact(tmp_path, monkeypatch):
-    from mtlfw.checkpoint import SafeCheckpointIO
+    from mtlfw.lit import SafeCheckpointIO
 
     io = SafeCheckpointIO()
     path = tmp_path / "last.ckpt"

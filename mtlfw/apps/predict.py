@@ -1,9 +1,13 @@
 """Write a checkpoint's predictions per frame of the validation split (``split=test``: the data
-set's test split, e.g. KITTI's unlabelled ``testing/`` frames with ``data.test_split=testing``):
+set's test split, e.g. KITTI's unlabelled ``testing/`` frames with ``data.test_split=testing``),
+or per scan file of a folder (``input=<dir>``: ``.bin``, ``.npy``, ``.feather``, ``.pcd``; read
+by :mod:`mtlfw.data.scans`, ``scan.*`` says how):
 
     python -m mtlfw.predict ckpt=outputs/<date>/<time>/checkpoints/best.ckpt
+    python -m mtlfw.predict ckpt=... input=path/to/velodyne scan.z_offset=1.73
 
-For each frame: ``frame_XXXXX.npz`` (the points and every head's exported arrays),
+For each frame: ``frame_XXXXX.npz`` (the points in range and every head's exported arrays; a
+scan's files are named after it and add ``input_index``, each point's row in the file),
 ``frame_XXXXX.json`` (each head's record, e.g. the boxes with class names) and, with
 ``draw=true``, ``frame_XXXXX.png``: one BEV panel per point-wise head's prediction, over the
 configured range, with the ground-truth boxes in white and each detection head's boxes (with
@@ -14,6 +18,7 @@ their scores) in yellow on every panel. What a task writes and draws, its head s
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import hydra
@@ -21,18 +26,77 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from mtlfw.apps.common import autocast, inference_precision, load_checkpoint
+from mtlfw.apps.common import inference_precision, load_checkpoint
 from mtlfw.files import atomic_path, is_disk_full, write_text
+from mtlfw.inference import Predictor
 from mtlfw.viz import BoxLayer, render_bev
+
+log = logging.getLogger("mtlfw.predict")
 
 
 def predict(cfg: DictConfig) -> Path:
-    from mtlfw.data.batch import collate_frames
-
+    """Predict every frame (``data=...``, ``split``) or every scan file (``input=<dir or file>``)
+    and write each one's files; the folder written to."""
     precision = inference_precision(cfg)
-    module, dm, ckpt = load_checkpoint(cfg, "predict")
+    if cfg.get("input"):
+        predictor, ckpt = _predictor(cfg, precision)
+        items = _scan_items(cfg, predictor)
+    else:
+        module, dm, ckpt = load_checkpoint(cfg, "predict")
+        predictor = Predictor(module.model, module.data_spec, _in_channels(module.hparams["model"]), precision=precision)
+        items = _frame_items(cfg, dm)
     out_dir = Path(cfg.out_dir) if cfg.get("out_dir") else ckpt.parent / "predictions"
     out_dir.mkdir(parents=True, exist_ok=True)
+    pcr = predictor.point_cloud_range
+    n = 0
+    for n, (stem, points, gt_boxes, record, arrays) in enumerate(items, start=1):
+        arrays = {"points": points.cpu().numpy(), **arrays}
+        point_layers, box_layers = [], [BoxLayer(gt_boxes, (255, 255, 255))]
+        if points.shape[0]:
+            batch, preds = predictor.run([points])
+            for task, p in preds.items():
+                ex = predictor.model.heads[task].export(p, batch, 0, task)
+                arrays.update(ex.arrays)
+                if ex.record is not None:
+                    record[task] = ex.record
+                point_layers += ex.points
+                box_layers += ex.boxes
+        img = None
+        if cfg.draw:
+            img = render_bev(arrays["points"], point_layers, box_layers, bounds=(pcr[0], pcr[1], pcr[3], pcr[4]),
+                             px_per_m=float(cfg.get("px_per_m", 6.0)))
+        try:
+            _write_frame(out_dir / stem, arrays, record, img)
+        except OSError as e:
+            if not is_disk_full(e):
+                raise
+            raise SystemExit(f"predict: no space left on the device of {out_dir} while writing {stem}: the "
+                             f"{n - 1} before it are written (each file whole), {stem} and later are not") from None
+    print(f"wrote predictions for {n} {'scans' if cfg.get('input') else 'frames'} to {out_dir}")
+    return out_dir
+
+
+def _in_channels(model_cfg) -> int | None:
+    from mtlfw.registry import config_dict
+
+    return config_dict(config_dict(model_cfg).get("backbone", {})).get("in_channels")
+
+
+def _predictor(cfg: DictConfig, precision: str) -> tuple[Predictor, Path]:
+    """The checkpoint's :class:`Predictor`, without the data module (and without Lightning)."""
+    from mtlfw.checkpoint import CheckpointError
+    from mtlfw.registry import PluginError, RegistryError
+
+    ckpt = Path(cfg.ckpt)
+    try:
+        return Predictor.from_checkpoint(ckpt, precision=precision, trust=bool(cfg.get("trust_checkpoint", False)),
+                                         plugins=list(cfg.get("plugins") or [])), ckpt
+    except (CheckpointError, RegistryError, PluginError, ValueError) as e:
+        raise SystemExit(f"predict: {e}") from None
+
+
+def _frame_items(cfg: DictConfig, dm):
+    """(name, points, ground-truth boxes, record, extra arrays) of each frame of the data set's split."""
     split = str(cfg.get("split") or "val")
     if split not in ("val", "test"):
         raise SystemExit(f"predict: split={split!r}: expected val or test (the data set's test split)")
@@ -41,35 +105,39 @@ def predict(cfg: DictConfig) -> Path:
     except ValueError as e:
         raise SystemExit(f"predict: {e}") from None
     n = len(frames) if cfg.max_frames is None else min(len(frames), int(cfg.max_frames))
-    pcr = dm.point_cloud_range
     for i in range(n):
         frame = frames[i]
-        batch = collate_frames([frame], dm.voxelizer)
-        with torch.no_grad(), autocast(precision):
-            preds = module.model.predict(batch)
-        arrays: dict[str, np.ndarray] = {"points": frame.points}
-        record: dict = {"frame": i, "meta": {k: v for k, v in frame.meta.items() if isinstance(v, (int, float, str))}}
-        point_layers, box_layers = [], [BoxLayer(frame.boxes, (255, 255, 255))]
-        for task, p in preds.items():
-            ex = module.model.heads[task].export(p, batch, 0, task)
-            arrays.update(ex.arrays)
-            if ex.record is not None:
-                record[task] = ex.record
-            point_layers += ex.points
-            box_layers += ex.boxes
-        img = None
-        if cfg.draw:
-            img = render_bev(frame.points, point_layers, box_layers, bounds=(pcr[0], pcr[1], pcr[3], pcr[4]),
-                             px_per_m=float(cfg.get("px_per_m", 6.0)))
+        record = {"frame": i, "meta": {k: v for k, v in frame.meta.items() if isinstance(v, (int, float, str))}}
+        yield (f"frame_{i:05d}", torch.from_numpy(np.ascontiguousarray(frame.points, dtype=np.float32)), frame.boxes,
+               record, {})
+
+
+def _scan_items(cfg: DictConfig, predictor: Predictor):
+    """(name, points in range, no boxes, record, {input_index}) of each scan file of ``cfg.input``:
+    read (:mod:`mtlfw.data.scans`), checked and cropped to the checkpoint's range as the
+    :class:`Predictor` does; ``input_index`` maps each written point to its row in the file."""
+    from mtlfw.data.scans import ScanFormat, list_scans, read_scan, scan_name
+
+    try:
+        files = list_scans(cfg.input)
+        fmt = ScanFormat(**dict(cfg.get("scan") or {}))
+    except (OSError, ValueError, TypeError) as e:
+        raise SystemExit(f"predict: input={cfg.input}: {e}") from None
+    if cfg.max_frames is not None:
+        files = files[: int(cfg.max_frames)]
+    features = predictor.in_channels or 4
+    for f in files:
         try:
-            _write_frame(out_dir / f"frame_{i:05d}", arrays, record, img)
-        except OSError as e:
-            if not is_disk_full(e):
-                raise
-            raise SystemExit(f"predict: no space left on the device of {out_dir} while writing frame {i}: frames "
-                             f"0..{i - 1} of {n} are written (each file whole), frame {i} and later are not") from None
-    print(f"wrote predictions for {n} frames to {out_dir}")
-    return out_dir
+            pts = predictor.as_points(read_scan(f, fmt, features), str(f))
+        except (OSError, ValueError, TypeError, ImportError) as e:
+            raise SystemExit(f"predict: {e}") from None
+        keep = predictor.in_range(pts)
+        record = {"scan": str(f), "points": int(pts.shape[0]), "points_in_range": int(keep.sum())}
+        if features >= 4 and pts.shape[0] and float(pts[:, 3].max()) > 1.0 + 1e-6:
+            log.warning("%s: intensity up to %.1f, but mtlfw's scale is [0, 1]: set scan.intensity_scale "
+                        "(e.g. 0.00392 for 0-255)", f, float(pts[:, 3].max()))
+        yield scan_name(f), pts[keep], np.zeros((0, 7), np.float32), record, {
+            "input_index": np.flatnonzero(keep.cpu().numpy())}
 
 
 def _write_frame(stem: Path, arrays: dict[str, np.ndarray], record: dict, img) -> None:

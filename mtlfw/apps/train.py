@@ -137,7 +137,7 @@ def _train(cfg: DictConfig, out: Path) -> float | None:
     import lightning as L
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, RichProgressBar
 
-    from mtlfw.checkpoint import FiniteModelCheckpoint, SafeCheckpointIO
+    from mtlfw.lit import FiniteModelCheckpoint, SafeCheckpointIO
 
     L.seed_everything(cfg.seed, workers=True)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,5 @@
 # python -m mtlfw.predict ckpt=path/to.ckpt [out_dir=...] [max_frames=8] [draw=true]
+# python -m mtlfw.predict ckpt=path/to.ckpt input=path/to/scans [scan.z_offset=1.73]
 defaults:
   - data: synthetic
   - _self_
@@ -9,7 +10,14 @@ plugins: []
 # file from a source you trust)
 trust_checkpoint: false
 out_dir: null  # default: <ckpt dir>/predictions
-max_frames: 8
+max_frames: 8  # at most that many frames or scans (null: all)
+# a folder of scan files (or one file): .bin, .npy, .feather, .pcd, in the ego frame (z = 0 on the
+# road), predicted instead of the data set's frames (data= and split are then not read)
+input: null
+scan:
+  bin_columns: 4  # float32 values per point of a .bin (KITTI 4; a nuScenes .pcd.bin is read as 5)
+  intensity_scale: null  # multiplies the file's intensity onto [0, 1]; null: the format's own (AV2, nuScenes 1/255)
+  z_offset: 0.0  # metres added to z: 1.73 for KITTI velodyne scans (the sensor above the road)
 # the frames predicted: val, or test (the data set's test split; KITTI: data.test_split=testing, its
 # unlabelled frames)
 split: val
