@@ -258,7 +258,7 @@ def test_predict_on_a_full_disk_stops_naming_the_folder_and_leaves_no_torn_file(
         res = _run([f"ckpt={tiny_run / 'checkpoints' / 'best.ckpt'}", f"out_dir={out}", "max_frames=4",
                     f"hydra.run.dir={tmp_path / 'p'}", "data.val_frames=4"], module="mtlfw.predict", ok=False)
         assert res.returncode != 0
-        assert f"predict: no space left on the device of {out} while writing frame " in res.stderr, res.stderr[-2000:]
+        assert f"predict: no space left on the device of {out} while writing frame_0000" in res.stderr, res.stderr[-2000:]
         files = sorted(out.iterdir())
         assert not [p for p in files if ".tmp" in p.name]
         from PIL import Image

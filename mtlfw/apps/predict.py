@@ -48,6 +48,7 @@ def predict(cfg: DictConfig) -> Path:
     out_dir = Path(cfg.out_dir) if cfg.get("out_dir") else ckpt.parent / "predictions"
     out_dir.mkdir(parents=True, exist_ok=True)
     pcr = predictor.point_cloud_range
+    kind = "scans" if cfg.get("input") else "frames"
     n = 0
     for n, (stem, points, gt_boxes, record, arrays) in enumerate(items, start=1):
         arrays = {"points": points.cpu().numpy(), **arrays}
@@ -71,8 +72,8 @@ def predict(cfg: DictConfig) -> Path:
             if not is_disk_full(e):
                 raise
             raise SystemExit(f"predict: no space left on the device of {out_dir} while writing {stem}: the "
-                             f"{n - 1} before it are written (each file whole), {stem} and later are not") from None
-    print(f"wrote predictions for {n} {'scans' if cfg.get('input') else 'frames'} to {out_dir}")
+                             f"{n - 1} {kind} before it are written (each file whole), {stem} and later are not") from None
+    print(f"wrote predictions for {n} {kind} to {out_dir}")
     return out_dir
 
 
