@@ -237,6 +237,14 @@ class PartLocationHead(PointHead):
         return Export(arrays={f"pred_{name}": v}, points=[point_layer(f"{name.upper()} predicted (x, y, z as RGB)", v)])
 
 
+def softmax_rows(x: Tensor) -> Tensor:
+    """``torch.softmax(x, dim=1)`` for a few columns: the same numbers (the shift by each row's
+    maximum, detached, cancels exactly in the gradient), 5-10x faster on the CPU, where torch's
+    softmax over a short last dimension runs a slow path (40 ms for 53k rows of 5 on one core)."""
+    e = torch.exp(x - x.detach().amax(dim=1, keepdim=True))
+    return e / e.sum(dim=1, keepdim=True)
+
+
 @HEADS.register("gh")
 class GroundHeightHead(PointHead):
     """Ground height regression per point (metres, ego frame); L1 loss; NaN = ignore.
@@ -304,10 +312,11 @@ class GroundHeightHead(PointHead):
         if self.param == "absolute":
             return to_points(outputs.reshape(outputs.shape[0], -1)[:, 0], batch)
         k = len(self.ground_windows)
-        o, has = to_points(outputs, batch)
-        z = batch.points[:, 2:3]
-        refs = torch.cat([z, o[:, k + 3:], torch.zeros_like(z)], dim=1)
-        return (torch.softmax(o[:, : k + 2], dim=1) * refs).sum(dim=1) + o[:, k + 2], has
+        # the blend's weights on the voxels (a row's softmax is the same for every point of the
+        # voxel), then handed to the points with the correction and the lowest returns
+        o, has = to_points(torch.cat([softmax_rows(outputs[:, : k + 2]), outputs[:, k + 2:]], dim=1), batch)
+        z = batch.points[:, 2]
+        return o[:, 0] * z + (o[:, 1: k + 1] * o[:, k + 3:]).sum(dim=1) + o[:, k + 2], has
 
     def loss(self, outputs: Tensor, batch: Batch) -> dict[str, Tensor]:
         pred, y, _ = self.targets(outputs, batch)

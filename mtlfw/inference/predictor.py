@@ -238,8 +238,11 @@ class Predictor:
         results: list[Prediction | None] = [None] * len(pts)
         if live:
             batch, preds = self.run([cropped[i] for i in live])
-            for j, i in enumerate(live):
-                results[i] = self._result(batch, preds, j, keeps[i])
+            start = 0
+            for j, i in enumerate(live):  # the batch's points are the live scans' in turn
+                rows = slice(start, start + int(cropped[i].shape[0]))
+                results[i] = self._result(batch, preds, j, rows, keeps[i])
+                start = rows.stop
         for i, r in enumerate(results):
             if r is None:  # no point in range: nothing to run; every output undefined, no box
                 results[i] = self._empty(keeps[i])
@@ -247,11 +250,14 @@ class Predictor:
 
     # ------------------------------------------------------------------ outputs
 
-    def _result(self, batch: Batch, preds: dict[str, Any], j: int, keep: Tensor) -> Prediction:
-        sel = batch.frame_points(j)
+    def _result(self, batch: Batch, preds: dict[str, Any], j: int, rows: slice, keep: Tensor) -> Prediction:
+        """Scan ``j`` of a batch (its points: ``rows`` of the batch's) as a :class:`Prediction`
+        over its input points (``keep``: those that were cropped in)."""
         keep_np = keep.cpu().numpy()
-        seen = np.zeros(keep_np.shape[0], dtype=bool)
-        seen[keep_np] = (batch.point2voxel[sel] >= 0).cpu().numpy()
+        idx = np.flatnonzero(keep_np)
+        n = keep_np.shape[0]
+        seen = np.zeros(n, dtype=bool)
+        seen[idx] = (batch.point2voxel[rows] >= 0).cpu().numpy()
         points: dict[str, np.ndarray] = {}
         detections: dict[str, Detections] = {}
         other: dict[str, dict[str, np.ndarray]] = {}
@@ -263,9 +269,9 @@ class Predictor:
                 detections[task] = Detections(d["boxes"].float().cpu().numpy(), d["scores"].float().cpu().numpy(),
                                               d["labels"].long().cpu().numpy(), tuple(head.class_names))
             elif isinstance(p, Tensor) and p.ndim >= 1 and p.shape[0] == n_batch:
-                v = p[sel].cpu().numpy()
-                full = np.full((keep_np.shape[0], *v.shape[1:]), np.nan if v.dtype.kind == "f" else -1, dtype=v.dtype)
-                full[keep_np] = v
+                v = p[rows].cpu().numpy()
+                full = np.full((n, *v.shape[1:]), np.nan if v.dtype.kind == "f" else -1, dtype=v.dtype)
+                full[idx] = v
                 points[task] = full
             else:
                 other[task] = head.export(p, batch, j, task).arrays
