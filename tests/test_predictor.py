@@ -261,9 +261,13 @@ def test_predict_command_on_a_folder_of_scans(tmp_path, tiny_run):
     _write_scans(tmp_path / "scans", pts)
     out = tmp_path / "pred"
     ckpt = tiny_run / "checkpoints" / "last.ckpt"
-    res = run_app([f"ckpt={ckpt}", f"input={tmp_path / 'scans'}", f"out_dir={out}", "precision=fp32", "max_frames=null"],
-                  module="mtlfw.predict")
+    res = run_app([f"ckpt={ckpt}", f"input={tmp_path / 'scans'}", f"out_dir={out}", "precision=fp32", "max_frames=null",
+                   "viewer=rerun"], module="mtlfw.predict")
     assert "wrote predictions for 5 scans" in res.stdout
+    from mtlfw.viewer import read_recording
+
+    rrd = read_recording(out / "predictions.rrd")  # a frame per scan, in file order, a layer per head
+    assert sorted(rrd) == list(range(5))
     predictor = Predictor.from_checkpoint(ckpt, precision="fp32")
     for stem, file in (("a_kitti", "a_kitti.bin"), ("e_packed", "e_packed.pcd")):
         arrays = np.load(out / f"{stem}.npz")
@@ -276,5 +280,31 @@ def test_predict_command_on_a_folder_of_scans(tmp_path, tiny_run):
         np.testing.assert_allclose(arrays["points"], pts[idx], atol=1e-4)
         np.testing.assert_array_equal(arrays["pred_fg"], mine.points["fg"][idx])
         np.testing.assert_array_equal(arrays["pred_gh"], mine.points["gh"][idx])
+        logged = rrd[0 if stem == "a_kitti" else 4]
+        assert {e.rsplit("/", 1)[1] for e in logged} >= {"intensity", "fg_predicted_p_0_5", "gh_predicted_ground_height_m"}
+        assert set(logged.values()) == {len(idx)}
     bad = run_app([f"ckpt={ckpt}", f"input={tmp_path / 'nowhere'}", f"out_dir={out}"], module="mtlfw.predict", ok=False)
     assert bad.returncode != 0 and "nowhere not found" in bad.stderr
+
+
+def test_show_logs_frames_to_a_rerun_recording_that_reads_back(tmp_path, cache_dir):
+    """``show viewer=rerun count=2``: per frame, a layer per label and the intensity with every
+    point of the frame, the ground-truth boxes, as Rerun's own reader finds them in the .rrd."""
+    from mtlfw.apps.common import build_datamodule, startup
+    from mtlfw.apps.show import show
+    from mtlfw.viewer import read_recording
+
+    startup()
+    with initialize_config_module("mtlfw.conf", version_base="1.3"):
+        cfg = compose("show", overrides=["viewer=rerun", "count=2", "split=val", f"out={tmp_path / 'world.png'}",
+                                         "data.val_frames=2", "data.beams=32", f"data.cache_dir={cache_dir}"])
+        dm = build_datamodule(cfg)
+    show(cfg)
+    got = read_recording(tmp_path / "world.rrd")
+    assert sorted(got) == [0, 1]
+    for i in (0, 1):
+        frame = dm.val_set[i]
+        layers = {e.rsplit("/", 1)[1]: n for e, n in got[i].items() if "/points/" in e}
+        assert set(layers) == {"intensity", *(f"{k}_label" for k in frame.labels)}, layers
+        assert set(layers.values()) == {frame.num_points}
+        assert got[i]["/world/ego/boxes/ground_truth"] == len(frame.boxes) > 0

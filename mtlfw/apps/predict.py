@@ -29,7 +29,7 @@ from omegaconf import DictConfig
 from mtlfw.apps.common import inference_precision, load_checkpoint
 from mtlfw.files import atomic_path, is_disk_full, write_text
 from mtlfw.inference import Predictor
-from mtlfw.viz import BoxLayer, render_bev
+from mtlfw.viz import BoxLayer, point_layer, render_bev
 
 log = logging.getLogger("mtlfw.predict")
 
@@ -49,10 +49,12 @@ def predict(cfg: DictConfig) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     pcr = predictor.point_cloud_range
     kind = "scans" if cfg.get("input") else "frames"
+    viewer = _viewer(cfg, out_dir)
     n = 0
-    for n, (stem, points, gt_boxes, record, arrays) in enumerate(items, start=1):
+    for n, (stem, points, gt_boxes, record, arrays, pose) in enumerate(items, start=1):
         arrays = {"points": points.cpu().numpy(), **arrays}
         point_layers, box_layers = [], [BoxLayer(gt_boxes, (255, 255, 255))]
+        named_boxes = [("ground_truth", box_layers[0])] if len(gt_boxes) else []
         if points.shape[0]:
             batch, preds = predictor.run([points])
             for task, p in preds.items():
@@ -62,6 +64,10 @@ def predict(cfg: DictConfig) -> Path:
                     record[task] = ex.record
                 point_layers += ex.points
                 box_layers += ex.boxes
+                named_boxes += [(task if len(ex.boxes) == 1 else f"{task}_{i}", b) for i, b in enumerate(ex.boxes)]
+        if viewer is not None:
+            scan = [point_layer("intensity", arrays["points"][:, 3])] if arrays["points"].shape[1] > 3 else []
+            viewer.log_frame(n - 1, arrays["points"], scan + point_layers, named_boxes, pose)
         img = None
         if cfg.draw:
             img = render_bev(arrays["points"], point_layers, box_layers, bounds=(pcr[0], pcr[1], pcr[3], pcr[4]),
@@ -73,8 +79,36 @@ def predict(cfg: DictConfig) -> Path:
                 raise
             raise SystemExit(f"predict: no space left on the device of {out_dir} while writing {stem}: the "
                              f"{n - 1} {kind} before it are written (each file whole), {stem} and later are not") from None
+    if viewer is not None:
+        viewer.close()
+        where = viewer.out if viewer.out is not None else cfg.rerun.connect
+        print(f"logged {n} {kind} to the Rerun recording {where}" + (f" (rerun {where} opens it)" if viewer.out else ""))
     print(f"wrote predictions for {n} {kind} to {out_dir}")
     return out_dir
+
+
+def _viewer(cfg: DictConfig, out_dir: Path):
+    """The Rerun recording of ``viewer=rerun`` (``rerun.out``, default <out_dir>/predictions.rrd,
+    or ``rerun.connect``: a running viewer's address), or None."""
+    return open_viewer(cfg, out_dir / "predictions.rrd", "predict")
+
+
+def open_viewer(cfg: DictConfig, default_out: Path, command: str):
+    """``cfg.viewer``: null (none) or rerun: a :class:`mtlfw.viewer.RerunRecording` of ``cfg.rerun``."""
+    kind = cfg.get("viewer")
+    if kind in (None, "none", False):
+        return None
+    if kind != "rerun":
+        raise SystemExit(f"{command}: viewer={kind!r}: expected rerun (a Rerun recording) or null")
+    from mtlfw.viewer import RerunRecording
+
+    rcfg = cfg.get("rerun") or {}
+    connect = rcfg.get("connect")
+    try:
+        return RerunRecording(None if connect else Path(rcfg.get("out") or default_out), connect,
+                              app_id=f"mtlfw-{command}")
+    except ImportError as e:
+        raise SystemExit(f"{command}: {e}") from None
 
 
 def _in_channels(model_cfg) -> int | None:
@@ -97,7 +131,7 @@ def _predictor(cfg: DictConfig, precision: str) -> tuple[Predictor, Path]:
 
 
 def _frame_items(cfg: DictConfig, dm):
-    """(name, points, ground-truth boxes, record, extra arrays) of each frame of the data set's split."""
+    """(name, points, ground-truth boxes, record, extra arrays, pose) of each frame of the data set's split."""
     split = str(cfg.get("split") or "val")
     if split not in ("val", "test"):
         raise SystemExit(f"predict: split={split!r}: expected val or test (the data set's test split)")
@@ -110,11 +144,11 @@ def _frame_items(cfg: DictConfig, dm):
         frame = frames[i]
         record = {"frame": i, "meta": {k: v for k, v in frame.meta.items() if isinstance(v, (int, float, str))}}
         yield (f"frame_{i:05d}", torch.from_numpy(np.ascontiguousarray(frame.points, dtype=np.float32)), frame.boxes,
-               record, {})
+               record, {}, frame.pose)
 
 
 def _scan_items(cfg: DictConfig, predictor: Predictor):
-    """(name, points in range, no boxes, record, {input_index}) of each scan file of ``cfg.input``:
+    """(name, points in range, no boxes, record, {input_index}, no pose) of each scan file of ``cfg.input``:
     read (:mod:`mtlfw.data.scans`), checked and cropped to the checkpoint's range as the
     :class:`Predictor` does; ``input_index`` maps each written point to its row in the file."""
     from mtlfw.data.scans import ScanFormat, list_scans, read_scan, scan_name
@@ -138,7 +172,7 @@ def _scan_items(cfg: DictConfig, predictor: Predictor):
             log.warning("%s: intensity up to %.1f, but mtlfw's scale is [0, 1]: set scan.intensity_scale "
                         "(e.g. 0.00392 for 0-255)", f, float(pts[:, 3].max()))
         yield scan_name(f), pts[keep], np.zeros((0, 7), np.float32), record, {
-            "input_index": np.flatnonzero(keep.cpu().numpy())}
+            "input_index": np.flatnonzero(keep.cpu().numpy())}, None
 
 
 def _write_frame(stem: Path, arrays: dict[str, np.ndarray], record: dict, img) -> None:

@@ -9,7 +9,9 @@
 Any data config (``data=...``, a mix, a plugin's) is read as training reads it; the frame is the
 ``index``-th of ``split`` as its reader gives it (uncropped, unaugmented). Writes one PNG with a
 panel per label of the frame (every registered label it carries: FG, DA, GC, GH as a colour map,
-IP as RGB, sem as a palette, ...), the ground-truth boxes drawn in every panel.
+IP as RGB, sem as a palette, ...), the ground-truth boxes drawn in every panel. ``viewer=rerun``
+logs ``count`` frames from ``index`` on to a Rerun recording instead (``<out>.rrd``; in 3D, a
+layer per label, the ego pose along the frame timeline where the data set has poses).
 """
 
 from __future__ import annotations
@@ -39,13 +41,37 @@ def show(cfg: DictConfig) -> Path:
         raise SystemExit(f"show index={index}: the {split} split of {dm.name} has {len(frames)} frames")
     from mtlfw.data.labels import derive_labels
 
-    frame = derive_labels(frames[index], list(cfg.get("labels") or []))
+    labels = list(cfg.get("labels") or [])
+    if cfg.get("viewer"):
+        return _log_frames(cfg, frames, index, labels, dm.name)
+    frame = derive_labels(frames[index], labels)
     e = float(cfg.extent)
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     render_bev(frame.points, label_layers(frame), [BoxLayer(frame.boxes, (255, 255, 255))], bounds=(-e, -e, e, e)).save(out)
     print(f"wrote {out} ({frame.num_points} points, {len(frame.boxes)} boxes, labels {sorted(frame.labels)})")
     return out
+
+
+def _log_frames(cfg: DictConfig, frames, index: int, labels: list[str], name: str) -> Path:
+    """``viewer=rerun``: frames ``index`` .. ``index + count - 1`` into a Rerun recording, a layer
+    per label, the boxes, the ego pose where the data set gives one."""
+    from mtlfw.apps.predict import open_viewer
+    from mtlfw.data.labels import derive_labels
+    from mtlfw.viz import point_layer
+
+    count = int(cfg.get("count") or 1)
+    stop = min(len(frames), index + count)
+    viewer = open_viewer(cfg, Path(cfg.out).with_suffix(".rrd"), "show")
+    for i in range(index, stop):
+        frame = derive_labels(frames[i], labels)
+        layers = [point_layer("intensity", frame.points[:, 3])] if frame.points.shape[1] > 3 else []
+        viewer.log_frame(i, frame.points, layers + label_layers(frame),
+                         [("ground_truth", BoxLayer(frame.boxes, (255, 255, 255)))] if len(frame.boxes) else [], frame.pose)
+    viewer.close()
+    where = viewer.out if viewer.out is not None else cfg.rerun.connect
+    print(f"logged frames {index}..{stop - 1} of {name} to the Rerun recording {where}")
+    return Path(where)
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="show")

@@ -22,6 +22,12 @@ scan:
 # unlabelled frames)
 split: val
 draw: true
+# rerun: also log every frame to a Rerun recording (pip install 'mtlfw[viewer]'): the points coloured
+# by each head, the boxes, the ego pose on the frame timeline; `rerun <file>.rrd` opens it
+viewer: null
+rerun:
+  out: null  # the .rrd file (default: <out_dir>/predictions.rrd)
+  connect: null  # or stream to a running viewer at this address (rerun+http://127.0.0.1:9876/proxy)
 # fp32, bf16 (autocast to bfloat16; outputs stay fp32) or auto: bf16 where the bf16 sparse
 # kernels run on AMX or AVX512-BF16 (as training's default), else fp32
 precision: auto

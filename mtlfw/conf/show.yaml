@@ -10,6 +10,13 @@ extent: 60.0  # half-width of the picture in metres, around the ego vehicle
 labels: []  # also derive these registered labels where the frame lacks them (e.g. a plugin's, or sem)
 plugins: []
 out: frame.png
+# rerun: log frames index .. index + count - 1 to a Rerun recording (<out>.rrd, or rerun.connect: a
+# running viewer) instead of the picture; pip install 'mtlfw[viewer]'
+viewer: null
+count: 1
+rerun:
+  out: null
+  connect: null
 
 hydra:
   job:
