@@ -16,7 +16,8 @@ import sys
 APPS = {
     "train": ("mtlfw.apps.train", "train any subset of tasks (+task=all: all six)"),
     "evaluate": ("mtlfw.apps.evaluate", "a checkpoint's metrics, as the paper reports them"),
-    "predict": ("mtlfw.apps.predict", "a checkpoint's predictions per frame: arrays, records, pictures"),
+    "predict": ("mtlfw.apps.predict", "a checkpoint's predictions per frame or scan file: arrays, records, pictures"),
+    "export": ("mtlfw.apps.export", "a checkpoint's network as one ONNX graph (voxels -> head outputs)"),
     "study": ("mtlfw.apps.study", "the paper's experiments (stl_vs_mtl, task_count, loss_weights, density, efficiency)"),
     "localize": ("mtlfw.apps.localize", "map-based localization with FG / DA removed"),
     "gt_database": ("mtlfw.apps.gt_database", "build the ground-truth sampling database of a data set"),

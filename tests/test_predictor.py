@@ -308,3 +308,72 @@ def test_show_logs_frames_to_a_rerun_recording_that_reads_back(tmp_path, cache_d
         assert set(layers) == {"intensity", *(f"{k}_label" for k in frame.labels)}, layers
         assert set(layers.values()) == {frame.num_points}
         assert got[i]["/world/ego/boxes/ground_truth"] == len(frame.boxes) > 0
+
+
+def test_grid_ops_build_the_same_kernel_maps_as_mtlfw_ops():
+    """The exporters' dense-grid maps (standard ops only) equal the maps of mtlfw.ops, entry
+    for entry: submanifold tables, a strided map's output sites (in key order) and both tables."""
+    from mtlfw.ops import grid_ops
+    from mtlfw.ops.kernel_map import build_conv_map, build_subm_map
+
+    g = torch.Generator().manual_seed(3)
+    shape = (9, 21, 17)
+    cells = torch.randperm(9 * 21 * 17, generator=g)[:600]
+    idx = torch.stack([torch.zeros_like(cells), cells // (21 * 17), cells // 17 % 21, cells % 17], 1).int()
+    idx = idx[torch.argsort((idx[:, 1] * 21 + idx[:, 2]) * 17 + idx[:, 3])]
+    mine, ref = grid_ops.subm_map(idx, shape, 1, (3, 3, 3)), build_subm_map(idx, shape, (3, 3, 3))
+    assert torch.equal(mine.table, ref.table)
+    for k, s, p in (((3, 3, 3), (2, 2, 2), (1, 1, 1)), ((3, 1, 1), (2, 1, 1), (0, 0, 0)), ((3, 3, 3), (2, 2, 2), (0, 1, 1))):
+        mine, ref = grid_ops.conv_map(idx, shape, 1, k, s, p), build_conv_map(idx, shape, k, s, p)
+        assert torch.equal(mine.out_indices.long(), ref.out_indices.long()), k
+        assert torch.equal(mine.table, ref.table) and torch.equal(mine.table_t, ref.table_t), k
+
+
+def test_the_traced_paths_of_the_dense_ops_give_the_same_numbers():
+    """``lowest_in_neighbourhood`` on a fixed extent and ``sample_bev`` under a trace (the paths
+    an export takes) equal their eager paths."""
+    from mtlfw import ops
+
+    g = torch.Generator().manual_seed(4)
+    xyz = torch.rand(3000, 3, generator=g) * torch.tensor([70.0, 80.0, 4.0]) + torch.tensor([0.0, -40.0, -1.0])
+    eager = ops.lowest_in_neighbourhood(xyz, torch.zeros(3000, dtype=torch.long), 1.6, (1, 3, 5))
+    fixed = ops.lowest_in_neighbourhood(xyz, torch.zeros(3000, dtype=torch.long), 1.6, (1, 3, 5), (0.0, -40.0, 70.4, 40.0))
+    assert torch.equal(eager, fixed)
+    bev = torch.randn(1, 8, 20, 24, generator=g)
+    idx = torch.stack([torch.zeros(500, dtype=torch.long), torch.randint(0, 5, (500,), generator=g),
+                       torch.randint(0, 160, (500,), generator=g), torch.randint(0, 192, (500,), generator=g)], 1)
+    traced = torch.jit.trace(lambda b, i: ops.sample_bev(b, i, 8.0), (bev, idx), check_trace=False)
+    torch.testing.assert_close(traced(bev, idx), ops.sample_bev(bev, idx, 8.0), atol=1e-6, rtol=1e-6)
+
+
+def test_onnx_export_runs_on_onnxruntime_as_pytorch(all_tasks, tmp_path):
+    """The whole network (UNet3D, five point heads, the centre head) as one ONNX graph, kernel
+    maps inside: onnxruntime on two raw scans of other sizes than the trace's gives every head
+    output within 1e-5 of PyTorch; the metadata names what the steps around the graph need."""
+    import onnx
+
+    from mtlfw import Predictor
+    from mtlfw.apps.export import example_scans
+    from mtlfw.inference.export import check_onnx, export_onnx, voxel_inputs
+
+    path, dm = all_tasks
+    predictor = Predictor.from_checkpoint(path, precision="fp32")
+    scans = [dm.val_set[0].points, dm.val_set[1].points]
+    assert len({voxel_inputs(predictor, s)[0].shape[0] for s in [*scans, example_scans(predictor)[0]]}) == 3
+    names = export_onnx(predictor, tmp_path / "all.onnx", example_scans(predictor)[0])
+    assert names == ["fg", "ip", "da", "gc", "gh", "od/heatmap", "od/reg", "od/shared"]
+    diffs = check_onnx(predictor, tmp_path / "all.onnx", scans)
+    assert set(diffs) == set(names) and max(diffs.values()) < 1e-5, diffs
+    meta = json.loads({p.key: p.value for p in onnx.load(str(tmp_path / "all.onnx")).metadata_props}["mtlfw"])
+    assert meta["voxel_size"] == [0.2, 0.2, 0.2] and meta["classes"] == {"od": ["VEHICLE", "PEDESTRIAN"]}
+    assert meta["spatial_shape"] == list(predictor.voxelizer.spatial_shape) and meta["outputs"] == names
+
+
+@pytest.mark.slow
+def test_export_command_writes_a_checked_onnx_file(tmp_path, tiny_run):
+    out = tmp_path / "tiny.onnx"
+    res = run_app([f"ckpt={tiny_run / 'checkpoints' / 'last.ckpt'}", f"out={out}"], module="mtlfw.export")
+    assert out.stat().st_size > 100_000 and "outputs fg, gh" in res.stdout
+    assert "onnxruntime against PyTorch, largest difference per output" in res.stdout
+    bad = run_app([f"ckpt={tiny_run / 'checkpoints' / 'last.ckpt'}", "format=tflite"], module="mtlfw.export", ok=False)
+    assert "format='tflite': expected one of onnx" in bad.stderr

@@ -117,7 +117,7 @@ def _in_channels(model_cfg) -> int | None:
     return config_dict(config_dict(model_cfg).get("backbone", {})).get("in_channels")
 
 
-def _predictor(cfg: DictConfig, precision: str) -> tuple[Predictor, Path]:
+def _predictor(cfg: DictConfig, precision: str, command: str = "predict") -> tuple[Predictor, Path]:
     """The checkpoint's :class:`Predictor`, without the data module (and without Lightning)."""
     from mtlfw.checkpoint import CheckpointError
     from mtlfw.registry import PluginError, RegistryError
@@ -127,7 +127,7 @@ def _predictor(cfg: DictConfig, precision: str) -> tuple[Predictor, Path]:
         return Predictor.from_checkpoint(ckpt, precision=precision, trust=bool(cfg.get("trust_checkpoint", False)),
                                          plugins=list(cfg.get("plugins") or [])), ckpt
     except (CheckpointError, RegistryError, PluginError, ValueError) as e:
-        raise SystemExit(f"predict: {e}") from None
+        raise SystemExit(f"{command}: {e}") from None
 
 
 def _frame_items(cfg: DictConfig, dm):

@@ -267,6 +267,9 @@ class GroundHeightHead(PointHead):
 
     task = "gh"
     extra_labels = ("fg",)  # for the errors on foreground points
+    #: (x_min, y_min, x_max, y_max) metres holding every point of a one-frame input: the local
+    #: lowest returns on that fixed grid (set by the exporters; None: the grid the points span)
+    bev_extent: tuple[float, float, float, float] | None = None
     PARAMS = ("local", "absolute")
     primary = "rmse"
     headline = (Headline("rmse_all", "RMSE (cm)", baseline="plane_rmse_all", higher=False),
@@ -303,7 +306,8 @@ class GroundHeightHead(PointHead):
         v = features.inputs
         if self.param == "absolute":
             return self.fc(torch.cat([f, v.features[:, 2:3]], dim=1))
-        lowest = ops.lowest_in_neighbourhood(v.features[:, :3], v.indices[:, 0], self.ground_cell, self.ground_windows)
+        lowest = ops.lowest_in_neighbourhood(v.features[:, :3], v.indices[:, 0], self.ground_cell, self.ground_windows,
+                                             self.bev_extent)
         out = self.fc(torch.cat([f, v.features[:, 2:3] - lowest], dim=1))
         return torch.cat([out, lowest], dim=1)
 

@@ -98,16 +98,21 @@ class Predictor:
     keeps them; ``in_channels``: the values per point the backbone reads (None: not checked
     beyond x, y, z); ``device``: where the network runs (inputs are moved there);
     ``precision``: ``fp32``, ``bf16`` (autocast; outputs stay fp32) or ``auto`` (bf16 on a CPU
-    with bf16 units, as training's default, else fp32).
+    with bf16 units, as training's default, else fp32); ``model_config``: the model's config
+    (what :mod:`mtlfw.inference.export` rebuilds it from).
     """
 
     def __init__(self, model, data_spec: Mapping[str, Any], in_channels: int | None = None,
-                 device: str | torch.device = "cpu", precision: str = "auto") -> None:
+                 device: str | torch.device = "cpu", precision: str = "auto",
+                 model_config: Mapping[str, Any] | None = None) -> None:
         missing = [k for k in ("voxel_size", "point_cloud_range") if data_spec.get(k) is None]
         if missing:
             raise ValueError(f"Predictor: the data settings lack {', '.join(missing)} (a checkpoint written since "
                              "format 2 keeps them in hyper_parameters.data_spec)")
         self.device = torch.device(device)
+        #: the model's config (backbone and heads, as the checkpoint's hyper_parameters hold it),
+        #: for the exporters
+        self.model_config = dict(model_config) if model_config is not None else None
         self.precision = _precision(precision, self.device)
         self.model = model.eval().to(self.device)
         self.data_spec = dict(data_spec)
@@ -148,7 +153,7 @@ class Predictor:
         except RuntimeError as e:
             raise ValueError(f"{path}: its weights do not fit the model its hyper_parameters describe: {e}") from None
         in_channels = config_dict(model_cfg.get("backbone", {})).get("in_channels")
-        return cls(model, dict(hp.get("data_spec") or {}), in_channels, device, precision)
+        return cls(model, dict(hp.get("data_spec") or {}), in_channels, device, precision, model_cfg)
 
     # ------------------------------------------------------------------ inputs
 

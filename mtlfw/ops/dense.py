@@ -3,6 +3,7 @@ BEV neighbourhood minima; and :class:`FoldingSequential`, the dense 2D layers' i
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Sequence
 
@@ -159,9 +160,10 @@ def sample_bev(bev: Tensor, indices: Tensor, stride: float) -> Tensor:
     n = indices.shape[0]
     if n == 0:
         return bev.new_zeros(0, c)
-    lo, hi = torch.stack(torch.aminmax(indices[:, 0])).tolist()  # one device sync
-    if lo < 0 or hi >= b:
-        raise ValueError(f"sample_bev: site batch indices span [{lo}, {hi}], the map holds {b} frames")
+    if not tracing():
+        lo, hi = torch.stack(torch.aminmax(indices[:, 0])).tolist()  # one device sync
+        if lo < 0 or hi >= b:
+            raise ValueError(f"sample_bev: site batch indices span [{lo}, {hi}], the map holds {b} frames")
     if h < 2 or w < 2:  # two cells a side, so that every site has four neighbours
         bev = F.pad(bev, (0, max(0, 2 - w), 0, max(0, 2 - h)), mode="replicate")
         h, w = bev.shape[2:]
@@ -173,23 +175,38 @@ def sample_bev(bev: Tensor, indices: Tensor, stride: float) -> Tensor:
     base = (indices[:, 0].long() * h + v0.long()) * w + u0.long()
     cols = torch.stack([base, base + 1, base + w, base + w + 1], dim=1).reshape(-1)
     vals = torch.stack([(1 - fv) * (1 - fu), (1 - fv) * fu, fv * (1 - fu), fv * fu], dim=1).reshape(-1)
+    flat = bev.permute(0, 2, 3, 1).reshape(b * h * w, c).to(dtype)
+    if tracing():  # for exporters: the four corners gathered and weighted (standard ops, no sparse tensor)
+        corners = flat[cols].view(n, 4, c) * vals.view(n, 4, 1)
+        return corners.sum(dim=1).to(bev.dtype)
     rows = torch.arange(0, 4 * n + 1, 4, device=indices.device)
     with warnings.catch_warnings():  # torch calls its sparse CSR support beta; the product is exact
         warnings.filterwarnings("ignore", "Sparse CSR tensor support is in beta", UserWarning)
         interp = torch.sparse_csr_tensor(rows, cols, vals, (n, b * h * w), check_invariants=False)
-    flat = bev.permute(0, 2, 3, 1).reshape(b * h * w, c).to(dtype)
     with torch.autocast(device_type=bev.device.type, enabled=False):  # the sparse product has no bf16 kernel
         return (interp @ flat).to(bev.dtype)
 
 
+def tracing() -> bool:
+    """Whether the code runs under an exporter's trace (ONNX, TorchScript, torch.export): the
+    ops then take their paths of standard operations with shapes known ahead."""
+    return bool(torch.jit.is_tracing() or torch.onnx.is_in_onnx_export() or torch.compiler.is_exporting())
+
+
 @torch.no_grad()
-def lowest_in_neighbourhood(xyz: Tensor, batch_idx: Tensor, cell: float, windows: Sequence[int]) -> Tensor:
+def lowest_in_neighbourhood(xyz: Tensor, batch_idx: Tensor, cell: float, windows: Sequence[int],
+                            extent: Sequence[float] | None = None) -> Tensor:
     """(N, len(windows)): for each row, the lowest z of the rows of its frame whose BEV cell
     (``cell`` metres square, on x, y) lies in the k x k cells centred on its own, k in ``windows``
     (odd). A row's own cell always holds it, so every value is finite and <= its own z.
 
+    ``extent``: (x_min, y_min, x_max, y_max) metres that hold every row, for one frame: the grid
+    is then that extent's, of a size known ahead (what an exporter needs), with the same results.
+
     The lowest return around a point is the classic local ground estimate of LiDAR ground
     filtering; here it gives a ground-height head translation-invariant references."""
+    if extent is not None:
+        return _lowest_in_extent(xyz, cell, windows, extent)
     if xyz.ndim != 2 or xyz.shape[1] < 3 or batch_idx.shape != (xyz.shape[0],):
         raise ValueError(f"lowest_in_neighbourhood: expected xyz (N, >=3) and batch_idx (N,), got {tuple(xyz.shape)} "
                          f"and {tuple(batch_idx.shape)}")
@@ -210,4 +227,22 @@ def lowest_in_neighbourhood(xyz: Tensor, batch_idx: Tensor, cell: float, windows
     for k in windows:
         m = grid if k == 1 else -F.max_pool2d(-grid, k, stride=1, padding=k // 2)
         out.append(m.view(-1)[key])
+    return torch.stack(out, dim=1).to(xyz.dtype)
+
+
+def _lowest_in_extent(xyz: Tensor, cell: float, windows: Sequence[int], extent: Sequence[float]) -> Tensor:
+    """:func:`lowest_in_neighbourhood` of one frame on the fixed grid of ``extent`` (the cells are
+    the same absolute ``floor(x / cell)`` cells; only the grid's origin and size differ)."""
+    x0, y0 = math.floor(extent[0] / cell), math.floor(extent[1] / cell)
+    w = math.floor(extent[2] / cell) - x0 + 1
+    h = math.floor(extent[3] / cell) - y0 + 1
+    ij = torch.floor(xyz[:, :2] / cell).long() - torch.tensor([x0, y0], device=xyz.device)
+    key = ij[:, 1].clamp(0, h - 1) * w + ij[:, 0].clamp(0, w - 1)
+    z = xyz[:, 2].float()
+    grid = torch.full((h * w,), float("inf"), dtype=z.dtype, device=z.device)
+    grid = grid.scatter_reduce(0, key, z, reduce="amin", include_self=True).view(1, 1, h, w)
+    out = []
+    for k in windows:
+        m = grid if k == 1 else -F.max_pool2d(-grid, k, stride=1, padding=k // 2)
+        out.append(m.reshape(-1)[key])
     return torch.stack(out, dim=1).to(xyz.dtype)
