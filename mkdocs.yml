@@ -12,6 +12,7 @@ nav:
   - Tasks, configs and sweeps: configs.md
   - Data sets: datasets.md
   - Plugins: plugins.md
+  - Inference, export, 3D views: inference.md
   - Sparse convolution: sparse-ops.md
   - Studies: studies.md
   - Localization: localization.md

@@ -12,7 +12,9 @@ cycling over the held-out frames:
 - ``predictor``: ``Predictor.__call__`` on the raw numpy scan: checks, range crop, voxelization,
   the network, decoding (NMS included), hand-back to every input point, numpy results;
 - ``forward``: the network's forward alone on the same scan's batch, voxelized beforehand;
-- ``predictor / forward``: what everything around the network costs.
+- ``predictor / forward``: what everything around the network costs;
+- with ``--onnx``: the network exported by ``python -m mtlfw.export`` run by onnxruntime (CPU) on
+  the same voxels, against ``forward`` (fp32).
 
 Median and p95 of interleaved repetitions (fp32, bf16, fp32, ...; after a warm-up), so machine
 noise hits both alike. Writes benchmarks/results/predict.json and predict.md.
@@ -68,7 +70,8 @@ def build(overrides: list[str], cache_dir: str, ckpt: Path | None, frames: int):
     return predictor, scans
 
 
-def bench(name: str, overrides: list[str], reps: int, cache_dir: str, ckpt: Path | None, frames: int) -> dict:
+def bench(name: str, overrides: list[str], reps: int, cache_dir: str, ckpt: Path | None, frames: int,
+          onnx_dir: Path | None = None) -> dict:
     from mtlfw.apps.common import autocast
 
     predictor, scans = build(overrides, cache_dir, ckpt, frames)
@@ -90,6 +93,23 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str, ckpt: Path
 
     fns = {("predictor", "fp32"): lambda i: call("fp32", i), ("forward", "fp32"): lambda i: forward("fp32", i),
            ("predictor", "bf16"): lambda i: call("bf16", i), ("forward", "bf16"): lambda i: forward("bf16", i)}
+    if onnx_dir is not None:  # the same network as one ONNX graph on onnxruntime, from the same voxels
+        import onnxruntime as ort
+
+        from mtlfw.inference.export import export_onnx, voxel_inputs
+
+        path = onnx_dir / f"{abs(hash(name))}.onnx"
+        export_onnx(predictor, path, scans[0])
+        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        feeds = [dict(zip(("features", "indices"), (t.numpy() for t in voxel_inputs(predictor, s)), strict=True))
+                 for s in scans]
+
+        def onnxruntime(i: int) -> float:
+            t = time.perf_counter()
+            sess.run(None, feeds[i % len(feeds)])
+            return time.perf_counter() - t
+
+        fns[("onnxruntime", "fp32")] = onnxruntime
     for fn in fns.values():
         fn(0)  # warm-up: native build, allocator, kernel-map buffers
     ts: dict[tuple[str, str], list[float]] = {k: [] for k in fns}
@@ -108,9 +128,20 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str, ckpt: Path
     return out
 
 
+def onnx_table(rows: list[dict]) -> str:
+    lines = ["| model | forward alone, ours (fp32) | onnxruntime (fp32), same voxels | ours / onnxruntime |",
+             "|---|---|---|---|"]
+    for r in rows:
+        if "onnxruntime_fp32_median_ms" in r:
+            a, b = r["forward_fp32_median_ms"], r["onnxruntime_fp32_median_ms"]
+            lines.append(f"| {r['model']} | {a:.0f} ms (p95 {r['forward_fp32_p95_ms']:.0f}) | {b:.0f} ms "
+                         f"(p95 {r['onnxruntime_fp32_p95_ms']:.0f}) | {a / b:.2f}x |")
+    return "\n".join(lines)
+
+
 def table(rows: list[dict]) -> str:
-    lines = ["| model | points (in range) | voxels | boxes | precision | Predictor median | p95 | forward alone median "
-             "| p95 | Predictor / forward |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [("| model | points (in range) | voxels | boxes | precision | Predictor median | p95 | forward alone median "
+             "| p95 | Predictor / forward |"), "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         for prec in ("fp32", "bf16"):
             pm, fm = r[f"predictor_{prec}_median_ms"], r[f"forward_{prec}_median_ms"]
@@ -130,6 +161,7 @@ def main(argv=None):
     ap.add_argument("--cache-dir", default=None, help="synthetic frame cache (default: a temporary folder)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     ap.add_argument("--models", nargs="*", default=None, help="only the models whose name contains one of these")
+    ap.add_argument("--onnx", action="store_true", help="also the network exported to ONNX, on onnxruntime")
     args = ap.parse_args(argv)
 
     models = {k: v for k, v in MODELS.items() if not args.models or any(m in k for m in args.models)}
@@ -137,13 +169,15 @@ def main(argv=None):
         rows = []
         for name, ov in models.items():
             rows.append(bench(name, ov, args.reps, args.cache_dir or tmp, args.ckpt if name == DEFAULT else None,
-                              args.frames))
+                              args.frames, Path(tmp) if args.onnx else None))
             print(f"done: {name}", flush=True)
     meta = {"torch": torch.__version__, "machine": platform.machine(), **host_info(), "reps": args.reps,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "predict.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     md = table(rows)
+    if args.onnx:
+        md += "\n\n## The network alone: ours against onnxruntime (the exported graph, kernel maps inside)\n\n" + onnx_table(rows)
     (args.out / "predict.md").write_text(f"# Inference: the Predictor's latency, points in to results out\n\n"
                                          f"{json.dumps(meta)}\n\n{md}\n")
     print(md)
