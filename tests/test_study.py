@@ -138,6 +138,10 @@ def test_stl_vs_mtl_reports_each_task_per_network_with_the_difference(pool):
         assert stl["parameters"] > 1e6 and stl["ms_per_frame"] > 0
     md = (root / "stl" / "report.md").read_text()
     assert "| MTL − STL |" in md and "| learns nothing |" in md and "## GH" in md
+    assert all(v == "one seed" for v in fg["rows"][2]["verdicts"].values())
+    claims = {c["claim"].split(":")[0]: c for c in report["claims"]}
+    assert {"FG", "GH", "one MTL network against 2 STL networks"} <= set(claims)
+    assert claims["FG"]["verdict"].endswith("(one seed)") and "## The paper's claims beside ours" in md
     # every job was a job of one Hydra multirun, in its own folder under the pool
     summary = (root / "jobs" / "summary.md").read_text()
     assert summary.count("| ok |") == len(report["launched"])
@@ -221,6 +225,23 @@ def test_loss_weights_ranks_the_five_methods_and_chooses_grid_points_on_val(pool
     for m in methods.values():
         assert m["average_rank"] == pytest.approx(sum(m["ranks"].values()) / len(m["ranks"]))
     assert "| average rank |" in (root / "lw" / "report.md").read_text()
+
+
+def test_a_difference_is_within_noise_until_it_exceeds_the_seed_spreads():
+    from mtlfw.heads.base import Headline
+    from mtlfw.studies.stl_vs_mtl import verdict
+
+    ap, rmse = Headline("ap"), Headline("rmse", higher=False)
+
+    def res(key, mean, std, n=2):
+        return {"t": {key: {"mean": mean, "std": std, "n": n}}}
+
+    assert verdict(res("ap", 0.90, 0.01), res("ap", 0.92, 0.01), "t", ap) == "within noise"  # 0.02 <= 0.01 + 0.01
+    assert verdict(res("ap", 0.90, 0.01), res("ap", 0.93, 0.01), "t", ap) == "worse"
+    assert verdict(res("ap", 0.95, 0.0), res("ap", 0.93, 0.01), "t", ap) == "better"
+    assert verdict(res("rmse", 0.05, 0.001), res("rmse", 0.07, 0.001), "t", rmse) == "better"
+    assert verdict(res("ap", 0.9, 0.0, 1), res("ap", 0.8, 0.0, 1), "t", ap) == "one seed"
+    assert verdict(None, res("ap", 0.8, 0.0), "t", ap) == "-"
 
 
 def test_balanced_weights_ranks_and_seed_aggregation_by_hand():

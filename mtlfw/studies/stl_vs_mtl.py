@@ -10,6 +10,8 @@ mode with decoding, timed in interleaved rounds on held-out frames) for every ne
 
 from __future__ import annotations
 
+import math
+
 from mtlfw.studies.base import markdown_table, time_inference
 from mtlfw.studies.training import TrainingStudy, fmt_stat, mean_of, stat_cell
 
@@ -36,8 +38,54 @@ def time_networks(study: TrainingStudy, jobs: dict, frames: int, reps: int) -> d
     return {n: 1e3 * s for n, s in time_inference(models, batches, precision, reps).items()}
 
 
+def verdict(a: dict | None, b: dict | None, task: str, col) -> str:
+    """Whether network ``a`` is better than ``b`` on ``col`` beyond their seeds' spread: "better",
+    "worse" or "within noise" (the difference no larger than the two stds added); "one seed" when
+    either has no spread to compare with."""
+    sa, sb = (r.get(task, {}).get(col.key) if r else None for r in (a, b))
+    if not sa or not sb or sa["n"] == 0 or sb["n"] == 0 or math.isnan(sa["mean"]) or math.isnan(sb["mean"]):
+        return "-"
+    d = sa["mean"] - sb["mean"]
+    if sa["n"] < 2 or sb["n"] < 2:
+        return "one seed"
+    if abs(d) <= (sa["std"] + sb["std"]) * (1 + 1e-9):  # equal up to float rounding counts as within
+        return "within noise"
+    return "better" if (d > 0) == col.higher else "worse"
+
+
 class STLvsMTL(TrainingStudy):
     name = "stl_vs_mtl"
+
+    def claims(self, results: dict, params: dict, ms: dict, mtl: str) -> list[list[str]]:
+        """The paper's claims, point by point, with our numbers: the multi-task network within 1 %
+        of each single-task one on the task's first metric, and at a fraction of their cost."""
+        rows = []
+        for t in self.tasks:
+            cols = self.columns(t)
+            if not cols:
+                continue
+            c = cols[0]
+            a, b = mean_of(results[mtl], t, c.key), mean_of(results[f"STL {t.upper()}"], t, c.key)
+            if a is None or b is None:
+                continue
+            rel = (a - b) / abs(b) if b else float("nan")
+            v = verdict(results[mtl], results[f"STL {t.upper()}"], t, c)
+            within = (rel >= -0.01) if c.higher else (rel <= 0.01)
+            word = ("agrees" if within or v in ("better", "within noise") else "disagrees") + f" ({v})"
+            rows.append([f"{t.upper()}: MTL within 1 % of STL ({c.label or c.key})",
+                         f"MTL {a * c.scale:.3f}, STL {b * c.scale:.3f} ({100 * rel:+.1f} %)", word])
+        singles = [n for n in params if n != mtl]
+        if params.get(mtl) and all(params.get(n) for n in singles):
+            total = sum(params[n] for n in singles)
+            rows.append([f"one MTL network against {len(singles)} STL networks: parameters",
+                         f"{params[mtl] / 1e6:.2f} M against {total / 1e6:.2f} M ({params[mtl] / total:.2f}x)",
+                         "agrees" if params[mtl] < total / 2 else "disagrees"])
+        if ms.get(mtl) and all(ms.get(n) for n in singles):
+            total = sum(ms[n] for n in singles)
+            rows.append([f"one MTL network against {len(singles)} STL networks: inference time per frame",
+                         f"{ms[mtl]:.0f} ms against {total:.0f} ms ({ms[mtl] / total:.2f}x; the paper: about 1/6)",
+                         "agrees" if ms[mtl] < total / 2 else "disagrees"])
+        return rows
 
     def run(self) -> dict:
         cfg = self.cfg.stl_vs_mtl
@@ -68,12 +116,14 @@ class STLvsMTL(TrainingStudy):
                 json_rows.append({"network": n, "parameters": params.get(n), "ms_per_frame": ms.get(n),
                                   "metrics": {c.key: (results[n] or {}).get(t, {}).get(c.key) for c in cols}})
             if mtl:
-                diff = {}
+                diff, verdicts = {}, {}
                 for c in cols:
                     a, b = mean_of(results[mtl], t, c.key), mean_of(results[single], t, c.key)
                     diff[c.key] = None if a is None or b is None else a - b
-                rows.append(["MTL − STL", "", "", *("-" if diff[c.key] is None else f"{diff[c.key] * c.scale:+.3f}" for c in cols)])
-                json_rows.append({"network": "MTL - STL", "metrics": diff})
+                    verdicts[c.key] = verdict(results[mtl], results[single], t, c)
+                rows.append(["MTL − STL", "", "", *("-" if diff[c.key] is None else
+                                                     f"{diff[c.key] * c.scale:+.3f} ({verdicts[c.key]})" for c in cols)])
+                json_rows.append({"network": "MTL - STL", "metrics": diff, "verdicts": verdicts})
             base_src = results[mtl] if mtl and results[mtl] else results[single]
             if any(c.baseline for c in cols):
                 rows.append(["learns nothing", "", "", *(fmt_stat((base_src or {}).get(t, {}).get(c.baseline), c.scale) if c.baseline
@@ -81,7 +131,13 @@ class STLvsMTL(TrainingStudy):
             tables[t] = {"columns": [vars(c) for c in cols], "rows": json_rows}
             md.append(f"## {t.upper()}\n\n" + markdown_table(["network", "parameters (M)", "FPS", *(c.label for c in cols)], rows)
                       + "\n")
-        report = {"tables": tables, "networks": {n: {"parameters": params[n], "ms_per_frame": ms.get(n), "results": results[n]}
-                                                 for n in networks}}
+        claims = self.claims(results, params, ms, mtl) if mtl else []
+        if claims:
+            md.append("## The paper's claims beside ours\n\n" + markdown_table(["claim", "ours", "verdict"], claims) + "\n\n"
+                      "Within noise: the difference is no larger than the two networks' seed spreads added (mean ± std "
+                      "intervals that overlap); beyond it, the sign decides.\n")
+        report = {"tables": tables, "claims": [dict(zip(("claim", "ours", "verdict"), c, strict=True)) for c in claims],
+                  "networks": {n: {"parameters": params[n], "ms_per_frame": ms.get(n), "results": results[n]}
+                               for n in networks}}
         self.write_training_report(report, "\n".join(md), networks)
         return report
