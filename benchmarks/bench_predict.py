@@ -65,7 +65,8 @@ def build(overrides: list[str], cache_dir: str, ckpt: Path | None, frames: int):
     torch.manual_seed(0)
     module, dm = build_module(cfg)
     if ckpt is None:
-        predictor = Predictor(module.model, module.data_spec, cfg.model.backbone.get("in_channels"), precision="fp32")
+        predictor = Predictor(module.model, module.data_spec, cfg.model.backbone.get("in_channels"), precision="fp32",
+                              model_config=module.hparams["model"])
     scans = [dm.val_set[i].points for i in range(len(dm.val_set))]
     return predictor, scans
 
