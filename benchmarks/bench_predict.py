@@ -11,7 +11,8 @@ cycling over the held-out frames:
 
 - ``predictor``: ``Predictor.__call__`` on the raw numpy scan: checks, range crop, voxelization,
   the network, decoding (NMS included), hand-back to every input point, numpy results;
-- ``forward``: the network's forward alone on the same scan's batch, voxelized beforehand;
+- ``forward``: the network's forward alone (its kernel maps included) on the same scan's batch,
+  voxelized beforehand;
 - ``predictor / forward``: what everything around the network costs;
 - with ``--onnx``: the network exported by ``python -m mtlfw.export`` run by onnxruntime (CPU) on
   the same voxels, against ``forward`` (fp32).
@@ -87,6 +88,7 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str, ckpt: Path
 
     def forward(prec: str, i: int) -> float:
         b = batches[i % len(batches)]
+        b.voxels.indice_dict.clear()  # the network builds its kernel maps, as in every real call
         t = time.perf_counter()
         with torch.no_grad(), autocast(prec):
             model(b)
@@ -101,7 +103,11 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str, ckpt: Path
 
         path = onnx_dir / f"{abs(hash(name))}.onnx"
         export_onnx(predictor, path, scans[0])
-        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        so = ort.SessionOptions()
+        # onnxruntime's threads spin on after a run by default, taking the cores from whatever is
+        # timed next: off, so the interleaved rows measure each runtime alone
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
         feeds = [dict(zip(("features", "indices"), (t.numpy() for t in voxel_inputs(predictor, s)), strict=True))
                  for s in scans]
 
