@@ -66,8 +66,7 @@ def build(overrides: list[str], cache_dir: str, ckpt: Path | None, frames: int):
     torch.manual_seed(0)
     module, dm = build_module(cfg)
     if ckpt is None:
-        predictor = Predictor(module.model, module.data_spec, cfg.model.backbone.get("in_channels"), precision="fp32",
-                              model_config=module.hparams["model"])
+        predictor = Predictor(module.model, module.data_spec, module.hparams["model"], precision="fp32")
     scans = [dm.val_set[i].points for i in range(len(dm.val_set))]
     return predictor, scans
 
@@ -77,7 +76,7 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str, ckpt: Path
     from mtlfw.apps.common import autocast
 
     predictor, scans = build(overrides, cache_dir, ckpt, frames)
-    batches = [predictor.batch([predictor.as_points(s)[predictor.in_range(predictor.as_points(s))]]) for s in scans]
+    batches = [predictor.batch([predictor.crop(s)]) for s in scans]
     model = predictor.model
 
     def call(prec: str, i: int) -> float:

@@ -43,7 +43,7 @@ def predict(cfg: DictConfig) -> Path:
         items = _scan_items(cfg, predictor)
     else:
         module, dm, ckpt = load_checkpoint(cfg, "predict")
-        predictor = Predictor(module.model, module.data_spec, _in_channels(module.hparams["model"]), precision=precision)
+        predictor = Predictor(module.model, module.data_spec, module.hparams["model"], precision=precision)
         items = _frame_items(cfg, dm)
     out_dir = Path(cfg.out_dir) if cfg.get("out_dir") else ckpt.parent / "predictions"
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -109,12 +109,6 @@ def open_viewer(cfg: DictConfig, default_out: Path, command: str):
                               app_id=f"mtlfw-{command}")
     except ImportError as e:
         raise SystemExit(f"{command}: {e}") from None
-
-
-def _in_channels(model_cfg) -> int | None:
-    from mtlfw.registry import config_dict
-
-    return config_dict(config_dict(model_cfg).get("backbone", {})).get("in_channels")
 
 
 def _predictor(cfg: DictConfig, precision: str, command: str = "predict") -> tuple[Predictor, Path]:

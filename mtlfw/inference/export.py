@@ -78,9 +78,7 @@ class VoxelNetwork(nn.Module):
 def voxel_inputs(predictor, points: np.ndarray | Tensor) -> tuple[Tensor, Tensor]:
     """(features, indices) of one scan, as the exported graph takes them: cropped to the range
     and voxelized as the Predictor does."""
-    pts = predictor.as_points(points)
-    pts = pts[predictor.in_range(pts)]
-    v = predictor.voxelizer([pts]).to_sparse()
+    v = predictor.voxelizer([predictor.crop(points)]).to_sparse()
     return v.features.float(), v.indices.long()
 
 
@@ -131,9 +129,8 @@ def check_onnx(predictor, path: str | Path, scans) -> dict[str, float]:
     for scan in scans:
         feats, idx = voxel_inputs(predictor, scan)
         got = sess.run(None, {"features": feats.cpu().numpy(), "indices": idx.cpu().numpy()})
-        pts = predictor.as_points(scan)
         with torch.no_grad():
-            ref = predictor.model(predictor.batch([pts[predictor.in_range(pts)]]))
+            ref = predictor.model(predictor.batch([predictor.crop(scan)]))
         for name, g in zip(names, got, strict=True):
             task, _, key = name.partition("/")
             r = (ref[task][key] if key else ref[task]).float().cpu().numpy()
@@ -144,9 +141,9 @@ def check_onnx(predictor, path: str | Path, scans) -> dict[str, float]:
 
 
 def _network(predictor) -> VoxelNetwork:
-    model = predictor.model
-    cfg = getattr(predictor, "model_config", None)
-    if cfg is None:
-        raise ValueError("export: the predictor does not know its model's config (build it with Predictor.from_checkpoint)")
-    net = VoxelNetwork(model, cfg["backbone"], predictor.point_cloud_range, predictor.voxelizer.spatial_shape)
+    if predictor.model_config is None:
+        raise ValueError("export: the predictor does not know its model's config (give Predictor its model_config, "
+                         "or build it with Predictor.from_checkpoint)")
+    net = VoxelNetwork(predictor.model, predictor.model_config["backbone"], predictor.point_cloud_range,
+                       predictor.voxelizer.spatial_shape)
     return net.to(predictor.device)

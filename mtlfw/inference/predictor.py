@@ -95,16 +95,18 @@ class Predictor:
 
     ``model``: a :class:`~mtlfw.model.MultiTaskModel`; ``data_spec``: the data settings that
     define it (``voxel_size``, ``point_cloud_range``, ``max_points_per_voxel``), as a checkpoint
-    keeps them; ``in_channels``: the values per point the backbone reads (None: not checked
-    beyond x, y, z); ``device``: where the network runs (inputs are moved there);
-    ``precision``: ``fp32``, ``bf16`` (autocast; outputs stay fp32) or ``auto`` (bf16 on a CPU
-    with bf16 units, as training's default, else fp32); ``model_config``: the model's config
-    (what :mod:`mtlfw.inference.export` rebuilds it from).
+    keeps them; ``model_config``: the model's config (``{backbone: ..., heads: ...}``, as the
+    checkpoint's hyper_parameters hold it): the values per point the backbone reads
+    (``backbone.in_channels``; None or absent: not checked beyond x, y, z), and what
+    :mod:`mtlfw.inference.export` rebuilds the network from; ``device``: where the network runs
+    (inputs are moved there); ``precision``: ``fp32``, ``bf16`` (autocast; outputs stay fp32) or
+    ``auto`` (bf16 on a CPU with bf16 units, as training's default, else fp32).
     """
 
-    def __init__(self, model, data_spec: Mapping[str, Any], in_channels: int | None = None,
-                 device: str | torch.device = "cpu", precision: str = "auto",
-                 model_config: Mapping[str, Any] | None = None) -> None:
+    def __init__(self, model, data_spec: Mapping[str, Any], model_config: Mapping[str, Any] | None = None,
+                 device: str | torch.device = "cpu", precision: str = "auto") -> None:
+        from mtlfw.registry import config_dict
+
         missing = [k for k in ("voxel_size", "point_cloud_range") if data_spec.get(k) is None]
         if missing:
             raise ValueError(f"Predictor: the data settings lack {', '.join(missing)} (a checkpoint written since "
@@ -119,6 +121,7 @@ class Predictor:
         self.point_cloud_range = tuple(float(v) for v in data_spec["point_cloud_range"])
         self.voxelizer = Voxelizer(data_spec["voxel_size"], self.point_cloud_range, None,
                                    data_spec.get("max_points_per_voxel"))
+        in_channels = config_dict(config_dict(model_config or {}).get("backbone") or {}).get("in_channels")
         self.in_channels = None if in_channels is None else int(in_channels)
         heads = model.heads
         self.detection_tasks = [t for t, h in heads.items() if getattr(h, "class_names", ())]
@@ -152,8 +155,7 @@ class Predictor:
             model.load_state_dict(state)
         except RuntimeError as e:
             raise ValueError(f"{path}: its weights do not fit the model its hyper_parameters describe: {e}") from None
-        in_channels = config_dict(model_cfg.get("backbone", {})).get("in_channels")
-        return cls(model, dict(hp.get("data_spec") or {}), in_channels, device, precision, model_cfg)
+        return cls(model, dict(hp.get("data_spec") or {}), model_cfg, device, precision)
 
     # ------------------------------------------------------------------ inputs
 
@@ -194,6 +196,12 @@ class Predictor:
         lo = torch.tensor(r[:3], device=pts.device)
         hi = torch.tensor(r[3:], device=pts.device)
         return torch.isfinite(pts).all(dim=1) & (xyz >= lo).all(dim=1) & (xyz < hi).all(dim=1)
+
+    def crop(self, scan: Any) -> Tensor:
+        """One scan's points that the network sees (checked, finite, in the range), as the
+        evaluation's range crop keeps them."""
+        pts = self.as_points(scan)
+        return pts[self.in_range(pts)]
 
     # ------------------------------------------------------------------ running
 
