@@ -205,8 +205,6 @@ def lowest_in_neighbourhood(xyz: Tensor, batch_idx: Tensor, cell: float, windows
 
     The lowest return around a point is the classic local ground estimate of LiDAR ground
     filtering; here it gives a ground-height head translation-invariant references."""
-    if extent is not None:
-        return _lowest_in_extent(xyz, cell, windows, extent)
     if xyz.ndim != 2 or xyz.shape[1] < 3 or batch_idx.shape != (xyz.shape[0],):
         raise ValueError(f"lowest_in_neighbourhood: expected xyz (N, >=3) and batch_idx (N,), got {tuple(xyz.shape)} "
                          f"and {tuple(batch_idx.shape)}")
@@ -215,32 +213,20 @@ def lowest_in_neighbourhood(xyz: Tensor, batch_idx: Tensor, cell: float, windows
     n = xyz.shape[0]
     if n == 0:
         return xyz.new_zeros(0, len(windows))
-    ij = torch.floor(xyz[:, :2] / cell).long()
-    ij = ij - ij.min(dim=0).values
-    w, h = (int(v) + 1 for v in ij.max(dim=0).values)
-    b = int(batch_idx.max()) + 1
-    key = (batch_idx.long() * h + ij[:, 1]) * w + ij[:, 0]
+    if extent is None:  # the grid the rows span
+        ij = torch.floor(xyz[:, :2] / cell).long()
+        ij = ij - ij.min(dim=0).values
+        w, h = (int(v) + 1 for v in ij.max(dim=0).values)
+        b = int(batch_idx.max()) + 1
+        key = (batch_idx.long() * h + ij[:, 1]) * w + ij[:, 0]
+    else:  # one frame on the extent's grid: the same absolute floor(x / cell) cells, a size known ahead
+        x0, y0 = math.floor(extent[0] / cell), math.floor(extent[1] / cell)
+        w, h, b = math.floor(extent[2] / cell) - x0 + 1, math.floor(extent[3] / cell) - y0 + 1, 1
+        ij = torch.floor(xyz[:, :2] / cell).long() - torch.tensor([x0, y0], device=xyz.device)
+        key = ij[:, 1].clamp(0, h - 1) * w + ij[:, 0].clamp(0, w - 1)
     z = xyz[:, 2].float()
     grid = torch.full((b * h * w,), float("inf"), dtype=z.dtype, device=z.device)
     grid = grid.scatter_reduce(0, key, z, reduce="amin", include_self=True).view(b, 1, h, w)
-    out = []
-    for k in windows:
-        m = grid if k == 1 else -F.max_pool2d(-grid, k, stride=1, padding=k // 2)
-        out.append(m.view(-1)[key])
-    return torch.stack(out, dim=1).to(xyz.dtype)
-
-
-def _lowest_in_extent(xyz: Tensor, cell: float, windows: Sequence[int], extent: Sequence[float]) -> Tensor:
-    """:func:`lowest_in_neighbourhood` of one frame on the fixed grid of ``extent`` (the cells are
-    the same absolute ``floor(x / cell)`` cells; only the grid's origin and size differ)."""
-    x0, y0 = math.floor(extent[0] / cell), math.floor(extent[1] / cell)
-    w = math.floor(extent[2] / cell) - x0 + 1
-    h = math.floor(extent[3] / cell) - y0 + 1
-    ij = torch.floor(xyz[:, :2] / cell).long() - torch.tensor([x0, y0], device=xyz.device)
-    key = ij[:, 1].clamp(0, h - 1) * w + ij[:, 0].clamp(0, w - 1)
-    z = xyz[:, 2].float()
-    grid = torch.full((h * w,), float("inf"), dtype=z.dtype, device=z.device)
-    grid = grid.scatter_reduce(0, key, z, reduce="amin", include_self=True).view(1, 1, h, w)
     out = []
     for k in windows:
         m = grid if k == 1 else -F.max_pool2d(-grid, k, stride=1, padding=k // 2)
