@@ -21,7 +21,7 @@ from mtlfw.registry import BALANCERS, config_dict
 from mtlfw.registry.builtins import register_builtin
 
 log = logging.getLogger("mtlfw.train")
-
+ckpt_log = logging.getLogger("mtlfw.checkpoint")  # the checkpoint classes' messages, as before they moved here
 
 
 class NonFiniteLoss(FloatingPointError):
@@ -332,7 +332,7 @@ class FiniteModelCheckpoint(ModelCheckpoint):
         if self.monitor is not None and self.monitor in monitor_candidates:
             v = float(monitor_candidates[self.monitor])
             if not math.isfinite(v):
-                logging.getLogger("mtlfw.checkpoint").warning("%s = %s at epoch %d: not saved as %s", self.monitor, v, trainer.current_epoch,
-                            self.filename or "best")
+                ckpt_log.warning("%s = %s at epoch %d: not saved as %s", self.monitor, v, trainer.current_epoch,
+                                 self.filename or "best")
                 return
         super()._save_topk_checkpoint(trainer, monitor_candidates)

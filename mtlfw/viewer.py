@@ -51,6 +51,8 @@ class RerunRecording:
         self.rr = rr
         self.rec = rr.RecordingStream(app_id)
         self.out = Path(out) if out is not None else None
+        #: where the recording goes: the .rrd file or the viewer's address
+        self.target = str(self.out) if self.out is not None else str(connect)
         if self.out is not None:
             self.out.parent.mkdir(parents=True, exist_ok=True)
             self.rec.save(str(self.out))

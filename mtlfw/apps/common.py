@@ -230,3 +230,23 @@ def load_checkpoint(cfg: DictConfig, command: str):
     data = _data_config(cfg, ckpt, dict(module.data_spec), command)
     dm = build_datamodule(data, module.model.label_names())
     return module, dm, ckpt
+
+
+def open_viewer(cfg: DictConfig, default_out: Path, command: str):
+    """``cfg.viewer``: null (none) or rerun: a :class:`mtlfw.viewer.RerunRecording` into
+    ``cfg.rerun.out`` (default ``default_out``) or streamed to ``cfg.rerun.connect`` (a running
+    viewer's address). Shared by the commands that log frames (predict, show)."""
+    kind = cfg.get("viewer")
+    if kind in (None, "none", False):
+        return None
+    if kind != "rerun":
+        raise SystemExit(f"{command}: viewer={kind!r}: expected rerun (a Rerun recording) or null")
+    from mtlfw.viewer import RerunRecording
+
+    rcfg = cfg.get("rerun") or {}
+    connect = rcfg.get("connect")
+    try:
+        return RerunRecording(None if connect else Path(rcfg.get("out") or default_out), connect,
+                              app_id=f"mtlfw-{command}")
+    except ImportError as e:
+        raise SystemExit(f"{command}: {e}") from None

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from mtlfw.apps.common import inference_precision, load_checkpoint
+from mtlfw.apps.common import inference_precision, load_checkpoint, open_viewer
 from mtlfw.files import atomic_path, is_disk_full, write_text
 from mtlfw.inference import Predictor
 from mtlfw.viz import BoxLayer, point_layer, render_bev
@@ -49,7 +49,7 @@ def predict(cfg: DictConfig) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     pcr = predictor.point_cloud_range
     kind = "scans" if cfg.get("input") else "frames"
-    viewer = _viewer(cfg, out_dir)
+    viewer = open_viewer(cfg, out_dir / "predictions.rrd", "predict")  # rerun.out, else this
     n = 0
     for n, (stem, points, gt_boxes, record, arrays, pose) in enumerate(items, start=1):
         arrays = {"points": points.cpu().numpy(), **arrays}
@@ -81,34 +81,10 @@ def predict(cfg: DictConfig) -> Path:
                              f"{n - 1} {kind} before it are written (each file whole), {stem} and later are not") from None
     if viewer is not None:
         viewer.close()
-        where = viewer.out if viewer.out is not None else cfg.rerun.connect
-        print(f"logged {n} {kind} to the Rerun recording {where}" + (f" (rerun {where} opens it)" if viewer.out else ""))
+        print(f"logged {n} {kind} to the Rerun recording {viewer.target}"
+              + (f" (rerun {viewer.out} opens it)" if viewer.out else ""))
     print(f"wrote predictions for {n} {kind} to {out_dir}")
     return out_dir
-
-
-def _viewer(cfg: DictConfig, out_dir: Path):
-    """The Rerun recording of ``viewer=rerun`` (``rerun.out``, default <out_dir>/predictions.rrd,
-    or ``rerun.connect``: a running viewer's address), or None."""
-    return open_viewer(cfg, out_dir / "predictions.rrd", "predict")
-
-
-def open_viewer(cfg: DictConfig, default_out: Path, command: str):
-    """``cfg.viewer``: null (none) or rerun: a :class:`mtlfw.viewer.RerunRecording` of ``cfg.rerun``."""
-    kind = cfg.get("viewer")
-    if kind in (None, "none", False):
-        return None
-    if kind != "rerun":
-        raise SystemExit(f"{command}: viewer={kind!r}: expected rerun (a Rerun recording) or null")
-    from mtlfw.viewer import RerunRecording
-
-    rcfg = cfg.get("rerun") or {}
-    connect = rcfg.get("connect")
-    try:
-        return RerunRecording(None if connect else Path(rcfg.get("out") or default_out), connect,
-                              app_id=f"mtlfw-{command}")
-    except ImportError as e:
-        raise SystemExit(f"{command}: {e}") from None
 
 
 def _predictor(cfg: DictConfig, precision: str, command: str = "predict") -> tuple[Predictor, Path]:

@@ -56,7 +56,7 @@ def show(cfg: DictConfig) -> Path:
 def _log_frames(cfg: DictConfig, frames, index: int, labels: list[str], name: str) -> Path:
     """``viewer=rerun``: frames ``index`` .. ``index + count - 1`` into a Rerun recording, a layer
     per label, the boxes, the ego pose where the data set gives one."""
-    from mtlfw.apps.predict import open_viewer
+    from mtlfw.apps.common import open_viewer
     from mtlfw.data.labels import derive_labels
     from mtlfw.viz import point_layer
 
@@ -69,9 +69,8 @@ def _log_frames(cfg: DictConfig, frames, index: int, labels: list[str], name: st
         viewer.log_frame(i, frame.points, layers + label_layers(frame),
                          [("ground_truth", BoxLayer(frame.boxes, (255, 255, 255)))] if len(frame.boxes) else [], frame.pose)
     viewer.close()
-    where = viewer.out if viewer.out is not None else cfg.rerun.connect
-    print(f"logged frames {index}..{stop - 1} of {name} to the Rerun recording {where}")
-    return Path(where)
+    print(f"logged frames {index}..{stop - 1} of {name} to the Rerun recording {viewer.target}")
+    return Path(viewer.target)
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="show")
