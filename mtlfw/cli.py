@@ -17,13 +17,14 @@ APPS = {
     "train": ("mtlfw.apps.train", "train any subset of tasks (+task=all: all six)"),
     "evaluate": ("mtlfw.apps.evaluate", "a checkpoint's metrics, as the paper reports them"),
     "predict": ("mtlfw.apps.predict", "a checkpoint's predictions per frame or scan file: arrays, records, pictures"),
-    "export": ("mtlfw.apps.export", "a checkpoint's network as one ONNX graph (voxels -> head outputs)"),
+    "export": ("mtlfw.apps.export", "a checkpoint's network as one graph (voxels -> head outputs): ONNX or torch.export"),
     "study": ("mtlfw.apps.study", "the paper's experiments (stl_vs_mtl, task_count, loss_weights, density, efficiency)"),
     "localize": ("mtlfw.apps.localize", "map-based localization with FG / DA removed"),
     "gt_database": ("mtlfw.apps.gt_database", "build the ground-truth sampling database of a data set"),
     "show": ("mtlfw.apps.show", "a frame's labels in BEV"),
     "stats": ("mtlfw.apps.stats", "box statistics of a data set (the anchor sizes)"),
     "params": ("mtlfw.apps.params", "parameters and output shapes of a model config"),
+    "native": ("mtlfw.apps.native", "build the native CPU kernels ahead of first use, and report them"),
 }
 
 

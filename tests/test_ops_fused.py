@@ -103,8 +103,8 @@ def test_bitmap_strided_map_equals_the_hash_and_the_torch_builders(ks, stride, p
 @pytest.mark.parametrize("threads", [1, 2, 3])
 def test_a_strided_maps_plan_from_its_transpose_equals_the_plan_of_its_table(ks, stride, pad, threads):
     """The forward plan read down table_t (no table built) is the table's plan, pair for pair, on
-    any thread count; for inputs out of key order it is refused (None) and the map takes the
-    table's plan instead."""
+    any thread count; for inputs out of key order the builder refuses the one-pass read and the
+    operator builds the table's plan instead: the same pairs."""
     if not native.available():
         pytest.skip("no native kernels")
     shape = (20, 64, 64)
@@ -122,9 +122,11 @@ def test_a_strided_maps_plan_from_its_transpose_equals_the_plan_of_its_table(ks,
         assert torch.equal(got.rows[:pairs], want.rows[:pairs]) and torch.equal(got.idx[:pairs], want.idx[:pairs])
         shuffled = idx[torch.randperm(idx.shape[0], generator=torch.Generator().manual_seed(8))]
         km2 = kernel_map.build_conv_map(shuffled, shape, ks, stride, pad)
-        assert native.plan_from_transposed(km2.table_t, km2.out_indices.shape[0]) is None
         p2 = km2.plan()
-        assert torch.equal(p2.offs, native.plan(km2.table, shuffled.shape[0]).offs)
+        want2 = native.plan(km2.table, shuffled.shape[0])
+        pairs2 = int(want2.offs[-1])
+        assert torch.equal(p2.offs, want2.offs) and pairs2 > 0
+        assert torch.equal(p2.rows[:pairs2], want2.rows[:pairs2]) and torch.equal(p2.idx[:pairs2], want2.idx[:pairs2])
     finally:
         torch.set_num_threads(before)
 

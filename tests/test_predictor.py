@@ -377,3 +377,68 @@ def test_export_command_writes_a_checked_onnx_file(tmp_path, tiny_run):
     assert "onnxruntime against PyTorch, largest difference per output" in res.stdout
     bad = run_app([f"ckpt={tiny_run / 'checkpoints' / 'last.ckpt'}", "format=tflite"], module="mtlfw.export", ok=False)
     assert "format='tflite': expected one of onnx" in bad.stderr
+
+
+def test_torch_export_program_equals_the_eager_network_bit_for_bit(all_tasks, tmp_path):
+    """The whole network as a torch.export program on the native kernels (custom operators),
+    the number of voxels dynamic: on two scans of other sizes than the trace's every head output
+    equals PyTorch's exactly, and a fresh process that loads the .pt2 (importing only
+    mtlfw.ops) gets the same numbers."""
+    from mtlfw import Predictor
+    from mtlfw.apps.export import example_scans
+    from mtlfw.inference.export import check_program, export_program, load_program, voxel_inputs
+
+    path, dm = all_tasks
+    predictor = Predictor.from_checkpoint(path, precision="fp32")
+    scans = [dm.val_set[0].points, dm.val_set[1].points]
+    out = tmp_path / "all.pt2"
+    names = export_program(predictor, out, example_scans(predictor)[0])
+    assert names == ["fg", "ip", "da", "gc", "gh", "od/heatmap", "od/reg", "od/shared"]
+    diffs = check_program(predictor, out, scans)
+    assert set(diffs) == set(names) and max(diffs.values()) == 0.0, diffs
+    program, meta = load_program(out)
+    assert meta["outputs"] == names and meta["voxel_size"] == [0.2, 0.2, 0.2]
+    ops = {str(n.target) for n in program.graph.nodes if n.op == "call_function"}
+    assert {"mtlfw.subm_table.default", "mtlfw.conv_table.default", "mtlfw.gather_gemm.default"} <= ops, ops
+    feats, idx = voxel_inputs(predictor, scans[1])
+    torch.save({"features": feats, "indices": idx}, tmp_path / "inputs.pt")
+    code = ("import sys, torch, mtlfw.ops\n"
+            f"p = torch.export.load({str(out)!r})\n"
+            f"x = torch.load({str(tmp_path / 'inputs.pt')!r})\n"
+            "o = p.module()(x['features'], x['indices'])\n"
+            "assert 'lightning' not in sys.modules and 'mtlfw.model' not in sys.modules\n"
+            f"torch.save([t.detach() for t in o], {str(tmp_path / 'outputs.pt')!r})\n")
+    res = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=app_env(), capture_output=True, text=True,
+                         timeout=300, check=False)
+    assert res.returncode == 0, res.stderr[-3000:]
+    with torch.no_grad():
+        ref = predictor.model(predictor.batch([predictor.crop(scans[1])]))
+    for name, got in zip(names, torch.load(tmp_path / "outputs.pt"), strict=True):
+        task, _, key = name.partition("/")
+        assert torch.equal(got, ref[task][key] if key else ref[task]), name
+
+
+def test_the_network_compiles_as_one_graph_with_the_eager_outputs(all_tasks):
+    """torch.compile sees the sparse convolutions, kernel maps and plans as operators: the whole
+    +task=all network (backbone and six heads) traces as one graph with no break, and a Predictor
+    running it compiled (aot_eager: the traced graph, no code generation) gives the eager
+    Predictor's outputs exactly, on two scans of different sizes with no recompilation."""
+    import torch._dynamo as dynamo
+    from torch._dynamo.utils import counters
+
+    from mtlfw import Predictor
+
+    path, dm = all_tasks
+    eager = Predictor.from_checkpoint(path, precision="fp32")
+    compiled = Predictor.from_checkpoint(path, precision="fp32", compile="aot_eager")
+    dynamo.reset()
+    counters.clear()
+    with dynamo.config.patch(error_on_recompile=True):
+        for frame in (dm.val_set[0], dm.val_set[1]):
+            a, b = eager(frame.points), compiled(frame.points)
+            for task in a.points:
+                np.testing.assert_array_equal(a.points[task], b.points[task])
+            for task in a.detections:
+                np.testing.assert_array_equal(a.detections[task].boxes, b.detections[task].boxes)
+                np.testing.assert_array_equal(a.detections[task].scores, b.detections[task].scores)
+    assert counters["stats"]["unique_graphs"] == 1 and not counters["graph_break"], dict(counters["graph_break"])

@@ -223,7 +223,7 @@ class UNet3D(Backbone):
     def forward(self, x) -> Features:
         x = getattr(x, "voxels", x)  # a Batch, or the voxel SparseTensor itself
         inputs = x
-        if self._ops is not ops and isinstance(x, ops.SparseTensor):  # built on spconv: hand it spconv's tensor
+        if self._ops_name != ops.__name__ and isinstance(x, ops.SparseTensor):  # built on spconv: hand it spconv's tensor
             x = self._ops.SparseConvTensor(x.features, x.indices.int(), list(x.spatial_shape), x.batch_size)
         if self.input_norm is not None:
             x = x.replace_feature(self.input_norm(x.features))

@@ -100,11 +100,14 @@ class Predictor:
     (``backbone.in_channels``; None or absent: not checked beyond x, y, z), and what
     :mod:`mtlfw.inference.export` rebuilds the network from; ``device``: where the network runs
     (inputs are moved there); ``precision``: ``fp32``, ``bf16`` (autocast; outputs stay fp32) or
-    ``auto`` (bf16 on a CPU with bf16 units, as training's default, else fp32).
+    ``auto`` (bf16 on a CPU with bf16 units, as training's default, else fp32); ``compile``: a
+    ``torch.compile`` backend (``"inductor"``, ...) to run the network through
+    (:func:`mtlfw.ops.compile_module`: one graph, sparse convolutions included; the first scan
+    waits for the compilation), or None (eager, the default).
     """
 
     def __init__(self, model, data_spec: Mapping[str, Any], model_config: Mapping[str, Any] | None = None,
-                 device: str | torch.device = "cpu", precision: str = "auto") -> None:
+                 device: str | torch.device = "cpu", precision: str = "auto", compile: str | None = None) -> None:
         from mtlfw.registry import config_dict
 
         missing = [k for k in ("voxel_size", "point_cloud_range") if data_spec.get(k) is None]
@@ -117,6 +120,12 @@ class Predictor:
         self.model_config = dict(model_config) if model_config is not None else None
         self.precision = _precision(precision, self.device)
         self.model = model.eval().to(self.device)
+        if compile is not None:
+            from mtlfw.ops import compile_module
+
+            self._network = compile_module(self.model, backend=compile)
+        else:
+            self._network = self.model
         self.data_spec = dict(data_spec)
         self.point_cloud_range = tuple(float(v) for v in data_spec["point_cloud_range"])
         self.voxelizer = Voxelizer(data_spec["voxel_size"], self.point_cloud_range, None,
@@ -132,7 +141,8 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", precision: str = "auto",
-                        trust: bool = False, plugins: Sequence[str] = ()) -> Predictor:
+                        trust: bool = False, plugins: Sequence[str] = (), compile: str | None = None
+                        ) -> Predictor:
         """The network of an mtlfw checkpoint (read as data, never code: ``trust`` as
         ``trust_checkpoint=true``), with the built-in heads and ``plugins`` (modules that register
         a plugin's heads or backbone; entry-point plugins load by themselves) registered."""
@@ -155,7 +165,7 @@ class Predictor:
             model.load_state_dict(state)
         except RuntimeError as e:
             raise ValueError(f"{path}: its weights do not fit the model its hyper_parameters describe: {e}") from None
-        return cls(model, dict(hp.get("data_spec") or {}), model_cfg, device, precision)
+        return cls(model, dict(hp.get("data_spec") or {}), model_cfg, device, precision, compile)
 
     # ------------------------------------------------------------------ inputs
 
@@ -227,7 +237,8 @@ class Predictor:
 
         batch = self.batch(points)
         with autocast(self.precision, self.device):
-            return batch, self.model.predict(batch)
+            outputs = self._network(batch)
+            return batch, {t: self.model.heads[t].decode(o, batch) for t, o in outputs.items()}
 
     def __call__(self, scans: Any) -> Prediction | list[Prediction]:
         """Predict one scan (an (N, 3+F) array or tensor, or a :class:`Frame`) or a list of them

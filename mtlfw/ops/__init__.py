@@ -11,6 +11,7 @@ Weights use spconv 2.x's layout, so ``model.load_state_dict(spconv_model.state_d
 works as is; see :func:`load_spconv_state_dict` for checkpoints saved in other layouts.
 """
 
+from mtlfw.ops.compiling import compile_module
 from mtlfw.ops.conv import (
     SparseBatchNorm,
     SparseConv3d,
@@ -49,6 +50,7 @@ __all__ = [
     "Voxels",
     "build_conv_map",
     "build_subm_map",
+    "compile_module",
     "gather_gemm",
     "height_compression",
     "kernels_used",

@@ -243,6 +243,12 @@ def gather_gemm(x: Tensor, weight2d: Tensor, kmap: KernelMap, transpose: bool = 
     return _GatherGemm.apply(x, weight2d, kmap, transpose)
 
 
+def tracing_graph() -> bool:
+    """True while ``torch.compile`` or ``torch.export`` traces the code: values derived from
+    parameters are then computed in the graph, not kept in a module's cache."""
+    return bool(torch.compiler.is_compiling() or torch.compiler.is_exporting())
+
+
 def version_key(tensors) -> tuple:
     """Identity and version counter of each tensor (None skipped): changes when any of them is
     replaced or modified in place, so a value derived from them can be cached under it."""
@@ -366,21 +372,27 @@ class _SparseConvBase(SparseModule):
 
     def _folded(self, bn: nn.BatchNorm1d | None, dtype: torch.dtype):
         """The weight with ``bn`` folded in, its shift, and (for bf16) the AMX-packed weight;
-        kept until a parameter or a running statistic changes (tensor version counters)."""
+        kept until a parameter or a running statistic changes (tensor version counters). Under
+        ``torch.compile`` / ``torch.export`` computed in the graph, never cached."""
         dt = torch.float64 if dtype == torch.float64 else torch.float32
-        tensors = [self.weight, self.bias] + ([bn.weight, bn.bias, bn.running_mean, bn.running_var] if bn is not None else [])
-        key = (dt, dtype == torch.bfloat16, id(bn), *version_key(tensors))
-        cache = getattr(self, "_fold_cache", None)
-        if cache is None or cache[0] != key:
-            w2, shift = _fold(self.weight2d(), self.bias, bn, dt)
-            # weight2d() is a transposed view of the parameter and the product keeps its strides:
-            # stored contiguous, the kernels do not copy it on every call
-            w2 = w2.contiguous()
-            packed = None
-            if dtype == torch.bfloat16 and native.usable_bf16(w2):
-                packed = native.pack_weight_bf16(w2.view(self.num_offsets, self.in_channels, self.out_channels))
-            cache = self._fold_cache = (key, w2, shift, packed)
-        return cache[1], cache[2], cache[3]
+        key = None
+        if not tracing_graph():
+            tensors = [self.weight, self.bias] + ([bn.weight, bn.bias, bn.running_mean, bn.running_var]
+                                                  if bn is not None else [])
+            key = (dt, dtype == torch.bfloat16, id(bn), *version_key(tensors))
+            cache = getattr(self, "_fold_cache", None)
+            if cache is not None and cache[0] == key:
+                return cache[1], cache[2], cache[3]
+        w2, shift = _fold(self.weight2d(), self.bias, bn, dt)
+        # weight2d() is a transposed view of the parameter and the product keeps its strides:
+        # stored contiguous, the kernels do not copy it on every call
+        w2 = w2.contiguous()
+        packed = None
+        if dtype == torch.bfloat16 and native.usable_bf16(w2):
+            packed = native.pack_weight_bf16(w2.view(self.num_offsets, self.in_channels, self.out_channels))
+        if key is not None:
+            self._fold_cache = (key, w2, shift, packed)
+        return w2, shift, packed
 
     def _map(self, x: SparseTensor) -> tuple[KernelMap, bool]:
         """The kernel map this layer applies to ``x`` (built or taken from ``x.indice_dict``) and

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mtlfw.ops.conv import autocast_dtype, version_key
+from mtlfw.ops.conv import autocast_dtype, tracing_graph, version_key
 from mtlfw.ops.sparse_tensor import SparseTensor
 
 
@@ -81,6 +81,20 @@ def pillar_scatter(features: Tensor, coords: Tensor, batch_size: int, bev_shape:
     return canvas.view(batch_size, h, w, -1).permute(0, 3, 1, 2).contiguous()
 
 
+def fuse_conv_bn(w: Tensor, b: Tensor | None, bn: nn.BatchNorm2d, transpose: bool = False) -> tuple[Tensor, Tensor]:
+    """The weight and bias of ``bn(conv(x))`` for an eval-mode ``bn``: the arithmetic of
+    :func:`torch.nn.utils.fusion.fuse_conv_bn_weights` (the same numbers), as plain tensors
+    rather than new ``nn.Parameter`` objects, which ``torch.compile`` cannot build in a graph."""
+    mean, var = bn.running_mean, bn.running_var
+    if b is None:
+        b = torch.zeros_like(mean)
+    gamma = torch.ones_like(mean) if bn.weight is None else bn.weight.detach()
+    beta = torch.zeros_like(mean) if bn.bias is None else bn.bias.detach()
+    rsqrt = torch.rsqrt(var + bn.eps)
+    shape = [1, -1] + [1] * (w.dim() - 2) if transpose else [-1, 1] + [1] * (w.dim() - 2)
+    return (w * (gamma * rsqrt).reshape(shape)).to(w.dtype), ((b - mean) * rsqrt * gamma + beta).to(b.dtype)
+
+
 class FoldingSequential(nn.Sequential):
     """``nn.Sequential`` whose inference folds each eval-mode BatchNorm2d into the Conv2d or
     ConvTranspose2d before it (and applies the ReLU after it in place), so a conv + BN + ReLU is
@@ -119,20 +133,21 @@ class FoldingSequential(nn.Sequential):
 
     def _folded(self, i: int, conv: nn.Module, bn: nn.BatchNorm2d, x: Tensor) -> tuple[Tensor, Tensor]:
         dt = autocast_dtype(x.device) or x.dtype
-        tensors = [conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var]
-        key = (dt, x.device, *version_key(tensors))
-        cache = self.__dict__.setdefault("_fold_cache", {})
-        hit = cache.get(i)
-        if hit is None or hit[0] != key:
-            w, b = torch.nn.utils.fusion.fuse_conv_bn_weights(
-                conv.weight.detach(), None if conv.bias is None else conv.bias.detach(), bn.running_mean, bn.running_var,
-                bn.eps, None if bn.weight is None else bn.weight.detach(), None if bn.bias is None else bn.bias.detach(),
-                transpose=type(conv) is nn.ConvTranspose2d)
-            w, b = w.detach().to(device=x.device, dtype=dt), b.detach().to(device=x.device, dtype=dt)
-            if x.device.type == "cpu":
-                w = w.contiguous(memory_format=torch.channels_last)
-            hit = cache[i] = (key, w, b)
-        return hit[1], hit[2]
+        trace = tracing_graph()  # under torch.compile / torch.export: computed in the graph, not cached
+        if not trace:
+            tensors = [conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var]
+            key = (dt, x.device, *version_key(tensors))
+            hit = self.__dict__.setdefault("_fold_cache", {}).get(i)
+            if hit is not None and hit[0] == key:
+                return hit[1], hit[2]
+        w, b = fuse_conv_bn(conv.weight.detach(), None if conv.bias is None else conv.bias.detach(), bn,
+                            transpose=type(conv) is nn.ConvTranspose2d)
+        w, b = w.to(device=x.device, dtype=dt), b.to(device=x.device, dtype=dt)
+        if x.device.type == "cpu":
+            w = w.contiguous(memory_format=torch.channels_last)
+        if not trace:
+            self._fold_cache[i] = (key, w, b)
+        return w, b
 
 
 __all__ = ["FoldingSequential", "height_compression", "pillar_scatter", "sample_bev", "to_dense"]
@@ -160,7 +175,8 @@ def sample_bev(bev: Tensor, indices: Tensor, stride: float) -> Tensor:
     n = indices.shape[0]
     if n == 0:
         return bev.new_zeros(0, c)
-    if not tracing():
+    traced = tracing() or tracing_graph()  # exporters and torch.compile: standard ops, no host sync
+    if not traced:
         lo, hi = torch.stack(torch.aminmax(indices[:, 0])).tolist()  # one device sync
         if lo < 0 or hi >= b:
             raise ValueError(f"sample_bev: site batch indices span [{lo}, {hi}], the map holds {b} frames")
@@ -176,7 +192,7 @@ def sample_bev(bev: Tensor, indices: Tensor, stride: float) -> Tensor:
     cols = torch.stack([base, base + 1, base + w, base + w + 1], dim=1).reshape(-1)
     vals = torch.stack([(1 - fv) * (1 - fu), (1 - fv) * fu, fv * (1 - fu), fv * fu], dim=1).reshape(-1)
     flat = bev.permute(0, 2, 3, 1).reshape(b * h * w, c).to(dtype)
-    if tracing():  # for exporters: the four corners gathered and weighted (standard ops, no sparse tensor)
+    if traced:  # the four corners gathered and weighted (standard ops, no sparse tensor)
         corners = flat[cols].view(n, 4, c) * vals.view(n, 4, 1)
         return corners.sum(dim=1).to(bev.dtype)
     rows = torch.arange(0, 4 * n + 1, 4, device=indices.device)

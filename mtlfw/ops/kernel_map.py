@@ -95,8 +95,6 @@ class KernelMap:
                 p = native.plan(self.table_t, self.out_indices.shape[0])
             elif self._table is None:
                 p = native.plan_from_transposed(self._table_t, self.out_indices.shape[0])
-                if p is None:  # inputs out of key order: through the table
-                    p = native.plan(self.table, self.in_indices.shape[0])
             else:
                 p = native.plan(self._table, self.in_indices.shape[0])
             self._plans[transposed] = p

@@ -2,10 +2,16 @@
 signatures of the C functions Python calls (``mtlfw_native.h`` declares the same ones).
 
 The library is compiled from the kernel files (plain C with OpenMP, or pthreads where the
-compiler has no OpenMP; no Python or torch headers, so it builds in a few seconds) into a cache
-folder (``$MTLFW_CACHE_DIR/native`` or ``~/.cache/mtlfw/native``), keyed by the sources, flags
-and CPU, and loaded through ctypes, which releases the GIL. When no compiler is found, the build
-fails, or ``MTLFW_NATIVE=0`` is set, :func:`get_lib` returns None and the PyTorch path runs.
+compiler has no OpenMP; no Python or torch headers, so it builds in seconds) with
+``-march=native`` into a cache folder (``$MTLFW_CACHE_DIR/native`` or ``~/.cache/mtlfw/native``),
+keyed by the sources, flags and CPU, and loaded through ctypes, which releases the GIL; each
+function is then registered as a PyTorch custom operator (:mod:`.library`). The build runs on
+first use and says so (a warning line with the compiler and the folder, another with the time
+it took), or ahead of use with ``python -m mtlfw.native`` (an image's build step, a cluster's
+shared cache). It is built where it runs, not at ``pip install``: a library tuned for the CPU
+of the machine that built a wheel is wrong for the next CPU, and the cache key holds the CPU.
+When no compiler is found, the build fails, or ``MTLFW_NATIVE=0`` is set, :func:`get_lib`
+returns None, one warning line says why, and the PyTorch path runs (the same numbers).
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+import time
 from pathlib import Path
 
 import torch
@@ -108,6 +115,9 @@ def _build() -> ctypes.CDLL:
     out = _cache_dir() / f"mtlfw_native_{tag}.so"
     if not out.exists():
         out.parent.mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        log.warning("mtlfw: compiling the native CPU kernels with %s for this CPU (once per machine and version, "
+                    "about 10-30 s; `python -m mtlfw.native` does it ahead) into %s", cc, out.parent)
         with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
             tmp_so = Path(tmp) / out.name
             for extra in (_OPENMP, []):
@@ -121,6 +131,7 @@ def _build() -> ctypes.CDLL:
             if res.returncode != 0:
                 raise RuntimeError(f"{cc} failed: {res.stderr.strip()[:2000]}")
             os.replace(tmp_so, out)  # atomic: concurrent builders agree
+        log.warning("mtlfw: native CPU kernels built in %.0f s: %s", time.perf_counter() - start, out)
     lib = ctypes.CDLL(str(out))
     for name, (args, res) in SIGNATURES.items():
         fn = getattr(lib, name)
@@ -129,6 +140,12 @@ def _build() -> ctypes.CDLL:
         log.warning("mtlfw native kernels built with MTLFW_AMX_EMULATE=1: the AMX bf16 kernels run on a software "
                     "model of the tile instructions (for testing them on a CPU without AMX; orders of magnitude slower)")
     return lib
+
+
+def library_path() -> Path | None:
+    """The built library's file, or None without one."""
+    lib = get_lib()
+    return None if lib is None else Path(lib._name)
 
 
 def get_lib() -> ctypes.CDLL | None:
