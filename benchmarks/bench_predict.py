@@ -14,8 +14,11 @@ cycling over the held-out frames:
 - ``forward``: the network's forward alone (its kernel maps included) on the same scan's batch,
   voxelized beforehand;
 - ``predictor / forward``: what everything around the network costs;
-- with ``--onnx``: the network exported by ``python -m mtlfw.export`` run by onnxruntime (CPU) on
-  the same voxels, against ``forward`` (fp32).
+- with ``--onnx``: the network exported by ``python -m mtlfw.export`` run by onnxruntime (CPU), and
+  by OpenVINO's runtime (CPU, fp32) where installed, on the same voxels, against ``forward`` (fp32);
+- with ``--compile BACKEND``: the network's forward through ``torch.compile``
+  (``mtlfw.ops.compile_module``, one graph, compiled during the warm-up) on the same batches,
+  against ``forward`` (fp32); written to predict_compiled.json / .md instead.
 
 Median and p95 of interleaved repetitions (fp32, bf16, fp32, ...; after a warm-up), so machine
 noise hits both alike. Writes benchmarks/results/predict.json and predict.md.
@@ -72,7 +75,7 @@ def build(overrides: list[str], cache_dir: str, ckpt: Path | None, frames: int):
 
 
 def bench(name: str, overrides: list[str], reps: int, cache_dir: str, ckpt: Path | None, frames: int,
-          onnx_dir: Path | None = None) -> dict:
+          onnx_dir: Path | None = None, compile_backend: str | None = None) -> dict:
     from mtlfw.apps.common import autocast
 
     predictor, scans = build(overrides, cache_dir, ckpt, frames)
@@ -116,6 +119,35 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str, ckpt: Path
             return time.perf_counter() - t
 
         fns[("onnxruntime", "fp32")] = onnxruntime
+        try:  # and on OpenVINO's runtime, where installed (the openvino extra)
+            from mtlfw.inference.export import openvino_session
+
+            ov_run = openvino_session(path)
+        except ImportError:
+            ov_run = None
+        if ov_run is not None:
+            def openvino(i: int) -> float:
+                t = time.perf_counter()
+                ov_run(**feeds[i % len(feeds)])
+                return time.perf_counter() - t
+
+            fns[("openvino", "fp32")] = openvino
+    compile_s = None
+    if compile_backend is not None:  # the same network through torch.compile, on the same batches
+        from mtlfw.ops import compile_module
+
+        compiled = compile_module(model, backend=compile_backend)
+
+        def compiled_forward(i: int) -> float:
+            b = batches[i % len(batches)]
+            b.voxels.indice_dict.clear()
+            t = time.perf_counter()
+            with torch.no_grad():
+                compiled(b)
+            return time.perf_counter() - t
+
+        compile_s = compiled_forward(0)  # the compilation
+        fns = {("forward", "fp32"): fns[("forward", "fp32")], ("compiled", "fp32"): compiled_forward}
     for fn in fns.values():
         fn(0)  # warm-up: native build, allocator, kernel-map buffers
     ts: dict[tuple[str, str], list[float]] = {k: [] for k in fns}
@@ -128,6 +160,8 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str, ckpt: Path
            "points": int(np.mean([len(s) for s in scans])), "points_in_range": int(res.in_range.sum()),
            "voxels": int(np.mean([b.voxels.features.shape[0] for b in batches])),
            "boxes": {t: len(d) for t, d in res.detections.items()}, "reps": reps, **host_info()}
+    if compile_s is not None:
+        out.update(compile_backend=compile_backend, compile_first_call_s=compile_s)
     for (what, prec), xs in ts.items():
         out[f"{what}_{prec}_median_ms"] = 1e3 * statistics.median(xs)
         out[f"{what}_{prec}_p95_ms"] = 1e3 * p95(xs)
@@ -135,13 +169,30 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str, ckpt: Path
 
 
 def onnx_table(rows: list[dict]) -> str:
-    lines = ["| model | forward alone, ours (fp32) | onnxruntime (fp32), same voxels | ours / onnxruntime |",
-             "|---|---|---|---|"]
+    lines = [("| model | forward alone, ours (fp32) | onnxruntime (fp32), same voxels | ours / onnxruntime | OpenVINO (fp32), "
+              "same voxels | ours / OpenVINO |"), "|---|---|---|---|---|---|"]
     for r in rows:
         if "onnxruntime_fp32_median_ms" in r:
             a, b = r["forward_fp32_median_ms"], r["onnxruntime_fp32_median_ms"]
-            lines.append(f"| {r['model']} | {a:.0f} ms (p95 {r['forward_fp32_p95_ms']:.0f}) | {b:.0f} ms "
-                         f"(p95 {r['onnxruntime_fp32_p95_ms']:.0f}) | {a / b:.2f}x |")
+            line = (f"| {r['model']} | {a:.0f} ms (p95 {r['forward_fp32_p95_ms']:.0f}) | {b:.0f} ms "
+                    f"(p95 {r['onnxruntime_fp32_p95_ms']:.0f}) | {a / b:.2f}x |")
+            if "openvino_fp32_median_ms" in r:
+                c = r["openvino_fp32_median_ms"]
+                line += f" {c:.0f} ms (p95 {r['openvino_fp32_p95_ms']:.0f}) | {a / c:.2f}x |"
+            else:
+                line += " - | - |"
+            lines.append(line)
+    return "\n".join(lines)
+
+
+def compiled_table(rows: list[dict]) -> str:
+    lines = [("| model | voxels | forward alone, eager (fp32) | torch.compile (fp32) | eager / compiled | first call "
+              "(compiling) |"), "|---|---|---|---|---|---|"]
+    for r in rows:
+        a, b = r["forward_fp32_median_ms"], r["compiled_fp32_median_ms"]
+        lines.append(f"| {r['model']} | {r['voxels']:,} | {a:.0f} ms (p95 {r['forward_fp32_p95_ms']:.0f}) | {b:.0f} ms "
+                     f"(p95 {r['compiled_fp32_p95_ms']:.0f}, {r['compile_backend']}) | {a / b:.2f}x | "
+                     f"{r['compile_first_call_s']:.0f} s |")
     return "\n".join(lines)
 
 
@@ -168,6 +219,8 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     ap.add_argument("--models", nargs="*", default=None, help="only the models whose name contains one of these")
     ap.add_argument("--onnx", action="store_true", help="also the network exported to ONNX, on onnxruntime")
+    ap.add_argument("--compile", default=None, metavar="BACKEND",
+                    help="only the forward, eager against torch.compile(backend=BACKEND): predict_compiled.*")
     args = ap.parse_args(argv)
 
     models = {k: v for k, v in MODELS.items() if not args.models or any(m in k for m in args.models)}
@@ -175,11 +228,19 @@ def main(argv=None):
         rows = []
         for name, ov in models.items():
             rows.append(bench(name, ov, args.reps, args.cache_dir or tmp, args.ckpt if name == DEFAULT else None,
-                              args.frames, Path(tmp) if args.onnx else None))
+                              args.frames, Path(tmp) if args.onnx else None, args.compile))
             print(f"done: {name}", flush=True)
     meta = {"torch": torch.__version__, "machine": platform.machine(), **host_info(), "reps": args.reps,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.compile:
+        (args.out / "predict_compiled.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+        md = compiled_table(rows)
+        (args.out / "predict_compiled.md").write_text(
+            "# The network's forward, eager against torch.compile (mtlfw.ops.compile_module: one graph)\n\n"
+            f"{json.dumps(meta)}\n\n{md}\n")
+        print(md)
+        return
     (args.out / "predict.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     md = table(rows)
     if args.onnx:

@@ -346,6 +346,42 @@ def test_the_traced_paths_of_the_dense_ops_give_the_same_numbers():
     torch.testing.assert_close(traced(bev, idx), ops.sample_bev(bev, idx, 8.0), atol=1e-6, rtol=1e-6)
 
 
+def test_the_bev_map_exports_whole_to_onnx_and_runs_alike_on_both_runtimes(tmp_path):
+    """``height_compression`` (several height slices) as its own ONNX graph: onnxruntime and
+    OpenVINO give the eager map exactly, on sites of another count than the trace's (an in-place
+    write through a permuted view, the eager path, is lost by the TorchScript exporter)."""
+    import warnings
+
+    import onnxruntime as ort
+
+    from mtlfw import ops
+    from mtlfw.ops import grid_ops
+
+    class BEV(torch.nn.Module):
+        def forward(self, features, indices):
+            return ops.height_compression(grid_ops.SparseConvTensor(features, indices, (4, 16, 16), 1))
+
+    def sites(n, seed):
+        g = torch.Generator().manual_seed(seed)
+        zyx = torch.unique(torch.stack([torch.randint(0, s, (n,), generator=g) for s in (4, 16, 16)], 1), dim=0)
+        idx = torch.cat([torch.zeros(zyx.shape[0], 1, dtype=torch.long), zyx], 1)
+        return torch.randn(idx.shape[0], 3, generator=g), idx
+
+    path = tmp_path / "bev.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(BEV(), sites(300, 0), str(path), input_names=["features", "indices"],
+                          dynamic_axes={"features": {0: "n"}, "indices": {0: "n"}}, opset_version=18, dynamo=False)
+    features, indices = sites(200, 1)
+    want = BEV()(features, indices).numpy()
+    feed = {"features": features.numpy(), "indices": indices.numpy()}
+    np.testing.assert_array_equal(ort.InferenceSession(str(path)).run(None, feed)[0], want)
+    pytest.importorskip("openvino")
+    from mtlfw.inference.export import openvino_session
+
+    np.testing.assert_array_equal(openvino_session(path)(**feed)[0], want)
+
+
 def test_onnx_export_runs_on_onnxruntime_as_pytorch(all_tasks, tmp_path):
     """The whole network (UNet3D, five point heads, the centre head) as one ONNX graph, kernel
     maps inside: onnxruntime on two raw scans of other sizes than the trace's gives every head
@@ -364,6 +400,12 @@ def test_onnx_export_runs_on_onnxruntime_as_pytorch(all_tasks, tmp_path):
     assert names == ["fg", "ip", "da", "gc", "gh", "od/heatmap", "od/reg", "od/shared"]
     diffs = check_onnx(predictor, tmp_path / "all.onnx", scans)
     assert set(diffs) == set(names) and max(diffs.values()) < 1e-5, diffs
+    # the same file on a second runtime, OpenVINO's (it reads no graph that onnxruntime merely tolerates)
+    pytest.importorskip("openvino")
+    from mtlfw.inference.export import check_openvino
+
+    diffs = check_openvino(predictor, tmp_path / "all.onnx", scans)
+    assert set(diffs) == set(names) and max(diffs.values()) < 1e-4, diffs
     meta = json.loads({p.key: p.value for p in onnx.load(str(tmp_path / "all.onnx")).metadata_props}["mtlfw"])
     assert meta["voxel_size"] == [0.2, 0.2, 0.2] and meta["classes"] == {"od": ["VEHICLE", "PEDESTRIAN"]}
     assert meta["spatial_shape"] == list(predictor.voxelizer.spatial_shape) and meta["outputs"] == names

@@ -244,6 +244,27 @@ def test_a_difference_is_within_noise_until_it_exceeds_the_seed_spreads():
     assert verdict(None, res("ap", 0.8, 0.0), "t", ap) == "-"
 
 
+def test_the_density_claim_ranks_tasks_by_the_share_of_their_score_they_keep():
+    from mtlfw.heads.base import Headline
+    from mtlfw.studies.density import Density, retained
+
+    assert retained(0.8, 0.6, True) == pytest.approx(0.75) and retained(10.0, 20.0, False) == pytest.approx(0.5)
+    assert retained(0.0, 0.5, True) is None and retained(None, 0.5, True) is None
+    cols = {"fg": Headline("ap"), "da": Headline("ap"), "gc": Headline("ap"), "gh": Headline("rmse", higher=False)}
+
+    def res(fg, da, gc, gh):
+        return {t: {c.key: {"mean": v, "std": 0.0, "n": 2}} for (t, c), v in zip(cols.items(), (fg, da, gc, gh))}
+
+    full = res(0.99, 0.97, 1.0, 12.0)
+    axes = {"beams": ("beams kept", [64, 8], [full, res(0.64, 0.88, 0.998, 31.0)]),  # DA 0.91, GC 1.0 lead
+            "drop": ("points dropped (%)", [0.0, 90.0], [full, res(0.95, 0.5, 0.99, 13.0)])}  # DA keeps 0.52
+    rows, shares = Density.claims(None, axes, cols)
+    assert shares["beams"]["gh"] == pytest.approx(12 / 31) and shares["drop"]["da"] == pytest.approx(0.5 / 0.97)
+    assert [r[2] for r in rows] == ["agrees", "partly"]
+    assert rows[0][0] == "DA/GC the most robust at beams kept = 8" and rows[0][1].startswith("share of the full-density "
+                                                                                          "score kept: GC 1.00, DA 0.91")
+
+
 def test_balanced_weights_ranks_and_seed_aggregation_by_hand():
     from mtlfw.studies.loss_weights import balanced_weights, ranks
     from mtlfw.studies.training import aggregate, fmt_stat

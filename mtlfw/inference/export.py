@@ -193,6 +193,34 @@ def check_onnx(predictor, path: str | Path, scans) -> dict[str, float]:
         None, {"features": f.cpu().numpy(), "indices": i.cpu().numpy()})])
 
 
+def openvino_session(path: str | Path):
+    """The ONNX file at ``path`` compiled by OpenVINO's runtime for the CPU in fp32 (its default
+    on a CPU with bf16 units would be bf16): a callable ``(features, indices) -> outputs`` as
+    numpy arrays in the file's output order. Needs ``pip install openvino``."""
+    try:
+        import openvino as ov
+    except ImportError:
+        raise ImportError("running the ONNX file on OpenVINO needs its runtime: pip install 'mtlfw[openvino]'") from None
+    compiled = ov.Core().compile_model(str(path), "CPU", {"INFERENCE_PRECISION_HINT": "f32"})
+    outputs = list(compiled.outputs)
+
+    def run(features: np.ndarray, indices: np.ndarray) -> list[np.ndarray]:
+        res = compiled({"features": features, "indices": indices})
+        return [np.asarray(res[o]) for o in outputs]
+
+    return run
+
+
+def check_openvino(predictor, path: str | Path, scans) -> dict[str, float]:
+    """As :func:`check_onnx`, with OpenVINO's runtime (CPU, fp32) running the file."""
+    import onnx
+
+    names = [o.name for o in onnx.load(str(path), load_external_data=False).graph.output]
+    run = openvino_session(path)
+    return _compare(predictor, names, scans, lambda f, i: [torch.from_numpy(o) for o in run(f.cpu().numpy(),
+                                                                                         i.cpu().numpy())])
+
+
 def _compare(predictor, names: list[str], scans, run) -> dict[str, float]:
     """The largest absolute difference per output between ``run(features, indices)`` and the
     predictor's network on each scan."""

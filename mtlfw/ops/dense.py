@@ -41,8 +41,12 @@ def height_compression(x: SparseTensor) -> Tensor:
     d, h, w = x.spatial_shape
     c = x.features.shape[1]
     idx = x.indices.long()
-    grid = x.features.new_zeros(b * h * w, c, d)
     pixel = (idx[:, 0] * h + idx[:, 2]) * w + idx[:, 3]
+    if tracing():  # exporters: one out-of-place scatter of rows (an in-place write through a permuted view
+        # does not survive every exporter), then the same (B, C*D, H, W) layout
+        rows = x.features.new_zeros(b * h * w * d, c).index_put((pixel * d + idx[:, 1],), x.features)
+        return rows.view(b, h, w, d, c).transpose(3, 4).reshape(b, h, w, c * d).permute(0, 3, 1, 2)
+    grid = x.features.new_zeros(b * h * w, c, d)
     # (D, B*H*W, C) view of the grid: each site writes its C features at (its z, its pixel)
     grid.permute(2, 0, 1).index_put_((idx[:, 1], pixel), x.features)
     return grid.view(b, h, w, c * d).permute(0, 3, 1, 2)

@@ -93,8 +93,12 @@ def _cpu_id() -> str:
 
 
 def compiler() -> str | None:
-    """The C compiler the kernels are built with: ``$CC``, else cc, gcc or clang on the PATH."""
-    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    """The C compiler the kernels are built with: ``$CC`` (None where it is not an executable),
+    else cc, gcc or clang on the PATH."""
+    cc = os.environ.get("CC")
+    if cc:
+        return shutil.which(cc)
+    return shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
 
 
 def _flags() -> list[str]:
@@ -107,7 +111,8 @@ def _flags() -> list[str]:
 def _build() -> ctypes.CDLL:
     cc = compiler()
     if cc is None:
-        raise RuntimeError("no C compiler found (set CC)")
+        want = f"$CC={os.environ['CC']!r} is not an executable" if os.environ.get("CC") else "none of cc, gcc, clang"
+        raise RuntimeError(f"no C compiler found ({want}; install one or set CC)")
     flags = _flags()
     src = b"".join(p.read_bytes() for p in _SRCS + _HEADERS)
     tag = hashlib.sha256(src + " ".join(flags + _OPENMP).encode() + platform.machine().encode()
