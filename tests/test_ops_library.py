@@ -124,3 +124,46 @@ def test_a_training_step_through_the_operators_gives_the_gradients_of_the_pytorc
     assert ran["fwd:torch"] > 0 and not ran["fwd:native_fp32"]
     for u, v in zip([a[0], a[1], *a[2]], [b[0], b[1], *b[2]]):
         assert (u - v).abs().max() <= 1e-5 * max(1.0, float(v.abs().max()))
+
+
+def test_a_training_step_compiles_as_one_graph_with_the_eager_gradients():
+    """The convolutions' autograd function reads tables and plans resolved before it, so a
+    training step (forward and backward through all three kinds of convolution and BatchNorm)
+    compiles as one graph, with the eager outputs and gradients exactly (aot_eager)."""
+    import torch._dynamo as dynamo
+    from torch._dynamo.utils import counters
+
+    import mtlfw.ops as sp
+
+    g = torch.Generator().manual_seed(3)
+    shape = (9, 20, 22)
+    idx = random_sites(900, shape, 1, g)
+    feats = torch.randn(idx.shape[0], 4, generator=g)
+
+    class Net(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.seq = sp.SparseSequential(
+                sp.SubMConv3d(4, 8, 3, indice_key="s1"), torch.nn.BatchNorm1d(8), torch.nn.ReLU(),
+                sp.SparseConv3d(8, 8, 3, 2, 1, indice_key="d1"), sp.SparseInverseConv3d(8, 4, 3, indice_key="d1"))
+
+        def forward(self, f, i):
+            return self.seq(sp.SparseConvTensor(f, i, shape, 1, validate=False)).features
+
+    net = Net()
+    compiled = sp.compile_module(net, backend="aot_eager")
+
+    def step(m):
+        net.zero_grad()
+        x = feats.clone().requires_grad_(True)
+        out = m(x, idx)
+        (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+        return [out.detach(), x.grad, *(p.grad.clone() for p in net.parameters())]
+
+    want = step(net)
+    dynamo.reset()
+    counters.clear()
+    got = step(compiled)
+    assert counters["stats"]["unique_graphs"] == 1 and not counters["graph_break"], dict(counters["graph_break"])
+    for a, b in zip(got, want, strict=True):
+        assert torch.equal(a, b)

@@ -149,14 +149,13 @@ def _forward(x: Tensor, table, w2: Tensor, shift: Tensor | None = None, relu: bo
     ``table``: the gather table, or a callable giving it (a kernel map's, which a strided map
     builds on first use: the plan kernels read only the plan). ``shift`` and ``relu`` are the
     epilogue of a folded BatchNorm (+ ReLU); ``packed``: w2 already packed for the bf16 kernels
-    (:func:`native.pack_weight_bf16`); ``plan``: a callable giving the table's
-    :func:`native.plan` (a kernel map's, kept across layers), called only when the plan kernels
-    run."""
+    (:func:`native.pack_weight_bf16`); ``plan``: the table's :func:`native.plan` (a kernel
+    map's, kept across layers), or a callable giving it, called only when the plan kernels run."""
     get = table if callable(table) else (lambda: table)
     w3 = w2.view(-1, x.shape[1], w2.shape[1])
     if _use_dp(x):
         _ran("fwd", "dpbf16")
-        p = plan() if plan is not None else None
+        p = plan() if callable(plan) else plan
         return native.dp_gather_gemm(x, None if p is not None else get(), w3, bias=shift, relu=relu, packed=packed,
                                      plan=p)
     if _use_amx(x, w3.shape[0]):
@@ -164,7 +163,7 @@ def _forward(x: Tensor, table, w2: Tensor, shift: Tensor | None = None, relu: bo
         return native.gather_gemm_bf16(x, get(), w3, bias=shift, relu=relu, packed=packed)
     _say_slow_bf16(x, w3.shape[0])
     if _use_native(x):
-        p = plan() if plan is not None else None
+        p = plan() if callable(plan) else plan
         t = None if p is not None else get()
         if x.dtype == torch.bfloat16:  # the AMX kernel's arithmetic on the fp32 kernel: bf16 values, fp32 sums
             _ran("fwd", "native_fp32_on_bf16")
@@ -192,55 +191,79 @@ def autocast_dtype(device: torch.device) -> torch.dtype | None:
     return None
 
 
+def _through(kmap: KernelMap, transposed: bool, x: Tensor, k: int) -> tuple[Tensor | None, Any]:
+    """(gather table, plan) of ``kmap`` (``transposed``: its inverse direction) as the kernel
+    that serves ``x`` reads it: the plan for the plan kernels (AVX512-BF16, native fp32), the
+    table for the others; the other one None. Built here, before the autograd function, so that
+    its forward and backward only read (``torch.compile`` traces them without side effects)."""
+    if _use_dp(x) or (not _use_amx(x, k) and _use_native(x)):
+        return None, kmap.plan(transposed)
+    return kmap.gather_table(transposed), None
+
+
 class _GatherGemm(torch.autograd.Function):
     @staticmethod
-    def forward(ctx: Any, x: Tensor, w2: Tensor, kmap: KernelMap, transpose: bool) -> Tensor:
-        # the products run in x's precision; w2 keeps its own (fp32 parameters, fp32 gradients)
+    def forward(ctx: Any, x: Tensor, w2: Tensor, fwd: tuple, bwd: tuple, wgrad: tuple, k: int) -> Tensor:  # type: ignore[override]
+        # the products run in x's precision; w2 keeps its own (fp32 parameters, fp32 gradients).
+        # fwd / bwd / wgrad: the (table, plan) of the forward, the input gradient (the map's other
+        # direction) and the weight gradient (the forward's, or None without that gradient)
         ctx.save_for_backward(x, w2)
-        ctx.kmap, ctx.transpose = kmap, transpose
+        ctx.bwd, ctx.wgrad, ctx.k = bwd, wgrad, k
         with torch.autocast(x.device.type, enabled=False):
-            return _forward(x, lambda: kmap.gather_table(transpose), w2, plan=lambda: kmap.plan(transpose))
+            return _forward(x, fwd[0], w2, plan=fwd[1])
 
     @staticmethod
     def backward(ctx: Any, g: Tensor):  # type: ignore[override]
         x, w2 = ctx.saved_tensors
-        kmap, transpose = ctx.kmap, ctx.transpose
+        k = ctx.k
         g = g.contiguous()
         gx = gw = None
-        k = kmap.num_offsets
         cin, cout = x.shape[1], g.shape[1]
         g = g.to(x.dtype)
         if ctx.needs_input_grad[0]:
             # dx[i] = sum_k g[table_t[i, k]] @ W_k^T
             w2t = w2.view(k, cin, cout).transpose(1, 2).reshape(k * cout, cin)
-            gx = _forward(g, lambda: kmap.gather_table(not transpose), w2t, plan=lambda: kmap.plan(not transpose))
+            gx = _forward(g, ctx.bwd[0], w2t, plan=ctx.bwd[1])
         if ctx.needs_input_grad[1]:
+            table, plan = ctx.wgrad
             if _use_dp(x):
                 _ran("wgrad", "dpbf16")
-                gw = native.dp_gather_wgrad(x, None, g, plan=kmap.plan(transpose)).view(k * cin, cout)
+                gw = native.dp_gather_wgrad(x, table if plan is None else None, g, plan=plan).view(k * cin, cout)
             elif _use_amx(x, k):
                 _ran("wgrad", "amx_bf16")
-                gw = native.gather_wgrad_bf16(x, kmap.gather_table(transpose), g).view(k * cin, cout)
+                gw = native.gather_wgrad_bf16(x, table, g).view(k * cin, cout)
             elif _use_native(x):  # bf16 x and g: exact products in fp32, as the AMX kernel
                 _ran("wgrad", "native_fp32_on_bf16" if x.dtype == torch.bfloat16 else "native_fp32")
-                gw = native.gather_wgrad(x.float(), None, g.float(), plan=kmap.plan(transpose)).view(k * cin, cout)
+                # (a table where the forward ran on the PyTorch path: the plan is built from it)
+                gw = native.gather_wgrad(x.float(), table if plan is None else None, g.float(), plan=plan
+                                         ).view(k * cin, cout)
             else:
                 _ran("wgrad", "torch")
-                gw = _weight_grad(x, kmap.gather_table(transpose), g)
+                gw = _weight_grad(x, table, g)
             gw = gw.to(w2.dtype)
-        return gx, gw, None, None
+        return gx, gw, None, None, None, None
 
 
 def gather_gemm(x: Tensor, weight2d: Tensor, kmap: KernelMap, transpose: bool = False) -> Tensor:
     """Apply a kernel map: x (N_in, C_in), weight2d (K*C_in, C_out) -> (N_out, C_out).
 
     With ``transpose=True`` the map is used backwards (outputs are the map's input sites),
-    which is the inverse convolution.
+    which is the inverse convolution. Without autograd recording (inference) the kernel runs
+    directly; with it, through the autograd function, its tables and plans resolved first.
     """
     n_in = kmap.out_indices.shape[0] if transpose else kmap.in_indices.shape[0]
     if x.shape[0] != n_in:
         raise ValueError(f"kernel map expects {n_in} input rows, got features of shape {tuple(x.shape)}")
-    return _GatherGemm.apply(x, weight2d, kmap, transpose)
+    k = kmap.num_offsets
+    fwd = _through(kmap, transpose, x, k)
+    if not (torch.is_grad_enabled() and (x.requires_grad or weight2d.requires_grad)):
+        with torch.autocast(x.device.type, enabled=False):
+            return _forward(x, fwd[0], weight2d, plan=fwd[1])
+    none = (None, None)
+    # the input gradient gathers the output gradient (C_out channels, x's dtype): its kernel is chosen on that
+    bwd = _through(kmap, not transpose, x.new_empty(0, weight2d.shape[1]), k) if x.requires_grad else none
+    wgrad = fwd if weight2d.requires_grad else none
+    return _GatherGemm.apply(x, weight2d, fwd, bwd, wgrad, k)
 
 
 def tracing_graph() -> bool:
