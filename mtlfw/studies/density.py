@@ -59,10 +59,10 @@ class Density(TrainingStudy):
         intro = (f"# Metrics against input density\n\nThe {len(self.tasks)}-task network evaluated on the {self.split} "
                  "split thinned: beams kept by ring (every k-th by elevation), and points dropped at random.\n")
         report, md = {"axes": {}}, [intro]
-        cols = {t: self.columns(t)[0] for t in self.tasks if self.columns(t)}
-        evaluated = {}
+        evaluated, cols = {}, {}
         for axis, (xlabel, values, data) in axes.items():
             results = [self.results(jobs, data(v)) for v in values]
+            cols = {t: self.columns(t)[0] for t in self.tasks if self.columns(t)}  # known once results are
             evaluated[axis] = (xlabel, [v * 100 if axis == "drop" else v for v in values], results)
             xs = [v * 100 if axis == "drop" else v for v in values]
             rows = [[f"{x:g}", *(fmt_stat((r or {}).get(t, {}).get(c.key), c.scale) for t, c in cols.items())]
