@@ -18,7 +18,7 @@ APPS = {
     "evaluate": ("mtlfw.apps.evaluate", "a checkpoint's metrics, as the paper reports them"),
     "predict": ("mtlfw.apps.predict", "a checkpoint's predictions per frame or scan file: arrays, records, pictures"),
     "export": ("mtlfw.apps.export", "a checkpoint's network as one graph (voxels -> head outputs): ONNX or torch.export"),
-    "study": ("mtlfw.apps.study", "the paper's experiments (stl_vs_mtl, task_count, loss_weights, density, efficiency)"),
+    "study": ("mtlfw.apps.study", "the paper's experiments (stl_vs_mtl, task_count, loss_weights, density, efficiency) and gradients"),
     "localize": ("mtlfw.apps.localize", "map-based localization with FG / DA removed"),
     "gt_database": ("mtlfw.apps.gt_database", "build the ground-truth sampling database of a data set"),
     "show": ("mtlfw.apps.show", "a frame's labels in BEV"),

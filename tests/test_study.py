@@ -45,7 +45,7 @@ def test_study_command_names_the_known_studies(tmp_path):
     from mtlfw.apps.study import run
 
     with initialize_config_module("mtlfw.conf", version_base="1.3"):
-        for overrides, message in ((["name=nonsense"], "unknown study 'nonsense'; known: density, efficiency, loss_weights, stl_vs_mtl, task_count"),
+        for overrides, message in ((["name=nonsense"], "unknown study 'nonsense'; known: density, efficiency, gradients, loss_weights, stl_vs_mtl, task_count"),
                                    (["name=efficiency", "efficiency.tasks=[od,xx]"], r"unknown task\(s\) \['xx'\]"),
                                    (["name=stl_vs_mtl", "tasks=[fg,xx]"], r"tasks \['xx'\] have no task config"),
                                    (["name=density", "data.test_frames=0"], "has no test split to report on"),
@@ -242,6 +242,35 @@ def test_a_difference_is_within_noise_until_it_exceeds_the_seed_spreads():
     assert verdict(res("rmse", 0.05, 0.001), res("rmse", 0.07, 0.001), "t", rmse) == "better"
     assert verdict(res("ap", 0.9, 0.0, 1), res("ap", 0.8, 0.0, 1), "t", ap) == "one seed"
     assert verdict(None, res("ap", 0.8, 0.0), "t", ap) == "-"
+
+
+def test_gradient_conflict_statistics_by_hand():
+    import torch
+
+    from mtlfw.studies.gradients import conflict_stats, cosine
+
+    t = torch.tensor
+    assert cosine([t([1.0, 0.0]), t([2.0])], [t([1.0, 0.0]), t([2.0])]) == pytest.approx(1.0)
+    s = conflict_stats({"a": [t([1.0, 0.0])], "b": [t([0.0, 2.0])], "c": [t([-1.0, 0.0])]})
+    assert s["pairs"] == pytest.approx({"a-b": 0.0, "a-c": -1.0, "b-c": 0.0})
+    # a against b + c = (-1, 2): cos = -1 / sqrt(5); b's rest a + c is zero: no direction (nan)
+    assert s["vs_rest"]["a"] == pytest.approx(-1 / 5**0.5) and s["vs_rest"]["b"] != s["vs_rest"]["b"]
+    assert s["norm_share"] == pytest.approx({"a": 0.5, "b": 1.0, "c": 0.5})  # of the sum (0, 2)
+
+
+@pytest.mark.slow
+def test_the_gradients_study_measures_the_joint_networks_task_gradients(pool):
+    root, args, _ = pool
+    _study(["name=gradients", *args, "gradients.batches=2", f"study_dir={root / 'gr'}"])
+    gr = _report(root / "gr")
+    assert gr["launched"] == []  # the FG+GH network is stl_vs_mtl's
+    a = gr["summary"]["all shared"]
+    assert a["batches"] == 2 and set(a["vs_rest"]) == {"fg", "gh"}
+    # two tasks: each one's "rest" is the other, so both cosines are the pair's
+    assert a["vs_rest"]["fg"] == pytest.approx(a["vs_rest"]["gh"]) == pytest.approx(a["pairs"]["fg-gh"])
+    assert -1 <= a["pairs"]["fg-gh"] <= 1 and 0 < a["norm_share"]["fg"] and 0 < a["norm_share"]["gh"]
+    stages = [s for s in gr["summary"] if s != "all shared"]
+    assert "conv1" in stages and "| FG |" in (root / "gr" / "report.md").read_text()
 
 
 def test_the_density_claim_ranks_tasks_by_the_share_of_their_score_they_keep():

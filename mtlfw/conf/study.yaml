@@ -1,5 +1,5 @@
 # python -m mtlfw.study NAME [preset=quick|paper] [data=...] [seeds=3] [overrides]
-#   NAME: efficiency, stl_vs_mtl, task_count, loss_weights, density
+#   NAME: efficiency, stl_vs_mtl, task_count, loss_weights, density, gradients
 defaults:
   - data: synthetic
   - _self_
@@ -35,6 +35,8 @@ task_count:
 loss_weights:
   grid: null  # {key: [values]}; null: the grid of hparams_search=loss_weights_grid
   warmup_batches: 4  # training batches the initial losses (for the balanced weights) are averaged over
+gradients:
+  batches: 8  # training batches per seed on which the task gradients are measured
 density:
   beams: [64, 32, 16, 8]  # rings kept, every k-th by elevation
   drop: [0.0, 0.3, 0.5, 0.7, 0.9]  # share of points dropped at random
