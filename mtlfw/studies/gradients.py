@@ -52,6 +52,18 @@ def conflict_stats(grads: Mapping[str, Sequence[Tensor]]) -> dict:
     return {"pairs": pair, "vs_rest": rest, "norm_share": share}
 
 
+def _cell(v: float | None, fmt: str = "+.3f") -> str:
+    """A table cell: "-" where the task does not reach these parameters (nan)."""
+    return "-" if v is None or math.isnan(v) else format(v, fmt)
+
+
+def _no_nan(v):
+    """``v`` with every nan replaced by None (JSON has no nan)."""
+    if isinstance(v, dict):
+        return {k: _no_nan(x) for k, x in v.items()}
+    return None if isinstance(v, float) and math.isnan(v) else v
+
+
 def _mean(xs: Sequence[float]) -> float:
     xs = [x for x in xs if not math.isnan(x)]
     return sum(xs) / len(xs) if xs else float("nan")
@@ -113,7 +125,8 @@ class Gradients(TrainingStudy):
         for s, stats in per_stage.items():
             summary[s] = {
                 "vs_rest": {t: _mean([b["vs_rest"].get(t, float("nan")) for b in stats]) for t in tasks},
-                "negative_share": {t: _mean([float(b["vs_rest"].get(t, 0.0) < 0) for b in stats]) for t in tasks},
+                "negative_share": {t: _mean([float(b["vs_rest"][t] < 0) for b in stats
+                                             if not math.isnan(b["vs_rest"].get(t, math.nan))]) for t in tasks},
                 "norm_share": {t: _mean([b["norm_share"].get(t, float("nan")) for b in stats]) for t in tasks},
                 "pairs": {p: _mean([b["pairs"][p] for b in stats]) for p in stats[0]["pairs"]} if stats else {},
                 "batches": len(stats)}
@@ -125,16 +138,16 @@ class Gradients(TrainingStudy):
             a = summary["all shared"]
             md.append("## All shared parameters\n\n" + markdown_table(
                 ["task", "cosine with the rest", "batches where negative", "norm share"],
-                [[t.upper(), f"{a['vs_rest'][t]:+.3f}", f"{100 * a['negative_share'][t]:.0f} %", f"{a['norm_share'][t]:.3f}"]
+                [[t.upper(), _cell(a['vs_rest'][t]), f"{100 * a['negative_share'][t]:.0f} %", _cell(a['norm_share'][t], ".3f")]
                  for t in tasks]) + "\n")
             md.append("## Pairwise cosines (all shared parameters)\n\n" + markdown_table(
                 ["", *(t.upper() for t in tasks)],
-                [[a_.upper(), *("" if a_ == b_ else f"{a['pairs'].get(f'{a_}-{b_}', a['pairs'].get(f'{b_}-{a_}')):+.3f}"
+                [[a_.upper(), *("" if a_ == b_ else _cell(a['pairs'].get(f'{a_}-{b_}', a['pairs'].get(f'{b_}-{a_}')))
                                 for b_ in tasks)] for a_ in tasks]) + "\n")
             md.append("## Cosine with the rest, per backbone stage\n\n" + markdown_table(
                 ["stage", *(t.upper() for t in tasks)],
-                [[s, *(f"{v['vs_rest'][t]:+.3f}" for t in tasks)] for s, v in summary.items() if s != "all shared"])
+                [[s, *(_cell(v['vs_rest'][t]) for t in tasks)] for s, v in summary.items() if s != "all shared"])
                 + "\n")
-        report = {"summary": summary}
+        report = {"summary": _no_nan(summary)}
         self.write_training_report(report, "\n".join(md), networks)
         return report
