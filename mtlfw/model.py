@@ -100,5 +100,8 @@ class MultiTaskModel(nn.Module):
         return {t: self.heads[t].total_loss(p) for t, p in self.loss_parts(outputs, batch).items()}
 
     def predict(self, batch: Batch) -> dict[str, Any]:
-        outputs = self(batch)
+        return self.decode(self(batch), batch)
+
+    def decode(self, outputs: Mapping[str, Any], batch: Batch) -> dict[str, Any]:
+        """Every head's decoded predictions from its raw ``outputs`` (what :meth:`forward` gave)."""
         return {t: self.heads[t].decode(o, batch) for t, o in outputs.items()}

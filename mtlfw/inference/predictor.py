@@ -237,8 +237,7 @@ class Predictor:
 
         batch = self.batch(points)
         with autocast(self.precision, self.device):
-            outputs = self._network(batch)
-            return batch, {t: self.model.heads[t].decode(o, batch) for t, o in outputs.items()}
+            return batch, self.model.decode(self._network(batch), batch)
 
     def __call__(self, scans: Any) -> Prediction | list[Prediction]:
         """Predict one scan (an (N, 3+F) array or tensor, or a :class:`Frame`) or a list of them
