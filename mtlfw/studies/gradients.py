@@ -83,12 +83,12 @@ def measure(module, batches, stages: Mapping[str, Sequence[Tensor]]) -> dict[str
     a training step; no parameter changes)."""
     weights = module.balancer.weights()
     out: dict[str, list[dict]] = {s: [] for s in stages}
+    index = {id(p): i for i, p in enumerate(stages["all shared"])}
     module.train()
     for batch in batches:
         outputs = module.model(batch)
         losses = {t: weights.get(t, 1.0) * v for t, v in module.model.losses(outputs, batch).items()}
         grads = task_gradients(losses, stages["all shared"])
-        index = {id(p): i for i, p in enumerate(stages["all shared"])}
         for s, ps in stages.items():
             out[s].append(conflict_stats({t: [g[index[id(p)]] for p in ps] for t, g in grads.items()}))
     return out
