@@ -14,6 +14,7 @@ from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch import nn
 
+from mtlfw.balancers.gradient import aggregate, task_losses
 from mtlfw.checkpoint import CHECKPOINT_FORMAT, atomic_torch_save, check_format, read_checkpoint
 from mtlfw.data.batch import Batch
 from mtlfw.model import MultiTaskModel
@@ -128,10 +129,16 @@ class MultiTaskLitModule(L.LightningModule):
         err = self.model.backbone.training_error(self.device)  # every backbone is a Backbone (model.py)
         if err is not None:
             raise RuntimeError(err)
+        if self.trainer.world_size > 1:  # a balancer's state moves with the mean over ranks
+            self.balancer.reduce = self._mean_over_ranks
+
+    def _mean_over_ranks(self, x: torch.Tensor) -> torch.Tensor:
+        return self.trainer.strategy.reduce(x.to(self.device), reduce_op="mean")
 
     def on_train_epoch_start(self) -> None:
         self._epoch_t0 = time.perf_counter()
         self._voxels_seen = 0
+        self.balancer.new_epoch(self.current_epoch)
         # frame order and augmentation are a function of the epoch: a resumed run repeats them
         dm = getattr(self.trainer, "datamodule", None)
         if dm is not None and hasattr(dm, "set_epoch"):
@@ -161,15 +168,23 @@ class MultiTaskLitModule(L.LightningModule):
         # a step that may be skipped must leave no trace: the forward pass moves BatchNorm's
         # running statistics, so they are kept to be put back (a few thousand numbers)
         kept = [(b, b.clone()) for b in self.model.buffers()] if self.nonfinite_loss == "skip" else None
-        outputs = self.model(batch)
-        parts = self.model.loss_parts(outputs, batch)
-        losses = {t: self.model.heads[t].total_loss(p) for t, p in parts.items()}
-        total = self.balancer.combine(losses)
+        gradient = self.balancer.kind == "gradient"
+        if gradient:  # per-task gradients on the shared part, weighed by the balancer
+            parts, losses, ctx = task_losses(self.model, batch, self.balancer.level)
+            total = sum(losses.values()) if losses else torch.zeros((), device=self.device)
+        else:
+            outputs = self.model(batch)
+            parts = self.model.loss_parts(outputs, batch)
+            losses = {t: self.model.heads[t].total_loss(p) for t, p in parts.items()}
+            total = self.balancer.combine(losses)
         if self._nonfinite(total, parts, losses):
             with torch.no_grad():
                 for b, v in kept or ():
                     b.copy_(v)
             return None  # skipped: no backward, no optimizer step
+        if gradient:
+            objective = aggregate(self.model, self.balancer, losses, ctx)  # its gradient is the update
+            total = self.balancer.combine(losses)  # the losses as their gradients were weighed (logged)
         bs = batch.batch_size
         for t, v in losses.items():
             self.log(f"train/loss_{t}", v.detach(), batch_size=bs)
@@ -182,7 +197,7 @@ class MultiTaskLitModule(L.LightningModule):
             for t, s in self.balancer.log_variances().items():
                 self.log(f"train/log_var_{t}", s, batch_size=bs)
         self.log("train/loss", total.detach(), prog_bar=True, batch_size=bs)
-        return total
+        return objective if gradient else total
 
     def _nonfinite(self, total: torch.Tensor, parts: dict, losses: dict) -> bool:
         """Whether this step's objective is NaN or infinite (on any rank); then stop, naming the

@@ -86,7 +86,10 @@ class MultiTaskModel(nn.Module):
         return list(dict.fromkeys(n for h in self.heads.values() for n in h.label_names()))
 
     def forward(self, batch: Batch) -> dict[str, Any]:
-        feats: Features = self.backbone(batch)
+        return self.heads_forward(self.backbone(batch))
+
+    def heads_forward(self, feats: Features) -> dict[str, Any]:
+        """Every head's raw outputs from the backbone's features."""
         # under bf16 autocast the heads compute in bf16; what they hand on (to losses, metrics,
         # decoding) is fp32
         return {t: _to_fp32(h(feats)) for t, h in self.heads.items()}

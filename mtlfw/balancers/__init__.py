@@ -1,4 +1,14 @@
-"""Loss balancers: how per-task losses become one."""
+"""Loss balancers: how per-task losses become one update.
+
+Two kinds behind one contract (:class:`Balancer`):
+
+- loss-combining (``kind = "loss"``): :meth:`Balancer.combine` makes one loss of the per-task
+  ones and that loss is backpropagated (fixed, Kendall, balanced, DWA, FAMO);
+- gradient-aggregating (``kind = "gradient"``, :class:`mtlfw.balancers.gradient.GradientBalancer`):
+  the training step takes each task's gradient on the shared part of the network (the features
+  the backbone hands the heads, or the backbone's parameters) and the balancer weighs them from
+  their Gramian (PCGrad, CAGrad, IMTL-G, Nash-MTL, Aligned-MTL, UPGrad, MGDA, GradNorm).
+"""
 
 from __future__ import annotations
 
@@ -15,10 +25,36 @@ from mtlfw.registry import BALANCERS
 log = logging.getLogger("mtlfw.balancers")
 
 
+def _same(x: Tensor) -> Tensor:
+    return x
+
+
 class Balancer(nn.Module, metaclass=ABCMeta):
     """How per-task losses become one. A subclass must write (abstract) :meth:`combine` and
     :meth:`weights`; learnable weights are parameters of the module, so they reach the optimizer
-    and DDP. Optional: ``log_variances()`` (logged as ``train/log_var_<task>`` where present)."""
+    and DDP. Optional: ``log_variances()`` (logged as ``train/log_var_<task>`` where present).
+
+    State a balancer keeps between steps (a loss history, learnt logits, an initial loss) lives
+    in buffers, so that checkpoints hold it and a resumed run continues bitwise. Where that
+    state is updated from this rank's losses, the update goes through :attr:`reduce` (the mean
+    over DDP ranks, set by the training module; the identity on one process), so that every
+    rank keeps the same state.
+    """
+
+    #: "loss": :meth:`combine` is the loss to backpropagate; "gradient": see ``GradientBalancer``
+    kind: str = "loss"
+
+    def __init__(self) -> None:
+        super().__init__()
+        #: the mean of a tensor over the training processes (the identity on one)
+        self.reduce = _same
+
+    def new_epoch(self, epoch: int) -> None:
+        """Called as training epoch ``epoch`` starts (again for the same epoch on a resume)."""
+
+    def updating(self) -> bool:
+        """Whether :meth:`combine` is called by a training step (its state may move)."""
+        return self.training and torch.is_grad_enabled()
 
     @abstractmethod
     def combine(self, losses: Mapping[str, Tensor]) -> Tensor:
@@ -60,7 +96,7 @@ class FixedWeights(Balancer):
     def __init__(self, tasks: Sequence[str], weights: Mapping[str, float] | None = None) -> None:
         super().__init__()
         self.tasks = list(tasks)
-        self.w = _check_tasks(weights or {t: 1.0 for t in tasks}, self.tasks, "fixed")
+        self.w = _check_tasks(weights or dict.fromkeys(tasks, 1.0), self.tasks, "fixed")
 
     def combine(self, losses: Mapping[str, Tensor]) -> Tensor:
         return sum(self.w[t] * l for t, l in losses.items())  # type: ignore[return-value]
@@ -100,4 +136,8 @@ class KendallUncertainty(Balancer):
         return {t: float(v.detach()) for t, v in self.log_vars.items()}
 
 
-__all__ = ["Balancer", "FixedWeights", "KendallUncertainty"]
+from mtlfw.balancers.adaptive import DWA, FAMO, Balanced
+from mtlfw.balancers.gradient import GradientBalancer, GradNorm, TorchJDBalancer
+
+__all__ = ["DWA", "FAMO", "Balanced", "Balancer", "FixedWeights", "GradNorm", "GradientBalancer",
+           "KendallUncertainty", "TorchJDBalancer"]
