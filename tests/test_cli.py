@@ -118,18 +118,27 @@ def test_multirun_over_two_weights_writes_summary(tmp_path, cache_dir):
 
 
 @pytest.mark.slow
-def test_ddp_two_cpu_processes_keep_balancer_and_metrics_in_sync(tmp_path, cache_dir):
+@pytest.mark.parametrize("balancer", ["kendall", "famo", "gradnorm"])
+def test_ddp_two_cpu_processes_keep_balancer_and_metrics_in_sync(tmp_path, cache_dir, balancer):
+    """Kendall's log-variances train through DDP's gradient averaging; FAMO's logits and
+    GradNorm's weights (a gradient-aggregating balancer) move with losses and Gramians averaged
+    over the ranks: every rank keeps the same state."""
     dump = tmp_path / "ranks"
     _run(["+task=[fg,gh]", "experiment=quick", *SMALL, f"data.cache_dir={cache_dir}", "trainer=ddp",
           "trainer.accelerator=cpu", "trainer.devices=2", "trainer.max_epochs=2", "trainer.limit_train_batches=2",
-          "trainer.limit_val_batches=1", "data.train_frames=4", "data.val_frames=2", "balancer=kendall",
+          "trainer.limit_val_batches=1", "data.train_frames=4", "data.val_frames=2", f"balancer={balancer}",
           f"hydra.run.dir={tmp_path / 'run'}", f"+callbacks=[{{_target_: mtlfw_test_callbacks.RankDump, out_dir: '{dump}'}}]"],
          timeout=900)
     r0 = json.loads((dump / "rank0.json").read_text())
     r1 = json.loads((dump / "rank1.json").read_text())
     assert r0["world_size"] == r1["world_size"] == 2 and r0["pid"] != r1["pid"]
     assert r0["balancer"] == r1["balancer"]
-    assert any(abs(v) > 1e-6 for v in r0["balancer"].values())  # the log-variances did train
+    state = r0["balancer"]
+    if balancer == "kendall":  # the log-variances did train
+        moved = [abs(v) for k, v in state.items() if k.startswith("log_vars")]
+    else:  # FAMO's logits start at 0, GradNorm's weights at 1
+        moved = [abs(v) for v in state["logits"]] if balancer == "famo" else [abs(v - 1) for v in state["a"]]
+    assert max(moved) > 1e-6, state
     assert r0["weights_head"] == r1["weights_head"]
     assert r0["metrics"] == r1["metrics"] and "val/fg/ap" in r0["metrics"]
 

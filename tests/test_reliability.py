@@ -80,6 +80,29 @@ def test_resume_after_sigkill_ends_bitwise_equal_to_the_uninterrupted_run(tmp_pa
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("balancer", ["gradnorm", "dwa"])
+def test_a_balancer_with_state_resumes_bitwise_after_sigkill(tmp_path, cache_dir, balancer):
+    """GradNorm (gradient-aggregating: learnt weights, Adam state, first losses) and DWA (epoch
+    loss history) keep their state in the checkpoint: killed in the fourth epoch and resumed,
+    the run ends with the uninterrupted run's network and balancer state, bit for bit."""
+    args = ["+task=[fg,gh]", *SMALL, "trainer.max_epochs=4", f"data.cache_dir={cache_dir}", f"balancer={balancer}",
+            "logger.name=none"]
+    full = tmp_path / "full"
+    _run([*args, f"hydra.run.dir={full}"])
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *args, f"hydra.run.dir={cut}"], cwd=REPO, env=app_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    _kill_when(proc, cut / "checkpoints" / "last.ckpt", epoch=2)
+    _run([*args, f"hydra.run.dir={cut}", "resume=last"])
+    a, b = _state(full / "checkpoints" / "last.ckpt"), _state(cut / "checkpoints" / "last.ckpt")
+    assert a["epoch"] == b["epoch"] == 3
+    for k, v in a["state_dict"].items():
+        assert torch.equal(v, b["state_dict"][k]), k
+    moved = a["state_dict"]["balancer.a" if balancer == "gradnorm" else "balancer.current"]
+    assert not torch.equal(moved, torch.ones_like(moved))  # the weights did move from 1
+
+
+@pytest.mark.slow
 def test_ddp_run_killed_and_resumed_completes_equal_to_the_uninterrupted_one(tmp_path, cache_dir):
     args = ["+task=[fg,gh]", *SMALL, "trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.max_epochs=4",
             "data.train_frames=8", f"data.cache_dir={cache_dir}", "logger.name=none"]
