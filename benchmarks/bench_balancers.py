@@ -74,7 +74,7 @@ def run(balancer: list[str], steps: int, warmup: int, cache_dir: str, frames: in
 def table(rows: list[dict], base: float) -> str:
     lines = ["| balancer | kind | level | step (median) | vs fixed |", "|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['balancer']} | {r['kind']} | {r['level'] or '-'} | {r['step_ms']:.0f} ms | {r['step_ms'] / base:.2f}x |")
+        lines.append(f"| {r['balancer'].replace('balancer.', '').replace('balancer=', '')} | {r['kind']} | {r['level'] or '-'} | {r['step_ms']:.0f} ms | {r['step_ms'] / base:.2f}x |")
     return "\n".join(lines)
 
 

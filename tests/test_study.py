@@ -203,13 +203,14 @@ def test_task_count_and_density_reuse_the_jobs_and_report_against_the_single_tas
 def test_loss_weights_ranks_the_five_methods_and_chooses_grid_points_on_val(pool):
     root, args, _ = pool
     _study(["name=loss_weights", *args, "loss_weights.grid={balancer.weights.gh:[1,10]}", "loss_weights.warmup_batches=2",
-            f"study_dir={root / 'lw'}"])
+            "loss_weights.balancers=[famo,upgrad]", f"study_dir={root / 'lw'}"])
     lw = _report(root / "lw")
     # equal weights is stl_vs_mtl's joint network, and the grid point gh=1 is it too
-    assert len(lw["launched"]) == 4 and lw["failed"] == []
+    assert len(lw["launched"]) == 6 and lw["failed"] == []
     methods = lw["methods"]
     assert list(methods) == ["Fixed (equal)", "Fixed (balanced)", "Fixed (grid search)", "Adaptive (Kendall)",
-                             "Adaptive + grid search"]
+                             "Adaptive + grid search", "FAMO", "UPGrad (features)"]
+    assert "balancer=upgrad" in lw["networks_jobs"]["UPGrad (features)"]["overrides"]
     assert lw["balanced_weights"] == pytest.approx({t: 1 / v for t, v in lw["initial_losses"].items()})
     for m in ("Fixed (grid search)", "Adaptive + grid search"):
         cands = methods[m]["candidates"]
@@ -221,7 +222,7 @@ def test_loss_weights_ranks_the_five_methods_and_chooses_grid_points_on_val(pool
         vals = {m: methods[m]["results"][task][key]["mean"] for m in methods}
         best = (max if higher else min)(vals, key=vals.get)
         assert methods[best]["ranks"][task] == min(methods[m]["ranks"][task] for m in methods)
-        assert sum(methods[m]["ranks"][task] for m in methods) == pytest.approx(15)  # ranks 1..5, ties shared
+        assert sum(methods[m]["ranks"][task] for m in methods) == pytest.approx(28)  # ranks 1..7, ties shared
     for m in methods.values():
         assert m["average_rank"] == pytest.approx(sum(m["ranks"].values()) / len(m["ranks"]))
     assert "| average rank |" in (root / "lw" / "report.md").read_text()

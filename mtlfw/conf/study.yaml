@@ -35,6 +35,8 @@ task_count:
 loss_weights:
   grid: null  # {key: [values]}; null: the grid of hparams_search=loss_weights_grid
   warmup_batches: 4  # training batches the initial losses (for the balanced weights) are averaged over
+  # the balancers compared beside the paper's five (gradient-aggregating ones at level=features)
+  balancers: [balanced, dwa, famo, gradnorm, pcgrad, cagrad, imtl, nash_mtl, aligned_mtl, upgrad]
 gradients:
   batches: 8  # training batches per seed on which the task gradients are measured
 density:

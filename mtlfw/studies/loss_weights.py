@@ -10,6 +10,9 @@ with five ways of weighing its tasks' losses, ranked per task and on average.
   validation split chosen, reported on the test split.
 - Adaptive (Kendall): uncertainty weighting on weights 1.
 - Adaptive + grid search: uncertainty weighting on each grid point, chosen the same way.
+
+Then every balancer in ``loss_weights.balancers`` (default: the ten the multi-task literature
+compares against, from ``mtlfw.balancers``), each on the task configs' weights as its prior.
 """
 
 from __future__ import annotations
@@ -22,6 +25,15 @@ from collections.abc import Mapping, Sequence
 
 from mtlfw.studies.base import compose_train, markdown_table
 from mtlfw.studies.training import TrainingStudy, fmt_stat, mean_of
+
+
+#: the report's name of each balancer the study compares beyond the paper's five
+METHOD_NAMES = {
+    "balanced": "Balanced (online, 1 / first losses)", "dwa": "DWA", "famo": "FAMO", "gradnorm": "GradNorm (features)",
+    "pcgrad": "PCGrad (features)", "cagrad": "CAGrad (features)", "imtl": "IMTL-G (features)",
+    "nash_mtl": "Nash-MTL (features)", "aligned_mtl": "Aligned-MTL (features)", "upgrad": "UPGrad (features)",
+    "mgda": "MGDA (features)",
+}
 
 
 def balanced_weights(initial_losses: Mapping[str, float]) -> dict[str, float]:
@@ -136,6 +148,8 @@ class LossWeights(TrainingStudy):
             "Adaptive (Kendall)": {"": self.network(tasks, ["balancer=kendall"], label=f"{base}-kendall")},
             "Adaptive + grid search": {point_label(p): weighted(p, ["balancer=kendall"], "-kendall") for p in grid_points(grid)},
         }
+        for name in self.cfg.loss_weights.get("balancers") or []:  # the field's balancers since the paper
+            candidates[METHOD_NAMES.get(str(name), str(name))] = {"": self.network(tasks, [f"balancer={name}"], label=f"{base}-{name}")}
         networks = {f"{m}: {p}" if p else m: jobs for m, cands in candidates.items() for p, jobs in cands.items()}
         self.train(networks)
         chosen, results, val = {}, {}, {}
