@@ -14,6 +14,7 @@ nav:
   - Plugins: plugins.md
   - Inference, export, 3D views: inference.md
   - Sparse convolution: sparse-ops.md
+  - Loss balancers: balancers.md
   - Studies: studies.md
   - Localization: localization.md
   - Reliability and safety: reliability.md

@@ -26,7 +26,6 @@ from collections.abc import Mapping, Sequence
 from mtlfw.studies.base import compose_train, markdown_table
 from mtlfw.studies.training import TrainingStudy, fmt_stat, mean_of
 
-
 #: the report's name of each balancer the study compares beyond the paper's five
 METHOD_NAMES = {
     "balanced": "Balanced (online, 1 / first losses)", "dwa": "DWA", "famo": "FAMO", "gradnorm": "GradNorm (features)",
