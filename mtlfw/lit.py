@@ -171,7 +171,9 @@ class MultiTaskLitModule(L.LightningModule):
         gradient = self.balancer.kind == "gradient"
         if gradient:  # per-task gradients on the shared part, weighed by the balancer
             parts, losses, ctx = task_losses(self.model, batch, self.balancer.level)
-            total = sum(losses.values()) if losses else torch.zeros((), device=self.device)
+            if not losses:
+                return None  # no task has labels in this batch: nothing to weigh
+            total = sum(losses.values())
         else:
             outputs = self.model(batch)
             parts = self.model.loss_parts(outputs, batch)
