@@ -228,6 +228,14 @@ def test_loss_weights_ranks_the_five_methods_and_chooses_grid_points_on_val(pool
     assert "| average rank |" in (root / "lw" / "report.md").read_text()
 
 
+def test_efficiency_claims_are_judged_against_the_papers_ratios():
+    from mtlfw.studies.efficiency import claim_verdict
+
+    assert claim_verdict(2.3, 2.0) == "agrees" and claim_verdict(2.0, 2.0) == "agrees"
+    assert claim_verdict(3.4, 6.0) == "agrees in direction, smaller"
+    assert claim_verdict(0.9, 2.0) == "disagrees"
+
+
 def test_a_difference_is_within_noise_until_it_exceeds_the_seed_spreads():
     from mtlfw.heads.base import Headline
     from mtlfw.studies.stl_vs_mtl import verdict

@@ -20,6 +20,17 @@ import torch
 from mtlfw.studies.base import Study, compose_train, line_plot, markdown_table, time_inference
 
 PAPER_ORDER = ("od", "fg", "ip", "da", "gc", "gh")
+#: the paper's figures at six tasks: the one network against the chain of six
+PAPER_CLAIMS = {"size_ratio": 2.0, "speed_ratio": 6.0}
+
+
+def claim_verdict(ours: float, paper: float) -> str:
+    """A ratio of the chain over the one network against the paper's: "agrees" where ours is at
+    least the paper's, "agrees in direction, smaller" where the one network still wins (> 1),
+    "disagrees" where it does not."""
+    if ours >= paper:
+        return "agrees"
+    return "agrees in direction, smaller" if ours > 1.0 else "disagrees"
 
 
 def single_task(task: str) -> list[str]:
@@ -85,6 +96,12 @@ class Efficiency(Study):
               f"{report['reps']} interleaved rounds, this machine). The paper: {report['paper']}; here at "
               f"{last['tasks']} tasks: {last['size_ratio']:.2f}x smaller and {last['speed_ratio']:.2f}x faster.\n\n"
               f"{table}\n\nPlots: size.png, fps.png.\n")
+        if last["tasks"] == 6:  # the paper's claim is at six tasks
+            claims = [[f"one network {paper:g}x {what}", f"{last[key]:.2f}x", claim_verdict(last[key], paper)]
+                      for key, what, paper in (("size_ratio", "smaller", PAPER_CLAIMS["size_ratio"]),
+                                               ("speed_ratio", "faster", PAPER_CLAIMS["speed_ratio"]))]
+            report["claims"] = [{"claim": c, "ours": o, "verdict": v} for c, o, v in claims]
+            md += "\n## The paper's claims beside ours (six tasks)\n\n" + markdown_table(["claim", "ours", "verdict"], claims) + "\n"
         xs = [r["tasks"] for r in rows]
         line_plot(self.out / "size.png", xs, {"single-task networks (chain)": [r["chain_mb"] for r in rows],
                                               "one multi-task network": [r["multi_mb"] for r in rows]},
