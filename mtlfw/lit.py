@@ -14,6 +14,7 @@ from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch import nn
 
+from mtlfw.balancers import Balancer
 from mtlfw.balancers.gradient import aggregate, task_losses
 from mtlfw.checkpoint import CHECKPOINT_FORMAT, atomic_torch_save, check_format, read_checkpoint
 from mtlfw.data.batch import Batch
@@ -64,6 +65,10 @@ class MultiTaskLitModule(L.LightningModule):
         self.model = MultiTaskModel(**config_dict(model))
         tasks = list(self.model.heads)
         self.balancer = BALANCERS.build(config_dict(balancer), tasks=tasks)
+        if not isinstance(self.balancer, Balancer):
+            raise TypeError(f"balancer {config_dict(balancer).get('name')!r} built a {type(self.balancer).__qualname__}; "
+                            "a balancer must be a subclass of mtlfw.balancers.Balancer (its combine() and kind tell the "
+                            "training step what to do)")
         self.optim_cfg = config_dict(optim)
         self.val_metrics = nn.ModuleDict({t: h.metrics() for t, h in self.model.heads.items()})
         self.exact_metrics = False

@@ -253,3 +253,20 @@ def test_feature_level_upgrad_removes_conflict_on_the_features(model_and_batch):
     w = bal.task_weights(jac @ jac.T, losses).float()
     assert torch.allclose(w @ jac, UPGrad()(jac), rtol=1e-4, atol=1e-7 * float(jac.abs().max()))
     assert bool(((jac @ (w @ jac)) >= -1e-6 * float((jac @ jac.T).abs().max())).all())  # every task's loss decreases
+
+
+def test_a_balancer_that_is_not_a_balancer_subclass_is_refused_by_the_training_module():
+    from mtlfw.lit import MultiTaskLitModule
+
+    class Loose:
+        def __init__(self, tasks):
+            self.tasks = tasks
+
+        def combine(self, losses):
+            return sum(losses.values())
+
+    BALANCERS.register("test_loose_balancer")(Loose)
+    with pytest.raises(TypeError, match="balancer 'test_loose_balancer' built a .*Loose; a balancer must be a subclass of "
+                                        "mtlfw.balancers.Balancer"):
+        MultiTaskLitModule({"backbone": {"name": "unet3d"}, "heads": {"fg": {"name": "fg"}}},
+                           {"name": "test_loose_balancer"}, {"name": "adam"})
