@@ -54,19 +54,26 @@ def _kill_when(proc: subprocess.Popen, ckpt: Path, epoch: int, timeout: float = 
     proc.wait()
 
 
+def _uninterrupted_and_resumed(tmp_path: Path, args: list[str], epoch: int, timeout: float = 600) -> tuple[Path, Path]:
+    """The run of ``args`` twice: once through (``full``), once SIGKILLed a moment after its
+    checkpoint holds ``epoch`` and resumed with ``resume=last`` (``cut``)."""
+    full = tmp_path / "full"
+    _run([*args, f"hydra.run.dir={full}"], timeout=timeout)
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *args, f"hydra.run.dir={cut}"], cwd=REPO, env=app_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    _kill_when(proc, cut / "checkpoints" / "last.ckpt", epoch=epoch)
+    assert not (cut / "metrics.json").exists()  # killed before it finished
+    _run([*args, f"hydra.run.dir={cut}", "resume=last"], timeout=timeout)
+    return full, cut
+
+
 @pytest.mark.slow
 def test_resume_after_sigkill_ends_bitwise_equal_to_the_uninterrupted_run(tmp_path, cache_dir):
     # with ground-truth sampling, as the default config trains: its draws must resume where they were too
     args = ["+task=[fg,ip,gh]", *SMALL, "trainer.max_epochs=5", f"data.cache_dir={cache_dir}",
             "data.gt_sampling={sample: {VEHICLE: 15, PEDESTRIAN: 10}}"]
-    full = tmp_path / "full"
-    _run([*args, f"hydra.run.dir={full}"])
-    cut = tmp_path / "cut"
-    proc = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *args, f"hydra.run.dir={cut}"], cwd=REPO, env=app_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    _kill_when(proc, cut / "checkpoints" / "last.ckpt", epoch=2)  # killed in the fourth epoch
-    assert not (cut / "metrics.json").exists()
-    _run([*args, f"hydra.run.dir={cut}", "resume=last"])
+    full, cut = _uninterrupted_and_resumed(tmp_path, args, epoch=2)  # killed in the fourth epoch
     a, b = _state(full / "checkpoints" / "last.ckpt"), _state(cut / "checkpoints" / "last.ckpt")
     assert a["epoch"] == b["epoch"] == 4
     for k, v in a["state_dict"].items():
@@ -87,13 +94,7 @@ def test_a_balancer_with_state_resumes_bitwise_after_sigkill(tmp_path, cache_dir
     the run ends with the uninterrupted run's network and balancer state, bit for bit."""
     args = ["+task=[fg,gh]", *SMALL, "trainer.max_epochs=4", f"data.cache_dir={cache_dir}", f"balancer={balancer}",
             "logger.name=none"]
-    full = tmp_path / "full"
-    _run([*args, f"hydra.run.dir={full}"])
-    cut = tmp_path / "cut"
-    proc = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *args, f"hydra.run.dir={cut}"], cwd=REPO, env=app_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    _kill_when(proc, cut / "checkpoints" / "last.ckpt", epoch=2)
-    _run([*args, f"hydra.run.dir={cut}", "resume=last"])
+    full, cut = _uninterrupted_and_resumed(tmp_path, args, epoch=2)
     a, b = _state(full / "checkpoints" / "last.ckpt"), _state(cut / "checkpoints" / "last.ckpt")
     assert a["epoch"] == b["epoch"] == 3
     for k, v in a["state_dict"].items():
@@ -106,13 +107,7 @@ def test_a_balancer_with_state_resumes_bitwise_after_sigkill(tmp_path, cache_dir
 def test_ddp_run_killed_and_resumed_completes_equal_to_the_uninterrupted_one(tmp_path, cache_dir):
     args = ["+task=[fg,gh]", *SMALL, "trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.max_epochs=4",
             "data.train_frames=8", f"data.cache_dir={cache_dir}", "logger.name=none"]
-    full = tmp_path / "full"
-    _run([*args, f"hydra.run.dir={full}"], timeout=900)
-    cut = tmp_path / "cut"
-    proc = subprocess.Popen([sys.executable, "-m", "mtlfw.train", *args, f"hydra.run.dir={cut}"], cwd=REPO, env=app_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    _kill_when(proc, cut / "checkpoints" / "last.ckpt", epoch=1)
-    _run([*args, f"hydra.run.dir={cut}", "resume=last"], timeout=900)
+    full, cut = _uninterrupted_and_resumed(tmp_path, args, epoch=1, timeout=900)
     a, b = _state(full / "checkpoints" / "last.ckpt"), _state(cut / "checkpoints" / "last.ckpt")
     assert a["epoch"] == b["epoch"] == 3
     for k, v in a["state_dict"].items():

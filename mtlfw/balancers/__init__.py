@@ -89,6 +89,33 @@ def _check_tasks(weights: Mapping[str, float], tasks: Sequence[str], kind: str) 
     return w
 
 
+def stack_losses(tasks: Sequence[str], losses: Mapping[str, Tensor], who: str) -> tuple[Tensor, Tensor]:
+    """A step's losses in ``tasks`` order: (m,) detached float64 values (0 where absent) and the
+    (m,) mask of the tasks this batch has labels for."""
+    unknown = sorted(set(losses) - set(tasks))
+    if unknown:
+        raise KeyError(f"{who}: losses for unknown task(s) {unknown}; the balancer was built for {list(tasks)}")
+    vals = torch.zeros(len(tasks), dtype=torch.float64)
+    mask = torch.zeros(len(tasks), dtype=torch.bool)
+    for i, t in enumerate(tasks):
+        if t in losses:
+            vals[i] = float(losses[t].detach())
+            mask[i] = True
+    return vals, mask
+
+
+def mean_where_present(reduce, values: Tensor, present: Tensor, device: torch.device) -> tuple[Tensor, Tensor]:
+    """``values`` averaged over the training processes, each entry over the ranks where
+    ``present`` holds it (one collective through ``reduce``, the sum's mean and the count's
+    mean); 0 where no rank has it. Returns (means, present on some rank), float64 on the CPU."""
+    v = (values.double() * present).flatten()
+    both = reduce(torch.cat([v, present.double().flatten()]).to(device)).cpu().double()
+    total, count = both[:v.numel()], both[v.numel():]
+    some = count > 0
+    mean = torch.where(some, total / count.clamp_min(1e-12), torch.zeros_like(count))
+    return mean.view(values.shape), some.view(values.shape)
+
+
 @BALANCERS.register("fixed")
 class FixedWeights(Balancer):
     """L = sum_i w_i L_i. The paper's "equal", "balanced" and grid-searched settings are configs of this."""

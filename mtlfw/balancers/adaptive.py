@@ -10,7 +10,7 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor
 
-from mtlfw.balancers import Balancer, _check_tasks
+from mtlfw.balancers import Balancer, _check_tasks, mean_where_present, stack_losses
 from mtlfw.registry import BALANCERS
 
 
@@ -41,25 +41,12 @@ class _Stacked(Balancer):
 
     def stack(self, losses: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """(m,) detached float64 losses (0 where absent) and the (m,) mask of the present ones."""
-        unknown = sorted(set(losses) - set(self.tasks))
-        if unknown:
-            raise KeyError(f"{type(self).__name__}: losses for unknown task(s) {unknown}; the balancer was built for {self.tasks}")
-        vals = torch.zeros(len(self.tasks), dtype=torch.float64)
-        mask = torch.zeros(len(self.tasks), dtype=torch.bool)
-        for i, t in enumerate(self.tasks):
-            if t in losses:
-                vals[i] = float(losses[t].detach())
-                mask[i] = True
-        return vals, mask
+        return stack_losses(self.tasks, losses, type(self).__name__)
 
     def synced(self, vals: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """The losses' and mask's mean over the training processes (a task absent on one rank
         is averaged over the ranks that have it)."""
-        both = self.reduce(torch.cat([vals * mask, mask.double()]).to(self.prior.device)).cpu().double()
-        m = len(self.tasks)
-        count = both[m:]
-        present = count > 0
-        return torch.where(present, both[:m] / count.clamp_min(1e-12), torch.zeros_like(count)), present
+        return mean_where_present(self.reduce, vals, mask, self.prior.device)
 
     def weigh(self, losses: Mapping[str, Tensor], w: Tensor) -> Tensor:
         self.last.copy_(w)

@@ -32,7 +32,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from mtlfw.balancers import Balancer, _check_tasks
+from mtlfw.balancers import Balancer, _check_tasks, mean_where_present, stack_losses
 from mtlfw.balancers.adaptive import adam_step
 from mtlfw.registry import BALANCERS
 
@@ -70,22 +70,19 @@ class GradientBalancer(Balancer):
     def task_weights(self, gramian: Tensor, losses: Mapping[str, Tensor]) -> Tensor:
         """The weights of the rows of ``J`` (tasks in :attr:`tasks` order, those in ``losses``),
         from the (k, k) Gramian of this rank; state moves (training only)."""
-        present = [i for i, t in enumerate(self.tasks) if t in losses]
+        vals, mask = stack_losses(self.tasks, losses, type(self).__name__)
         m = len(self.tasks)
+        present = [i for i in range(m) if mask[i]]
         full = torch.zeros(m, m, dtype=torch.float64)
         idx = torch.tensor(present, dtype=torch.long)
         full[idx[:, None], idx[None, :]] = gramian.detach().double().cpu()
-        vals = torch.zeros(m, dtype=torch.float64)
-        mask = torch.zeros(m, dtype=torch.float64)
-        for i in present:
-            vals[i] = float(losses[self.tasks[i]].detach())
-            mask[i] = 1.0
-        pair = mask[:, None] * mask[None, :]
-        both = self.reduce(torch.cat([full.flatten(), pair.flatten(), vals * mask, mask]).to(self.prior.device)).cpu().double()
-        g_sum, p_sum, v_sum, c = both[:m * m].view(m, m), both[m * m:2 * m * m].view(m, m), both[2 * m * m:2 * m * m + m], both[-m:]
-        g_all = torch.where(p_sum > 0, g_sum / p_sum.clamp_min(1e-12), torch.zeros_like(g_sum))
-        v_all = torch.where(c > 0, v_sum / c.clamp_min(1e-12), torch.zeros_like(v_sum))
-        g = g_all[idx[:, None], idx[None, :]]
+        pair = mask[:, None] & mask[None, :]
+        # one collective: the Gramian's entries over the ranks that have both tasks, the losses over
+        # the ranks that have each
+        mean, _ = mean_where_present(self.reduce, torch.cat([full.flatten(), vals]), torch.cat([pair.flatten(), mask]),
+                                     self.prior.device)
+        g = mean[:m * m].view(m, m)[idx[:, None], idx[None, :]]
+        v_all = mean[m * m:]
         if not bool(torch.isfinite(g).all()):
             raise FloatingPointError(f"{type(self).__name__}: the task gradients' Gramian is not finite ({g.tolist()})")
         w = self.weigh(g, present, v_all[idx]).detach().double().cpu()
