@@ -8,3 +8,5 @@ defaults:
   - gc
   - gh
   - od
+heads:
+  gh: {hidden: 0}  # the paper's point heads are one linear layer each
