@@ -57,7 +57,8 @@ def allow_checkpoint_globals(*objects: Any) -> None:
     _EXTRA_GLOBALS.extend(objects)
 
 
-def _allowed_globals() -> list[Any]:
+def allowed_globals() -> list[Any]:
+    """The globals mtlfw adds to torch's weights-only allow-list (numpy, and what plugins added)."""
     return _numpy_globals() + _EXTRA_GLOBALS
 
 
@@ -66,32 +67,26 @@ def _unsafe_globals(path: Path) -> list[str]:
     from torch.serialization import get_unsafe_globals_in_checkpoint
 
     allowed = set()
-    for g in _allowed_globals():
+    for g in allowed_globals():
         allowed.add(g[1] if isinstance(g, tuple) else f"{g.__module__}.{g.__qualname__}")
     return [g for g in get_unsafe_globals_in_checkpoint(path) if g not in allowed]
 
 
-def read_checkpoint(path: str | Path, trust: bool = False) -> dict[str, Any]:
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """The checkpoint dict at ``path``, read as data: a pickle that names a global outside
     torch's weights-only allow-list and mtlfw's (numpy arrays and scalars, and what plugins add
     with :func:`allow_checkpoint_globals`) raises an :class:`UnsafeCheckpointError` naming the
-    file and the globals, before anything of it runs. ``trust``: read it with plain pickle
-    (``torch.load(weights_only=False)``: it may run code from the file), with a warning; for a
-    file from a source you trust that needs more. A missing, empty, truncated or foreign file
-    raises a :class:`CheckpointError` naming it."""
+    file and the globals, before anything of it runs; there is no switch that reads a file with
+    plain pickle. A missing, empty, truncated or foreign file raises a :class:`CheckpointError`
+    naming it."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} not found")
     if path.stat().st_size == 0:
         raise CheckpointError(f"{path} is empty (0 bytes): not a readable checkpoint")
     try:
-        if trust:
-            log.warning("reading %s with trust_checkpoint=true: a plain pickle load, which runs any code the "
-                        "file holds", path)
-            ckpt = torch.load(path, map_location="cpu", weights_only=False)
-        else:
-            with torch.serialization.safe_globals(_allowed_globals()):
-                ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        with torch.serialization.safe_globals(allowed_globals()):
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
         try:
             unsafe = _unsafe_globals(path)
@@ -101,8 +96,9 @@ def read_checkpoint(path: str | Path, trust: bool = False) -> dict[str, Any]:
             raise UnsafeCheckpointError(
                 f"{path} refused: its pickle names {', '.join(unsafe)}, outside the allow-list of what a checkpoint "
                 "may hold (tensors, containers, numbers, strings, numpy arrays); loading it could run code from the "
-                "file. If you trust its source, trust_checkpoint=true loads it anyway; a plugin that stores its own "
-                "types allows them with mtlfw.checkpoint.allow_checkpoint_globals") from None
+                "file. A plugin that stores its own types in checkpoints allows them with "
+                "mtlfw.checkpoint.allow_checkpoint_globals, in the module that registers it (plugins=[<module>])"
+                ) from None
         raise CheckpointError(f"{path} is not a readable checkpoint (truncated or not written by torch.save?): "
                               f"{type(e).__name__}: {e}") from e
     except (RuntimeError, EOFError, zipfile.BadZipFile, IndexError, ValueError, OSError, AttributeError,
@@ -115,11 +111,11 @@ def read_checkpoint(path: str | Path, trust: bool = False) -> dict[str, Any]:
     return ckpt
 
 
-def read_mtlfw_checkpoint(path: str | Path, trust: bool = False) -> dict[str, Any]:
+def read_mtlfw_checkpoint(path: str | Path) -> dict[str, Any]:
     """:func:`read_checkpoint`, and the file must be one that mtlfw wrote: a Lightning checkpoint
     of a ``MultiTaskLitModule`` (its ``hyper_parameters`` name the model, balancer and optimiser
     the weights belong to); another one raises a :class:`CheckpointError` saying what it lacks."""
-    ckpt = read_checkpoint(path, trust)
+    ckpt = read_checkpoint(path)
     hp = ckpt.get("hyper_parameters")
     missing = [k for k in ("model", "balancer", "optim") if not isinstance(hp, dict) or k not in hp]
     if missing:

@@ -16,7 +16,13 @@ from torch import nn
 
 from mtlfw.balancers import Balancer
 from mtlfw.balancers.gradient import aggregate, task_losses
-from mtlfw.checkpoint import CHECKPOINT_FORMAT, atomic_torch_save, check_format, read_checkpoint
+from mtlfw.checkpoint import (
+    CHECKPOINT_FORMAT,
+    allowed_globals,
+    atomic_torch_save,
+    check_format,
+    read_checkpoint,
+)
 from mtlfw.data.batch import Batch
 from mtlfw.model import MultiTaskModel
 from mtlfw.registry import BALANCERS, config_dict
@@ -324,18 +330,16 @@ class MultiTaskLitModule(L.LightningModule):
 class SafeCheckpointIO(TorchCheckpointIO):
     """Lightning's checkpoint IO, writing local files through :func:`atomic_torch_save` (a
     temporary file in the same folder, fsynced, renamed over the old one) and reading them
-    through :func:`read_checkpoint` (data, never code; ``trust`` as there). Lightning's own
+    through :func:`read_checkpoint` (data, never code; a remote path with torch's weights-only
+    load and the same allow-list). Lightning's own
     write stages the file in the system temp folder and, when that is another file system,
     copies it over the old checkpoint, so a kill or a full disk during the copy tears it."""
 
-    def __init__(self, trust: bool = False) -> None:
-        super().__init__()
-        self.trust = trust
-
     def load_checkpoint(self, path, map_location=None, weights_only=None) -> dict[str, Any]:
         if "://" in str(path):
-            return super().load_checkpoint(path, map_location=map_location, weights_only=not self.trust)
-        return read_checkpoint(path, self.trust)
+            with torch.serialization.safe_globals(allowed_globals()):
+                return super().load_checkpoint(path, map_location=map_location, weights_only=True)
+        return read_checkpoint(path)
 
     def save_checkpoint(self, checkpoint, path, storage_options=None) -> None:
         if "://" in str(path):

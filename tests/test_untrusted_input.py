@@ -57,16 +57,21 @@ def test_a_crafted_checkpoint_is_refused_by_every_command_before_it_runs(crafted
     assert not marker.exists(), "the checkpoint's code ran"
     err = res.stderr
     assert f"{ckpt} refused: its pickle names posix.system" in err, err[-3000:]
-    assert "trust_checkpoint=true" in err and "Traceback" not in err
+    assert "allow_checkpoint_globals" in err and "Traceback" not in err
 
 
 @pytest.mark.slow
-def test_trust_checkpoint_loads_a_file_that_needs_more_and_says_so(crafted_run, tmp_path):
+def test_no_setting_reads_a_crafted_checkpoint_with_plain_pickle(crafted_run, tmp_path):
+    """The opt-in that once read a file with plain pickle is gone: the setting is unknown, and
+    adding it by force changes nothing."""
     run, marker = crafted_run
-    res = run_app([f"ckpt={run / 'checkpoints' / 'best.ckpt'}", "trust_checkpoint=true", f"out_dir={tmp_path / 'out'}",
-                   f"hydra.run.dir={tmp_path / 'out'}"], module="mtlfw.evaluate")
-    assert marker.exists()  # the opt-in did what it says: a plain pickle load
-    assert "trust_checkpoint=true: a plain pickle load, which runs any code the file holds" in res.stdout + res.stderr
+    ckpt = run / "checkpoints" / "best.ckpt"
+    common = [f"ckpt={ckpt}", f"out_dir={tmp_path / 'out'}", f"hydra.run.dir={tmp_path / 'out'}"]
+    unknown = run_app([*common, "trust_checkpoint=true"], module="mtlfw.evaluate", ok=False)
+    assert unknown.returncode != 0 and "trust_checkpoint" in unknown.stderr, unknown.stderr[-2000:]
+    forced = run_app([*common, "+trust_checkpoint=true"], module="mtlfw.evaluate", ok=False)
+    assert forced.returncode != 0 and f"{ckpt} refused: its pickle names posix.system" in forced.stderr
+    assert not marker.exists(), "the checkpoint's code ran"
 
 
 @pytest.mark.slow

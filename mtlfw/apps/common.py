@@ -193,16 +193,16 @@ def _norm(v: Any) -> Any:
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
 
 
-def load_module(ckpt: str | Path, trust: bool = False):
+def load_module(ckpt: str | Path):
     """The LightningModule of an mtlfw checkpoint, in eval mode, read as data
-    (:func:`mtlfw.checkpoint.read_mtlfw_checkpoint`; ``trust``: ``trust_checkpoint=true``).
+    (:func:`mtlfw.checkpoint.read_mtlfw_checkpoint`).
     A checkpoint whose heads or backbone come from a plugin that is not loaded says so, naming
     the plugins its training run's config lists."""
     from mtlfw.checkpoint import read_mtlfw_checkpoint
     from mtlfw.lit import MultiTaskLitModule
     from mtlfw.registry import RegistryError
 
-    checkpoint = read_mtlfw_checkpoint(ckpt, trust)  # the file is read once
+    checkpoint = read_mtlfw_checkpoint(ckpt)  # the file is read once
     try:
         return MultiTaskLitModule.from_checkpoint(checkpoint).eval()
     except RegistryError as e:
@@ -224,7 +224,7 @@ def load_checkpoint(cfg: DictConfig, command: str):
     startup(cfg.get("plugins") or [])
     ckpt = Path(cfg.ckpt)
     try:
-        module = load_module(ckpt, bool(cfg.get("trust_checkpoint", False)))
+        module = load_module(ckpt)
     except (CheckpointError, RegistryError) as e:
         raise SystemExit(f"{command}: {e}") from None
     data = _data_config(cfg, ckpt, dict(module.data_spec), command)

@@ -83,11 +83,11 @@ def validate(module, dm, split: str = "val", precision: str = "fp32", accelerato
     return {t: dict(module.task_metrics.get(t, {})) for t in module.model.heads}
 
 
-def load_run(ckpt: str | Path, data: dict | None = None, exact: bool = True, plugins=(), trust: bool = False):
+def load_run(ckpt: str | Path, data: dict | None = None, exact: bool = True, plugins=()):
     """(module in eval mode, data module) of a training run's checkpoint, on the run's own data
     settings (its ``.hydra/config.yaml``) updated with ``data`` (e.g. ``{"density": {"beams":
-    16}}``); the model-defining settings come from the checkpoint (read as data; ``trust``:
-    :func:`mtlfw.checkpoint.read_checkpoint`'s)."""
+    16}}``); the model-defining settings come from the checkpoint (read as data:
+    :func:`mtlfw.checkpoint.read_checkpoint`)."""
     from mtlfw.apps.common import (
         MODEL_DATA_KEYS,
         build_datamodule,
@@ -103,7 +103,7 @@ def load_run(ckpt: str | Path, data: dict | None = None, exact: bool = True, plu
     if settings is None:
         raise FileNotFoundError(f"evaluate {ckpt}: its training run's config {run_config_path(ckpt)} is missing "
                                 "(the data to evaluate on)")
-    module = load_module(ckpt, trust)
+    module = load_module(ckpt)
     module.use_exact_metrics(exact)
     settings.update(data or {})
     settings.update({k: v for k, v in module.data_spec.items() if k in MODEL_DATA_KEYS})
@@ -111,10 +111,10 @@ def load_run(ckpt: str | Path, data: dict | None = None, exact: bool = True, plu
 
 
 def evaluate_run(ckpt: str | Path, split: str = "test", data: dict | None = None, precision: str = "fp32",
-                 exact: bool = True, plugins=(), trust: bool = False) -> tuple[dict[str, dict[str, float]], Any]:
+                 exact: bool = True, plugins=()) -> tuple[dict[str, dict[str, float]], Any]:
     """A training run's checkpoint (:func:`load_run`) evaluated on ``split``: each task's
     metrics, and the model's heads."""
-    module, dm = load_run(ckpt, data, exact, plugins, trust)
+    module, dm = load_run(ckpt, data, exact, plugins)
     return validate(module, dm, split, precision), module.model.heads
 
 

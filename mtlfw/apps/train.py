@@ -147,7 +147,6 @@ def _train(cfg: DictConfig, out: Path) -> float | None:
     n_params = sum(p.numel() for p in module.model.parameters())
     log.info("model: %s backbone, heads %s, %d parameters", cfg.model.backbone.name, list(cfg.heads), n_params)
     resume = cfg.get("resume")
-    trust = bool(cfg.get("trust_checkpoint", False))
     if resume is None:
         from mtlfw.apps.sweep import in_multirun
 
@@ -170,7 +169,7 @@ def _train(cfg: DictConfig, out: Path) -> float | None:
             raise SystemExit(f"resume={cfg.get('resume')}: no checkpoint at {resume} (the run's checkpoints/last.ckpt, "
                              "or give resume=<path to a .ckpt>)")
         try:
-            resume_step = int(read_mtlfw_checkpoint(resume, trust).get("global_step", 0))
+            resume_step = int(read_mtlfw_checkpoint(resume).get("global_step", 0))
         except CheckpointError as e:
             raise SystemExit(f"resume={cfg.get('resume')}: {e}") from None
     logger = _loggers(cfg, out, resume_step)
@@ -185,7 +184,7 @@ def _train(cfg: DictConfig, out: Path) -> float | None:
     for cb in cfg.get("callbacks") or []:
         callbacks.append(hydra.utils.instantiate(cb))
     trainer = L.Trainer(**OmegaConf.to_container(cfg.trainer, resolve=True), logger=logger, callbacks=callbacks,
-                        default_root_dir=str(out), enable_model_summary=False, plugins=[SafeCheckpointIO(trust)])
+                        default_root_dir=str(out), enable_model_summary=False, plugins=[SafeCheckpointIO()])
     t0 = time.perf_counter()
     trainer.fit(module, datamodule=dm, ckpt_path=resume)
     elapsed = time.perf_counter() - t0

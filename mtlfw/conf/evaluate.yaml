@@ -9,10 +9,6 @@ ckpt: ???
 # from both; synthetic: data.test_frames, Argoverse 2: data.test_split)
 split: val
 plugins: []
-# a checkpoint is read as data (weights, numbers, strings): one whose pickle needs anything more is
-# refused, naming what. true: read it with plain pickle, which runs any code the file holds (only a
-# file from a source you trust)
-trust_checkpoint: false
 # exact AP (every score kept); false bins the scores into 1001 levels
 exact: true
 # fp32, bf16 (autocast to bfloat16; outputs stay fp32) or auto: bf16 where the bf16 sparse

@@ -8,7 +8,6 @@ out: null  # default: the checkpoint's path with .onnx / .pt2
 check: true
 tolerance: 1.0e-4  # the largest difference allowed (absolute)
 plugins: []
-trust_checkpoint: false  # as in predict: a checkpoint is read as data
 hydra:
   job:
     chdir: false

@@ -4,10 +4,6 @@ defaults:
   - _self_
 ckpt: null  # a checkpoint with fg and da heads: its predictions are the second label source
 plugins: []
-# a checkpoint is read as data (weights, numbers, strings): one whose pickle needs anything more is
-# refused, naming what. true: read it with plain pickle, which runs any code the file holds (only a
-# file from a source you trust)
-trust_checkpoint: false
 threshold: 0.5  # predicted FG / DA: probability at least this
 precision: auto  # the network's: fp32, bf16 or auto (as evaluate)
 # the scans fed to registration: points in this range (ego frame); null: the checkpoint's

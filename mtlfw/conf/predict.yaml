@@ -5,10 +5,6 @@ defaults:
   - _self_
 ckpt: ???
 plugins: []
-# a checkpoint is read as data (weights, numbers, strings): one whose pickle needs anything more is
-# refused, naming what. true: read it with plain pickle, which runs any code the file holds (only a
-# file from a source you trust)
-trust_checkpoint: false
 out_dir: null  # default: <ckpt dir>/predictions
 max_frames: 8  # at most that many frames or scans (null: all)
 # a folder of scan files (or one file): .bin, .npy, .feather, .pcd, in the ego frame (z = 0 on the

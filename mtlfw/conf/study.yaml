@@ -6,10 +6,6 @@ defaults:
   - preset: quick
 name: ???
 plugins: []
-# a checkpoint is read as data (weights, numbers, strings): one whose pickle needs anything more is
-# refused, naming what. true: read it with plain pickle, which runs any code the file holds (only a
-# file from a source you trust)
-trust_checkpoint: false
 study_dir: null  # default: outputs/study/<name>/<preset>
 precision: fp32  # inference precision of timed and evaluated networks: fp32, bf16 or auto
 

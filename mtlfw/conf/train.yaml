@@ -27,10 +27,6 @@ seed: 0
 nonfinite_loss: stop
 # resume from a checkpoint path (or "last" for output_dir/checkpoints/last.ckpt)
 resume: null
-# a checkpoint is read as data (weights, numbers, strings): one whose pickle needs anything more is
-# refused, naming what. true: read it with plain pickle, which runs any code the file holds (only a
-# file from a source you trust)
-trust_checkpoint: false
 # a fresh run into an output_dir that holds an earlier run's checkpoints is refused unless this
 # is true (then they are deleted first, so that evaluate never reads an earlier run's best.ckpt);
 # the jobs of a sweep launched again into its folder replace theirs

@@ -141,10 +141,9 @@ class Predictor:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", precision: str = "auto",
-                        trust: bool = False, plugins: Sequence[str] = (), compile: str | None = None
+                        plugins: Sequence[str] = (), compile: str | None = None
                         ) -> Predictor:
-        """The network of an mtlfw checkpoint (read as data, never code: ``trust`` as
-        ``trust_checkpoint=true``), with the built-in heads and ``plugins`` (modules that register
+        """The network of an mtlfw checkpoint (read as data, never code), with the built-in heads and ``plugins`` (modules that register
         a plugin's heads or backbone; entry-point plugins load by themselves) registered."""
         from mtlfw.checkpoint import check_format, read_mtlfw_checkpoint
         from mtlfw.model import MultiTaskModel
@@ -152,7 +151,7 @@ class Predictor:
 
         _register_model_parts()
         load_plugins(list(plugins))
-        ckpt = read_mtlfw_checkpoint(path, trust)
+        ckpt = read_mtlfw_checkpoint(path)
         check_format(ckpt, path)
         hp = ckpt["hyper_parameters"]
         model_cfg = config_dict(hp["model"])

@@ -109,8 +109,7 @@ class Gradients(TrainingStudy):
             if not self.pool.finished(job):
                 continue
             module, dm = load_run(self.pool.folder(job) / "checkpoints" / "best.ckpt",
-                                  plugins=list(self.cfg.get("plugins") or []),
-                                  trust=bool(self.cfg.get("trust_checkpoint", False)))
+                                  plugins=list(self.cfg.get("plugins") or []))
             torch.manual_seed(0)
             batches = []
             for b in dm.train_dataloader():

@@ -34,8 +34,7 @@ def time_networks(study: TrainingStudy, jobs: dict, frames: int, reps: int) -> d
     for name, job in jobs.items():
         if not study.pool.finished(job):
             continue
-        module, dm = load_run(study.pool.folder(job) / "checkpoints" / "best.ckpt", plugins=list(study.cfg.get("plugins") or []),
-                              trust=bool(study.cfg.get("trust_checkpoint", False)))
+        module, dm = load_run(study.pool.folder(job) / "checkpoints" / "best.ckpt", plugins=list(study.cfg.get("plugins") or []))
         ds = dm.dataset(study.split)
         models[name] = module.model
         batches[name] = [collate_frames([ds[i]], dm.voxelizer) for i in range(min(frames, len(ds)))]

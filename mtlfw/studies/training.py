@@ -177,10 +177,7 @@ class TrainingStudy(Study):
             raise SystemExit(f"study {self.name}: tasks {unknown} have no task config; known tasks: {sorted(self._task_configs)} "
                              "(a plugin's task: add it to task_configs)")
         root = Path(cfg.jobs_dir) if cfg.get("jobs_dir") else Path.cwd() / "outputs" / "study" / "jobs"
-        # a job resumed from its last.ckpt reads it as the study reads checkpoints (an override of the
-        # whole multirun, not of the jobs: it does not change what a job is, nor its folder's name)
-        trust = ["trust_checkpoint=true"] if cfg.get("trust_checkpoint") else []
-        self.pool = JobPool(root, [*map(str, cfg.launcher), *trust])
+        self.pool = JobPool(root, list(map(str, cfg.launcher)))
         self.seeds = int(cfg.seeds)
         if self.seeds < 1:
             raise SystemExit(f"study {self.name}: seeds={self.seeds}; expected 1 or more")
@@ -249,8 +246,7 @@ class TrainingStudy(Study):
                 self._remember_columns(rec)
                 return rec["results"]
         results, heads = evaluate_run(self.pool.folder(job) / "checkpoints" / "best.ckpt", split, data, precision,
-                                      plugins=list(self.cfg.get("plugins") or []),
-                                      trust=bool(self.cfg.get("trust_checkpoint", False)))
+                                      plugins=list(self.cfg.get("plugins") or []))
         rec = {"key": key, "results": results,
                "columns": {t: [vars(replace(c, label=c.label or c.key)) for c in h.columns(results[t])]
                            for t, h in heads.items() if t in results}}
