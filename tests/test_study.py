@@ -328,6 +328,35 @@ def test_the_gradients_study_measures_the_joint_networks_task_gradients(pool):
     assert "conv1" in stages and "| FG |" in (root / "gr" / "report.md").read_text()
 
 
+
+@pytest.mark.slow
+def test_a_job_trained_with_settings_that_changed_since_is_trained_again(pool, capsys):
+    """A finished job whose stored config is not what its overrides compose to now (as after a
+    default changed) does not count: the next study trains it afresh, saying what differed, and
+    its new config is today's."""
+    from omegaconf import OmegaConf
+
+    from mtlfw.studies.base import compose_train
+
+    root, args, _ = pool
+    job = _report(root / "stl")["networks_jobs"]["STL FG"]["jobs"][0]
+    stored = root / "jobs" / job / ".hydra" / "config.yaml"
+    cfg = OmegaConf.load(stored)
+    overrides = OmegaConf.load(stored.with_name("overrides.yaml"))
+    lr = float(cfg.optim.lr)
+    cfg.optim.lr = lr * 2  # what the default was when it was trained, say
+    OmegaConf.save(cfg, stored)
+    _study(["name=stl_vs_mtl", *args, f"study_dir={root / 'changed'}"])
+    report = _report(root / "changed")
+    assert report["launched"] == [job] and report["failed"] == []
+    said = capsys.readouterr().out
+    assert f"study: job {job} was trained with other settings than its overrides give now (optim.lr: {lr * 2} -> {lr})" in said
+    retrained = OmegaConf.load(stored)
+    assert OmegaConf.to_container(retrained) == OmegaConf.to_container(compose_train(list(overrides)))
+    _study(["name=stl_vs_mtl", *args, f"study_dir={root / 'again'}"])
+    assert _report(root / "again")["launched"] == []
+
+
 def test_the_density_claim_ranks_tasks_by_the_share_of_their_score_they_keep():
     from mtlfw.heads.base import Headline
     from mtlfw.studies.density import Density, retained

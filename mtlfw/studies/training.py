@@ -4,10 +4,13 @@ jobs that a rerun reuses, evaluated on held-out frames, aggregated over seeds.
 A *job* is one training run of ``python -m mtlfw.train``: a label (its task set, e.g.
 ``fg-gh``) and its overrides; its folder under the pool is ``<label>-<hash of the overrides>``,
 so the same network asked for by two studies (or twice by one) is trained once, and a network
-whose overrides change is a new job. :meth:`JobPool.run` launches every job that has not
-finished, in one multirun through :mod:`hydra_plugins.mtlfw_job_list` and the configured
-launcher; a job interrupted part-way resumes from its ``last.ckpt``; a failed job is kept
-with its error for the report and the other jobs still count.
+whose overrides change is a new job. A job counts as trained only while the config it was
+trained with (its ``.hydra/config.yaml``) is the one its overrides compose to now: one trained
+before a default changed (a head's layer, a schedule) is trained again, saying what changed.
+:meth:`JobPool.run` launches every job that has not finished, in one multirun through
+:mod:`hydra_plugins.mtlfw_job_list` and the configured launcher; a job interrupted part-way
+resumes from its ``last.ckpt``; a failed job is kept with its error for the report and the
+other jobs still count.
 """
 
 from __future__ import annotations
@@ -46,9 +49,14 @@ class JobPool:
     """Training jobs under ``root`` (one folder each), run as Hydra multiruns with ``launcher``
     overrides (e.g. ``hydra/launcher=joblib``)."""
 
+    #: settings of a job's config that do not change the network it trains (the pool resumes an
+    #: interrupted job with resume=last)
+    RUN_ONLY = ("resume",)
+
     def __init__(self, root: Path, launcher: Sequence[str] = ()) -> None:
         self.root, self.launcher = Path(root), list(launcher)
         self.last_failure: str | None = None  # why the last multirun stopped early, if it did
+        self._changes: dict[Job, list[str]] = {}
 
     def folder(self, job: Job) -> Path:
         return self.root / job.name
@@ -61,8 +69,33 @@ class JobPool:
             return None
 
     def finished(self, job: Job) -> bool:
+        """The job trained to the end, with the config its overrides compose to now."""
         rec = self.record(job)
-        return rec is not None and rec.get("status") == "ok" and (self.folder(job) / "checkpoints" / "best.ckpt").is_file()
+        return (rec is not None and rec.get("status") == "ok" and (self.folder(job) / "checkpoints" / "best.ckpt").is_file()
+                and not self.changes(job))
+
+    def changes(self, job: Job) -> list[str]:
+        """How the config ``job`` was trained with differs from the one its overrides (and the
+        launcher's non-Hydra ones) compose to now, one ``key: then -> now`` per setting (unresolved,
+        as Hydra stores it, so ``${cpu_precision:}`` is the same setting on every machine); [] when
+        they agree or the job has not started."""
+        if job not in self._changes:
+            stored = self.folder(job) / ".hydra" / "config.yaml"
+            if not self.folder(job).exists():
+                return []
+            if not stored.is_file():
+                self._changes[job] = [f"its config {stored} is missing"]
+            else:
+                from omegaconf import OmegaConf
+
+                from mtlfw.studies.base import compose_train
+
+                extra = [o for o in self.launcher if not o.startswith("hydra")]
+                now = OmegaConf.to_container(compose_train([*job.overrides, *extra]), resolve=False)
+                then = OmegaConf.to_container(OmegaConf.load(stored), resolve=False)
+                self._changes[job] = [f"{k}: {then_v} -> {now_v}" for k, then_v, now_v in _differences(then, now)
+                                      if k not in self.RUN_ONLY]
+        return self._changes[job]
 
     def error(self, job: Job) -> str:
         """Why a job has no result: its recorded error, or that it did not finish."""
@@ -108,7 +141,12 @@ class JobPool:
         for j in todo:
             folder = self.folder(j)
             extra = []
-            if (folder / "checkpoints" / "last.ckpt").is_file():
+            if changed := self.changes(j):
+                shown = "; ".join(changed[:6]) + (f"; and {len(changed) - 6} more" if len(changed) > 6 else "")
+                print(f"study: job {j.name} was trained with other settings than its overrides give now ({shown}): "
+                      "training it afresh", flush=True)
+                shutil.rmtree(folder)
+            elif (folder / "checkpoints" / "last.ckpt").is_file():
                 extra = ["resume=last"]  # an interrupted (or failed) run goes on from its last epoch
             elif folder.exists():
                 shutil.rmtree(folder)  # a run that left no checkpoint starts afresh
@@ -131,11 +169,21 @@ class JobPool:
             rc = proc.returncode
         finally:
             jobs_file.unlink(missing_ok=True)
+            self._changes.clear()  # the relaunched jobs were trained with the config of now
         self.last_failure = None
         if rc != 0 and not all(self.record(j) for j in todo):  # the multirun itself stopped (not a job's own failure)
             said = [t for t in tail if t and not t.startswith(("Set the environment variable", "[", " "))]
             self.last_failure = f"the multirun exited with code {rc} ({said[-1] if said else 'no message'}; {log_path})"
         return todo
+
+
+def _differences(then: Any, now: Any, key: str = "") -> list[tuple[str, Any, Any]]:
+    """(dotted key, value then, value now) of every setting in which two config trees differ
+    (``<unset>`` where one lacks it)."""
+    if isinstance(then, dict) and isinstance(now, dict):
+        return [d for k in sorted(set(then) | set(now), key=str)
+                for d in _differences(then.get(k, "<unset>"), now.get(k, "<unset>"), f"{key}.{k}" if key else str(k))]
+    return [] if then == now else [(key, then, now)]
 
 
 def aggregate(per_seed: Sequence[Mapping[str, Mapping[str, float]]]) -> dict[str, dict[str, dict[str, float]]]:
