@@ -189,8 +189,9 @@ def test_params_command_reports_unet3d_and_lidarmtl_counts():
         paper = compose("train", overrides=["+task=lidarmtl", "od_head=paper", "data.voxel_size=[0.1,0.1,0.1]"])
     rows = report(cfg)
     assert rows["backbone (unet3d)"] == 1_897_952
-    # FG, DA, GC 16->1; IP 16->3; GH (16 + 3 heights above the local lowest returns) -> 6
-    assert rows["total"] == 1_897_952 + 3 * 17 + 3 * 17 + 19 * 6 + 6
+    # FG, DA, GC 16->1; IP 16->3; GH (16 + 3 heights above the local lowest returns) -> its hidden
+    # layer of 64 (no bias, then BN's scale and shift) -> 6
+    assert rows["total"] == 1_897_952 + 3 * 17 + 3 * 17 + 19 * 64 + 2 * 64 + 64 * 6 + 6
     # the LidarMTL model of the paper (UNet3D + conv_out, BEV head, five point heads) at 0.1 m voxels
     assert report(paper)["total"] == 6_522_346
 
