@@ -11,6 +11,6 @@ preset:
 seeds: 2
 loss_weights:
   # two grid points (GH's weight 1 and 10: the gradients study's fix) instead of
-  # hparams_search=loss_weights_grid's six: with the ten balancers that is 28 networks of about
-  # 10 minutes on 2 cores beside the shared default-weights one, the longest of the five studies
+  # hparams_search=loss_weights_grid's six: with the ten balancers that is 30 jobs (15 networks x
+  # 2 seeds) of about 3.3 minutes each on a 2-core AMD EPYC in bf16, the longest of the five studies
   grid: {balancer.weights.gh: [1, 10]}
