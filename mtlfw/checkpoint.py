@@ -6,16 +6,12 @@ file behind. Nothing here imports Lightning: an inference process reads checkpoi
 
 from __future__ import annotations
 
-import logging
 import pickle
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import torch
-
-log = logging.getLogger("mtlfw.checkpoint")
-
 
 #: the layout of what mtlfw writes into a checkpoint (1: before ``data_spec``; 2: with it)
 CHECKPOINT_FORMAT = 2

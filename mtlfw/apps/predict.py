@@ -94,8 +94,7 @@ def _predictor(cfg: DictConfig, precision: str, command: str = "predict") -> tup
 
     ckpt = Path(cfg.ckpt)
     try:
-        return Predictor.from_checkpoint(ckpt, precision=precision,
-                                         plugins=list(cfg.get("plugins") or [])), ckpt
+        return Predictor.from_checkpoint(ckpt, precision=precision, plugins=list(cfg.get("plugins") or [])), ckpt
     except (CheckpointError, RegistryError, PluginError, ValueError) as e:
         raise SystemExit(f"{command}: {e}") from None
 

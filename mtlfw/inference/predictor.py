@@ -143,8 +143,9 @@ class Predictor:
     def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", precision: str = "auto",
                         plugins: Sequence[str] = (), compile: str | None = None
                         ) -> Predictor:
-        """The network of an mtlfw checkpoint (read as data, never code), with the built-in heads and ``plugins`` (modules that register
-        a plugin's heads or backbone; entry-point plugins load by themselves) registered."""
+        """The network of an mtlfw checkpoint (read as data, never code), with the built-in heads
+        and ``plugins`` (modules that register a plugin's heads or backbone; entry-point plugins
+        load by themselves) registered."""
         from mtlfw.checkpoint import check_format, read_mtlfw_checkpoint
         from mtlfw.model import MultiTaskModel
         from mtlfw.registry import RegistryError, config_dict, load_plugins
