@@ -98,35 +98,42 @@ def test_bitmap_strided_map_equals_the_hash_and_the_torch_builders(ks, stride, p
         assert torch.equal(bitmap.out_indices.long(), other.out_indices.long())
 
 
+def _same_pairs(got, want) -> int:
+    pairs = int(want.offs[-1])
+    assert (got.n_out, got.k, got.n_in) == (want.n_out, want.k, want.n_in)
+    assert torch.equal(got.offs, want.offs)
+    assert torch.equal(got.rows[:pairs], want.rows[:pairs]) and torch.equal(got.idx[:pairs], want.idx[:pairs])
+    return pairs
+
+
 @pytest.mark.parametrize("ks,stride,pad", [((3, 3, 3), (2, 2, 2), (1, 1, 1)), ((3, 1, 1), (2, 1, 1), (0, 0, 0)),
                                            ((5, 3, 4), (3, 1, 2), (2, 0, 3))])
 @pytest.mark.parametrize("threads", [1, 2, 3])
-def test_a_strided_maps_plan_from_its_transpose_equals_the_plan_of_its_table(ks, stride, pad, threads):
-    """The forward plan read down table_t (no table built) is the table's plan, pair for pair, on
-    any thread count; for inputs out of key order the builder refuses the one-pass read and the
-    operator builds the table's plan instead: the same pairs."""
+@pytest.mark.parametrize("builder", ["bitmap", "hash"])
+def test_a_strided_maps_plans_made_with_it_equal_the_plans_of_its_tables(ks, stride, pad, threads, builder,
+                                                                          monkeypatch):
+    """Both plans a native strided map is built with (the forward one, and the transposed one of
+    the inverse conv and the input gradient) are the plans of its two tables, pair for pair, on
+    any thread count and either builder; for inputs out of key order the forward plan cannot be
+    read down the inputs and is built through the table instead: the same pairs."""
     if not native.available():
         pytest.skip("no native kernels")
+    if builder == "hash":
+        monkeypatch.setattr(native.kernel_map, "BITMAP_MAX_CELLS", 0)
     shape = (20, 64, 64)
     idx = random_sites(9000, shape, 3, torch.Generator().manual_seed(7))
+    shuffled = idx[torch.randperm(idx.shape[0], generator=torch.Generator().manual_seed(8))]
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(threads)
-        km = kernel_map.build_conv_map(idx, shape, ks, stride, pad)
-        assert km._table is None  # the native builder leaves it to first use
-        got = km.plan()
-        assert km._table is None  # ... which the plan did not need
-        want = native.plan(km.table, idx.shape[0])
-        pairs = int(want.offs[-1])
-        assert torch.equal(got.offs, want.offs) and pairs > 0
-        assert torch.equal(got.rows[:pairs], want.rows[:pairs]) and torch.equal(got.idx[:pairs], want.idx[:pairs])
-        shuffled = idx[torch.randperm(idx.shape[0], generator=torch.Generator().manual_seed(8))]
-        km2 = kernel_map.build_conv_map(shuffled, shape, ks, stride, pad)
-        p2 = km2.plan()
-        want2 = native.plan(km2.table, shuffled.shape[0])
-        pairs2 = int(want2.offs[-1])
-        assert torch.equal(p2.offs, want2.offs) and pairs2 > 0
-        assert torch.equal(p2.rows[:pairs2], want2.rows[:pairs2]) and torch.equal(p2.idx[:pairs2], want2.idx[:pairs2])
+        for sites in (idx, shuffled):
+            km = kernel_map.build_conv_map(sites, shape, ks, stride, pad)
+            assert km._table is None  # the native builder leaves it to first use
+            got, got_t = km.plan(), km.plan(transposed=True)
+            assert km._table is None  # ... which the plans did not need
+            m = km.out_indices.shape[0]
+            assert _same_pairs(got, native.plan(km.table, sites.shape[0])) > 0
+            assert _same_pairs(got_t, native.plan(km.table_t, m)) > 0
     finally:
         torch.set_num_threads(before)
 

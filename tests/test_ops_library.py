@@ -14,7 +14,7 @@ from mtlfw.ops.native.library import registered
 
 pytestmark = pytest.mark.skipif(not native.available(), reason="no native kernels")
 
-OPERATORS = {"conv_fill", "conv_table", "dp_gather_gemm", "dp_gather_wgrad", "gather_gemm", "gather_gemm_bf16",
+OPERATORS = {"conv_fill", "conv_map", "conv_table", "dp_gather_gemm", "dp_gather_wgrad", "gather_gemm", "gather_gemm_bf16",
              "gather_wgrad", "gather_wgrad_bf16", "keys_to_coords", "plan", "plan_from_transposed",
              "points_in_boxes", "subm_table", "voxelize"}
 
@@ -32,7 +32,7 @@ def test_every_kernel_entry_point_is_a_registered_operator():
 
     # every C function that reads or writes tensors has its operator (the rest report the build)
     queries = {"tile_rows", "threads_used", "openmp", "amx_available", "bf16_units", "dp_available", "amx_emulated",
-               "conv_table_bitmap", "conv_finish", "plan_build"}
+               "conv_table_bitmap", "conv_map_bitmap", "conv_finish", "plan_build"}
     assert {n.removeprefix("mtlfw_") for n in SIGNATURES} - queries <= OPERATORS
 
 
@@ -45,6 +45,7 @@ def test_kernel_map_and_voxelizer_operators_pass_opcheck():
     for with_table in (True, False):
         _check(torch.ops.mtlfw.conv_table.default, (idx, list(shape), [5, 10, 11], [3, 3, 3], [2, 2, 2], [1, 1, 1],
                                                     with_table))
+    _check(torch.ops.mtlfw.conv_map.default, (idx, list(shape), [5, 10, 11], [3, 3, 3], [2, 2, 2], [1, 1, 1]))
     cm = build_conv_map(idx, shape, (3, 3, 3), (2, 2, 2), (1, 1, 1))
     m = cm.out_indices.shape[0]
     _check(torch.ops.mtlfw.conv_fill.default, (cm.table_t, m))

@@ -57,9 +57,11 @@ class KernelMap:
     ``table_t`` may be left None for submanifold maps: it is then derived on first use (the
     offsets are symmetric, so it is ``table`` with the offsets reversed), which keeps
     inference from paying for it. ``table`` may be left None for a strided map whose
-    ``table_t`` is given: it is filled from ``table_t`` on first use, and its plan is built
-    from ``table_t`` directly where the inputs' order allows it
-    (:func:`native.plan_from_transposed`), so the native kernels never need the table.
+    ``table_t`` is given: it is filled from ``table_t`` on first use. The native strided
+    builder (:func:`native.conv_map`) hands over both plans with the map, made in its own
+    passes, so the native kernels need neither the table nor another pass over ``table_t``;
+    a map given without them builds its forward plan from ``table_t`` where the inputs' order
+    allows it (:func:`native.plan_from_transposed`).
     """
 
     _table: Tensor | None  # (N_out, K) int64, N_in = none
@@ -191,7 +193,8 @@ def build_conv_map(
 
 
 def _build_conv_map_native(indices, spatial_shape, out_shape, kernel_size, stride, padding) -> KernelMap:
-    table, table_t, keys = native.conv_table(indices, spatial_shape, out_shape, kernel_size, stride, padding,
-                                             with_table=False)
-    return KernelMap(table, table_t, indices, keys_to_indices(keys, out_shape), spatial_shape, out_shape,
-                     kernel_size, stride, padding, False)
+    table_t, out_indices, plan_t, plan = native.conv_map(indices, spatial_shape, out_shape, kernel_size, stride, padding)
+    km = KernelMap(None, table_t, indices, out_indices, spatial_shape, out_shape,
+                   kernel_size, stride, padding, False)
+    km._plans[True], km._plans[False] = plan_t, plan  # made with the map: no pass over table_t for them
+    return km

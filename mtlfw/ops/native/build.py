@@ -62,6 +62,7 @@ SIGNATURES = {
     "mtlfw_gather_gemm_bf16": ([p, i64, i64, p, i64, i64, p, i64, i64, i64, p, c_int, p, c_int, c_int], c_int),
     "mtlfw_gather_wgrad_bf16": ([p, i64, i64, p, i64, i64, p, i64, i64, i64, p, c_int], c_int),
     "mtlfw_conv_table_bitmap": ([p, i64, i64, p, p, p, p, p, p, c_int], i64),
+    "mtlfw_conv_map_bitmap": ([p, i64, i64, p, p, p, p, p, p, p, p, p, p, p, p, p, p, c_int], i64),
     "mtlfw_conv_fill": ([p, i64, i64, i64, p, c_int], None),
     "mtlfw_keys_to_coords": ([p, i64, i64, i64, i64, p], None),
     "mtlfw_voxelize": ([p, i64, i64, p, p, p, p, i64, i64, i64, p, p, p, p], i64),

@@ -50,7 +50,7 @@ static inline void epilogue(const job_t *J, float *dst, const float *src, int64_
     }
 }
 
-#define TILE 128
+#define TILE MTLFW_PLAN_TILE
 static inline int64_t take_tile(const job_t *J) {
     return __atomic_fetch_add(J->next_tile, TILE, __ATOMIC_RELAXED);
 }

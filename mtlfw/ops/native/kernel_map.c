@@ -357,98 +357,208 @@ void mtlfw_conv_finish(int64_t *table_t, int64_t n, int64_t K, const int64_t *ra
  * (batch_size x OD x OH x OW bits) marks the outputs any input reaches; each output's id is
  * its rank among the marked bits (prefix popcounts per 64-bit word), so outputs come out
  * numbered in key order directly. Fills table_t (n, K) with output ranks, m = none;
- * out_keys (capacity n*K) with the sorted output keys; returns m, or -1 when the bitmap
- * cannot be allocated (the caller falls back to the hash-table builder). Marking and
- * ranking are split over threads by input row: each thread marks a bitmap of its own (plain
- * ORs: an atomic OR per tap was most of the marking pass), OR-ed into the first one after,
- * or, where one bitmap per thread would take more than BM_PRIVATE_BYTES, all mark one with
- * atomic ORs. The result does not depend on the thread count. */
+ * out_keys (capacity n*K) with the sorted output keys; returns m, or -1 when memory cannot be
+ * allocated (the caller falls back to the hash-table builder). Marking and ranking are split
+ * over threads by input row (in whole tiles of MTLFW_PLAN_TILE rows): each thread marks a
+ * bitmap of its own (plain ORs: an atomic OR per tap was most of the marking pass), OR-ed into
+ * the first one after, or, where one bitmap per thread would take more than BM_PRIVATE_BYTES,
+ * all mark one with atomic ORs. Each pass visits only the taps of a row that reach an output
+ * (per axis the taps that divide exactly: 1-8 of a 3x3x3 stride-2 kernel's 27), the marking
+ * pass writes nothing but bits, and the ranking pass writes each row of table_t once.
+ *
+ * With plans (mtlfw_conv_map_bitmap), the same passes also give both plans the native kernels
+ * read the map through (gather_gemm.c's format, bit for bit what mtlfw_plan_build and
+ * mtlfw_plan_from_transposed make of table_t), so no pass over table_t is needed for them:
+ *   - the transposed plan (the table_t direction: inverse conv, input gradient): pairs grouped
+ *     by tile of input rows and offset, collected per tile while ranking;
+ *   - the forward plan (the table direction): pairs grouped by tile of output rows and
+ *     offset, rows ascending, counted while ranking and scattered in a third pass. Read down
+ *     the inputs, an offset's outputs grow with the input row wherever the inputs are sorted
+ *     (the voxelizer's and every strided map's are); that is checked, and where it fails
+ *     info[1] is 0 and the forward plan is left to the caller;
+ * and, where out_coords is given (capacity n*K rows), the outputs' (batch, z, y, x) rows. Per
+ * row its taps are found once: the marking pass keeps them for the ranking pass.
+ * The result does not depend on the thread count. */
 /* the most memory one bitmap per thread may take (beyond it: one bitmap, atomic ORs) */
 #define BM_PRIVATE_BYTES (64ull << 20)
+#define PT MTLFW_PLAN_TILE
 
 typedef struct {
     const int32_t *coords; int64_t i0, i1, K, kz, ky, kx, OD, OH, OW;
     const int64_t *stride, *pad;
     int64_t *table_t; uint64_t *bits; const int64_t *base; int64_t m;
     int phase, atomic;  /* atomic: several threads mark the same bitmap */
+    /* plans (NULL: none): the transposed plan's offs / rows / idx, this thread's share of them
+     * starting at tat; the forward plan's counts (then cursors) per group and first / last
+     * output per offset (the order check), its rows / idx */
+    int64_t *t_offs; uint8_t *t_rows; int32_t *t_idx; int64_t tat;
+    int64_t *f_cnt, *f_first, *f_last; uint8_t *f_rows; int32_t *f_idx; int bad, fail;
+    /* the marking pass's taps, for the ranking pass: per row their count, then key << 9 | offset */
+    uint16_t *tap_n; int64_t *taps;
 } bm_job_t;
 
-/* out coordinate along one axis of each of the k taps for input coordinate c (-1: none):
- * o = (c + pad - a) / stride where that divides exactly and lands inside [0, size). One
- * division per axis and row: (q, r) = divmod(c + pad, stride) is walked down tap by tap (a
- * division per tap was 40 % of the map's marking pass). */
-static inline void bm_axis(int64_t c, int64_t pad, int64_t stride, int64_t size, int64_t k, int64_t *o) {
-    int64_t v = c + pad, q = v >= 0 ? v / stride : 0, r = v - q * stride;
+/* The taps along one axis of input coordinate c that reach an output: tap[q] (in [0, k)) and its
+ * output coordinate o[q] = (c + pad - tap) / stride, exact and inside [0, size); returns how many.
+ * One division per axis and row: (q, r) = divmod(c + pad, stride) walked down tap by tap. */
+static inline int bm_taps(int64_t c, int64_t pad, int64_t stride, int64_t size, int64_t k, int64_t *tap, int64_t *o) {
+    int64_t v = c + pad;
+    int64_t q = v < 0 ? 0 : stride == 1 ? v : stride == 2 ? v >> 1 : v / stride;  /* a 64-bit divide: ~40 cycles */
+    int64_t r = v - q * stride;
+    int cnt = 0;
     for (int64_t a = 0; a < k; ++a, --v) {
-        o[a] = v >= 0 && r == 0 && q < size ? q : -1;
+        if (v >= 0 && r == 0 && q < size) { tap[cnt] = a; o[cnt] = q; ++cnt; }
         if (--r < 0) { r += stride; --q; }
     }
+    return cnt;
+}
+
+/* the valid taps of input row c: their offsets k[] and output keys key[]; returns how many */
+static inline int bm_row(const bm_job_t *J, const int32_t *c, int64_t *kk, int64_t *key) {
+    int64_t za[MAX_K], zo[MAX_K], yb[MAX_K], yo[MAX_K], xd[MAX_K], xo[MAX_K];
+    const int nz = bm_taps(c[1], J->pad[0], J->stride[0], J->OD, J->kz, za, zo);
+    if (!nz) return 0;
+    const int ny = bm_taps(c[2], J->pad[1], J->stride[1], J->OH, J->ky, yb, yo);
+    if (!ny) return 0;
+    const int nx = bm_taps(c[3], J->pad[2], J->stride[2], J->OW, J->kx, xd, xo);
+    int cnt = 0;
+    for (int a = 0; a < nz; ++a)
+        for (int b = 0; b < ny; ++b) {
+            const int64_t row = ((c[0] * J->OD + zo[a]) * J->OH + yo[b]) * J->OW, k0 = (za[a] * J->ky + yb[b]) * J->kx;
+            for (int d = 0; d < nx; ++d) { kk[cnt] = k0 + xd[d]; key[cnt] = row + xo[d]; ++cnt; }
+        }
+    return cnt;
 }
 
 static void bm_mark(const bm_job_t *J) {
-    /* the divisions are per axis and tap (kz + ky + kx of them a row), not per offset */
-    int64_t oz[MAX_K], oy[MAX_K], ox[MAX_K];
+    int64_t kk[MAX_K], key[MAX_K];
+    int64_t *tp = J->taps;
     for (int64_t i = J->i0; i < J->i1; ++i) {
-        const int32_t *c = J->coords + 4 * i;
-        int64_t *t = J->table_t + i * J->K;
-        bm_axis(c[1], J->pad[0], J->stride[0], J->OD, J->kz, oz);
-        bm_axis(c[2], J->pad[1], J->stride[1], J->OH, J->ky, oy);
-        bm_axis(c[3], J->pad[2], J->stride[2], J->OW, J->kx, ox);
-        int64_t k = 0;
-        for (int64_t a = 0; a < J->kz; ++a) {
-            for (int64_t b = 0; b < J->ky; ++b) {
-                const int ok = oz[a] >= 0 && oy[b] >= 0;
-                const int64_t row = ((c[0] * J->OD + oz[a]) * J->OH + oy[b]) * J->OW;
-                for (int64_t d = 0; d < J->kx; ++d, ++k) {
-                    if (!ok || ox[d] < 0) { t[k] = -1; continue; }
-                    const int64_t key = row + ox[d];
-                    if (J->atomic) __atomic_fetch_or(&J->bits[key >> 6], 1ull << (key & 63), __ATOMIC_RELAXED);
-                    else J->bits[key >> 6] |= 1ull << (key & 63);
-                    t[k] = key;
-                }
-            }
+        const int cnt = bm_row(J, J->coords + 4 * i, kk, key);
+        if (tp) {
+            J->tap_n[i - J->i0] = (uint16_t)cnt;
+            for (int q = 0; q < cnt; ++q) *tp++ = key[q] << 9 | kk[q];
+        }
+        for (int q = 0; q < cnt; ++q) {
+            if (J->atomic) __atomic_fetch_or(&J->bits[key[q] >> 6], 1ull << (key[q] & 63), __ATOMIC_RELAXED);
+            else J->bits[key[q] >> 6] |= 1ull << (key[q] & 63);
         }
     }
 }
 
-static void bm_rank(const bm_job_t *J) {
-    for (int64_t q = J->i0 * J->K; q < J->i1 * J->K; ++q) {
-        const int64_t key = J->table_t[q];
-        if (key < 0) { J->table_t[q] = J->m; continue; }
-        const uint64_t below = J->bits[key >> 6] & ((1ull << (key & 63)) - 1);
-        J->table_t[q] = J->base[key >> 6] + __builtin_popcountll(below);
+static inline int64_t bm_rank_of(const bm_job_t *J, int64_t key) {
+    const uint64_t below = J->bits[key >> 6] & ((1ull << (key & 63)) - 1);
+    return J->base[key >> 6] + __builtin_popcountll(below);
+}
+
+static void *bm_rank(bm_job_t *J) {
+    const int64_t K = J->K, m = J->m;
+    int64_t kk[MAX_K], key[MAX_K];
+    uint8_t *tr = NULL; int32_t *ti = NULL; int64_t *tc = NULL;
+    if (J->t_offs) {
+        tr = (uint8_t *)malloc((size_t)(K * PT));
+        ti = (int32_t *)malloc((size_t)(K * PT) * sizeof(int32_t));
+        tc = (int64_t *)calloc((size_t)K, sizeof(int64_t));
+        if (!tr || !ti || !tc) { free(tr); free(ti); free(tc); J->fail = 1; return NULL; }
+        for (int64_t k = 0; k < K; ++k) { J->f_first[k] = -1; J->f_last[k] = -1; }
     }
+    const int64_t *tp = J->taps;
+    for (int64_t i = J->i0; i < J->i1; ++i) {
+        int64_t *t = J->table_t + i * K;
+        for (int64_t k = 0; k < K; ++k) t[k] = m;
+        int cnt;
+        if (tp) {  /* the taps the marking pass found */
+            cnt = J->tap_n[i - J->i0];
+            for (int q = 0; q < cnt; ++q, ++tp) { kk[q] = *tp & 511; key[q] = *tp >> 9; }
+        } else {
+            cnt = bm_row(J, J->coords + 4 * i, kk, key);
+        }
+        if (!tc) {
+            for (int q = 0; q < cnt; ++q) t[kk[q]] = bm_rank_of(J, key[q]);
+            continue;
+        }
+        const uint8_t ri = (uint8_t)(i % PT);
+        for (int q = 0; q < cnt; ++q) {  /* a row has one pair per offset at most: any order of its taps */
+            const int64_t k = kk[q], r = bm_rank_of(J, key[q]);
+            t[k] = r;
+            tr[k * PT + tc[k]] = ri; ti[k * PT + tc[k]] = (int32_t)r; ++tc[k];
+            if (r <= J->f_last[k]) J->bad = 1;
+            if (J->f_first[k] < 0) J->f_first[k] = r;
+            J->f_last[k] = r;
+            ++J->f_cnt[(r / PT) * K + k];
+        }
+        if (i % PT == PT - 1 || i + 1 == J->i1) {  /* the end of an input tile: its groups out */
+            int64_t *o = J->t_offs + 1 + (i / PT) * K;
+            for (int64_t k = 0; k < K; ++k) {
+                memcpy(J->t_rows + J->tat, tr + k * PT, (size_t)tc[k]);
+                memcpy(J->t_idx + J->tat, ti + k * PT, (size_t)tc[k] * sizeof(int32_t));
+                J->tat += tc[k];
+                o[k] = tc[k];
+                tc[k] = 0;
+            }
+        }
+    }
+    free(tr); free(ti); free(tc);
+    return NULL;
+}
+
+/* the forward plan's pairs scattered: f_cnt holds this thread's cursor per group. The pairs are
+ * read from the transposed plan's groups of the thread's input tiles, a stream of 5 bytes a pair
+ * (reading them back from table_t was a cache miss a pair, most of this pass); per offset they
+ * come in ascending input row, the order the forward groups list them in. */
+static void bm_scatter(const bm_job_t *J) {
+    const int64_t K = J->K;
+    for (int64_t tile = J->i0 / PT; tile * PT < J->i1; ++tile)
+        for (int64_t k = 0; k < K; ++k) {
+            const int64_t g = tile * K + k, s = J->t_offs[g], e = J->t_offs[g + 1];
+            for (int64_t q = s; q < e; ++q) {
+                const int64_t r = J->t_idx[q], at = J->f_cnt[(r / PT) * K + k]++;
+                J->f_rows[at] = (uint8_t)(r % PT);
+                J->f_idx[at] = (int32_t)(tile * PT + J->t_rows[q]);
+            }
+        }
 }
 
 static void *bm_thread(void *p) {
-    const bm_job_t *J = (const bm_job_t *)p;
-    if (J->phase == 0) bm_mark(J); else bm_rank(J);
+    bm_job_t *J = (bm_job_t *)p;
+    if (J->phase == 0) bm_mark(J);
+    else if (J->phase == 1) bm_rank(J);
+    else bm_scatter(J);
     return NULL;
 }
 
 static void bm_run(bm_job_t *jobs, int nthreads) { par_run(nthreads, bm_thread, jobs, sizeof(bm_job_t)); }
 
-int64_t mtlfw_conv_table_bitmap(const int32_t *coords, int64_t n, int64_t batch_size, const int64_t *out_shape,
-                                const int64_t *ksize, const int64_t *stride, const int64_t *pad, int64_t *table_t,
-                                int64_t *out_keys, int nthreads) {
+int64_t mtlfw_conv_map_bitmap(const int32_t *coords, int64_t n, int64_t batch_size, const int64_t *out_shape,
+                              const int64_t *ksize, const int64_t *stride, const int64_t *pad, int64_t *table_t,
+                              int64_t *out_keys, int64_t *t_offs, uint8_t *t_rows, int32_t *t_idx, int64_t *f_offs,
+                              uint8_t *f_rows, int32_t *f_idx, int64_t *info, int32_t *out_coords, int nthreads) {
     const int64_t OD = out_shape[0], OH = out_shape[1], OW = out_shape[2];
     const int64_t K = ksize[0] * ksize[1] * ksize[2];
     const int64_t cells = batch_size * OD * OH * OW, words = (cells + 63) / 64;
-    if (ksize[0] > MAX_K || ksize[1] > MAX_K || ksize[2] > MAX_K) return -1;  /* bm_mark's per-axis tap buffers */
+    const int plans = t_offs != NULL;
+    if (ksize[0] > MAX_K || ksize[1] > MAX_K || ksize[2] > MAX_K || K > MAX_K) return -1;  /* per-row tap buffers */
     if (nthreads < 1) nthreads = 1;
     if (nthreads > 64) nthreads = 64;
     if (n < 4096) nthreads = 1;
-    const int64_t wcap = words > 0 ? words : 1;
+    const int64_t wcap = words > 0 ? words : 1, itiles = (n + PT - 1) / PT;
     const int private_maps = nthreads > 1 && (uint64_t)wcap * 8u * (uint64_t)nthreads <= BM_PRIVATE_BYTES;
     const int nmaps = private_maps ? nthreads : 1;
     uint64_t *bits = (uint64_t *)calloc((size_t)(wcap * nmaps), sizeof(uint64_t));
     int64_t *base = (int64_t *)malloc((size_t)(words + 1) * sizeof(int64_t));
     if (!bits || !base) { free(bits); free(base); return -1; }
+    /* the taps kept between the passes (K < 512 and keys < 2^54: they pack into one int64) */
+    const int keep = K < 512 && cells < (1ll << 54);
+    int64_t *taps = keep ? (int64_t *)malloc((size_t)(n > 0 ? n * K : 1) * sizeof(int64_t)) : NULL;
+    uint16_t *tap_n = keep ? (uint16_t *)malloc((size_t)(n > 0 ? n : 1) * sizeof(uint16_t)) : NULL;
+    if (keep && (!taps || !tap_n)) { free(taps); free(tap_n); free(bits); free(base); return -1; }
     bm_job_t jobs[64];
     for (int t = 0; t < nthreads; ++t) {
-        bm_job_t J = {coords, n * t / nthreads, n * (t + 1) / nthreads, K, ksize[0], ksize[1], ksize[2], OD, OH, OW,
+        int64_t i0 = itiles * t / nthreads * PT, i1 = itiles * (t + 1) / nthreads * PT;  /* whole input tiles */
+        bm_job_t J = {coords, i0 < n ? i0 : n, i1 < n ? i1 : n, K, ksize[0], ksize[1], ksize[2], OD, OH, OW,
                       stride, pad, table_t, private_maps ? bits + t * wcap : bits, base, 0, 0,
-                      nthreads > 1 && !private_maps};
+                      nthreads > 1 && !private_maps,
+                      NULL, NULL, NULL, (i0 < n ? i0 : n) * K, NULL, NULL, NULL, NULL, NULL, 0, 0,
+                      keep ? tap_n + (i0 < n ? i0 : n) : NULL, keep ? taps + (i0 < n ? i0 : n) * K : NULL};
         jobs[t] = J;
     }
     bm_run(jobs, nthreads);
@@ -456,17 +566,79 @@ int64_t mtlfw_conv_table_bitmap(const int32_t *coords, int64_t n, int64_t batch_
         const uint64_t *b = bits + t * wcap;
         for (int64_t w = 0; w < words; ++w) bits[w] |= b[w];
     }
-    for (int t = 0; t < nthreads; ++t) jobs[t].bits = bits;
     int64_t m = 0;
     for (int64_t w = 0; w < words; ++w) {
         base[w] = m;
         for (uint64_t v = bits[w]; v; v &= v - 1) out_keys[m++] = w * 64 + __builtin_ctzll(v);
     }
     base[words] = m;
-    for (int t = 0; t < nthreads; ++t) { jobs[t].phase = 1; jobs[t].m = m; }
+    if (out_coords) mtlfw_keys_to_coords(out_keys, m, OD, OH, OW, out_coords);
+    const int64_t groups = (m + PT - 1) / PT * K;
+    int64_t *mem = NULL;
+    if (plans) {
+        mem = (int64_t *)calloc((size_t)nthreads * (size_t)(groups + 2 * K + 1), sizeof(int64_t));
+        if (!mem) { free(bits); free(base); free(taps); free(tap_n); return -1; }
+        t_offs[0] = 0;
+    }
+    for (int t = 0; t < nthreads; ++t) {
+        bm_job_t *J = &jobs[t];
+        J->bits = bits; J->phase = 1; J->m = m;
+        if (plans) {
+            int64_t *b = mem + (size_t)t * (size_t)(groups + 2 * K + 1);
+            J->t_offs = t_offs; J->t_rows = t_rows; J->t_idx = t_idx;
+            J->f_cnt = b; J->f_first = b + groups; J->f_last = b + groups + K; J->f_rows = f_rows; J->f_idx = f_idx;
+        }
+    }
     bm_run(jobs, nthreads);
-    free(bits); free(base);
+    free(bits); free(base); free(taps); free(tap_n);
+    if (!plans) return m;
+    int fail = 0, bad = 0;
+    for (int t = 0; t < nthreads; ++t) { fail |= jobs[t].fail; bad |= jobs[t].bad; }
+    if (fail) { free(mem); return -1; }
+    /* the transposed plan: prefix sums, each thread's run down to its place */
+    for (int64_t q = 0; q < itiles * K; ++q) t_offs[q + 1] += t_offs[q];
+    for (int t = 1; t < nthreads; ++t) {
+        const int64_t from = jobs[t].i0 * K, to = t_offs[jobs[t].i0 / PT * K];
+        const int64_t len = jobs[t].tat - from;
+        if (from != to && len > 0) {
+            memmove(t_rows + to, t_rows + from, (size_t)len);
+            memmove(t_idx + to, t_idx + from, (size_t)len * sizeof(int32_t));
+        }
+    }
+    const int64_t pairs = t_offs[itiles * K];
+    info[0] = pairs;
+    for (int64_t k = 0; k < K && !bad; ++k) {  /* the order check across the threads' row ranges */
+        int64_t prev = -1;
+        for (int t = 0; t < nthreads; ++t) {
+            if (jobs[t].f_first[k] < 0) continue;
+            if (jobs[t].f_first[k] <= prev) bad = 1;
+            prev = jobs[t].f_last[k];
+        }
+    }
+    info[1] = !bad;
+    if (!bad) {  /* the forward plan: cursors per (group, thread), then the scatter */
+        int64_t at = 0;
+        for (int64_t g = 0; g < groups; ++g) {
+            f_offs[g] = at;
+            for (int t = 0; t < nthreads; ++t) {
+                const int64_t c = jobs[t].f_cnt[g];
+                jobs[t].f_cnt[g] = at;
+                at += c;
+            }
+        }
+        f_offs[groups] = at;
+        for (int t = 0; t < nthreads; ++t) jobs[t].phase = 2;
+        bm_run(jobs, nthreads);
+    }
+    free(mem);
     return m;
+}
+
+int64_t mtlfw_conv_table_bitmap(const int32_t *coords, int64_t n, int64_t batch_size, const int64_t *out_shape,
+                                const int64_t *ksize, const int64_t *stride, const int64_t *pad, int64_t *table_t,
+                                int64_t *out_keys, int nthreads) {
+    return mtlfw_conv_map_bitmap(coords, n, batch_size, out_shape, ksize, stride, pad, table_t, out_keys, NULL, NULL,
+                                 NULL, NULL, NULL, NULL, NULL, NULL, nthreads);
 }
 
 /* table (m, K): the input row per (output, offset), n = none, from a ranked table_t; split

@@ -12,6 +12,7 @@ import torch
 from torch import Tensor
 
 from mtlfw.ops.native.build import _ptr, require_lib
+from mtlfw.ops.native.gather_gemm import Plan, _plan_op, _plan_t_op, _tiles
 from mtlfw.ops.native.library import dynamic_size, op
 
 
@@ -188,3 +189,64 @@ def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, str
     table, table_t, keys = torch.ops.mtlfw.conv_table(indices, *([int(v) for v in a] for a in (
         spatial_shape, out_shape, kernel_size, stride, padding)), with_table)
     return table if with_table else None, table_t, keys
+
+
+@op("mtlfw::conv_map")
+def _conv_map_op(indices: Tensor, spatial_shape: list[int], out_shape: list[int], kernel_size: list[int],
+                 stride: list[int], padding: list[int]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor,
+                                                                  Tensor]:
+    lib = require_lib()
+    coords = indices.to(torch.int32).contiguous()
+    n = coords.shape[0]
+    k = math.prod(kernel_size)
+    batch = int(coords[:, 0].max()) + 1 if n else 1
+    cells = batch * math.prod(out_shape)
+    if cells <= BITMAP_MAX_CELLS and n < 2**31:
+        cap = max(n * k, 1)
+        table_t = torch.empty(n, k, dtype=torch.long)
+        keys = torch.empty(cap, dtype=torch.long)
+        out = torch.empty(min(cap, cells), 4, dtype=torch.int32)
+        t_offs = torch.empty(_tiles(n) * k + 1, dtype=torch.long)
+        t_rows, t_idx = torch.empty(cap, dtype=torch.uint8), torch.empty(cap, dtype=torch.int32)
+        f_offs = torch.empty(_tiles(min(cap, cells)) * k + 1, dtype=torch.long)
+        f_rows, f_idx = torch.empty(cap, dtype=torch.uint8), torch.empty(cap, dtype=torch.int32)
+        info = torch.zeros(2, dtype=torch.long)
+        args = [_i64(out_shape), _i64(kernel_size), _i64(stride), _i64(padding)]
+        m = lib.mtlfw_conv_map_bitmap(_ptr(coords), n, batch, *(_ptr(a) for a in args), _ptr(table_t), _ptr(keys),
+                                      *(_ptr(a) for a in (t_offs, t_rows, t_idx, f_offs, f_rows, f_idx, info, out)),
+                                      torch.get_num_threads())
+        if m >= 0:
+            pairs = max(int(info[0]), 1)
+            if info[1]:
+                fwd = (f_offs[: _tiles(m) * k + 1], f_rows[:pairs], f_idx[:pairs])
+            else:  # inputs out of key order: the forward plan through the table
+                fwd = _plan_t_op(table_t, m)
+            return table_t, out[:m], t_offs, t_rows[:pairs], t_idx[:pairs], *fwd
+    _, table_t, keys = _conv_table_op(indices, spatial_shape, out_shape, kernel_size, stride, padding, False)
+    m = keys.shape[0]
+    return table_t, _keys_to_coords_op(keys, out_shape), *_plan_op(table_t, m), *_plan_t_op(table_t, m)
+
+
+@_conv_map_op.register_fake
+def _(indices, spatial_shape, out_shape, kernel_size, stride, padding):
+    m = dynamic_size()
+    pairs = dynamic_size(min=1)
+    n, k = indices.shape[0], math.prod(kernel_size)
+    return (indices.new_empty(n, k, dtype=torch.long), indices.new_empty(m, 4, dtype=torch.int32),
+            indices.new_empty(_tiles(n) * k + 1, dtype=torch.long), indices.new_empty(pairs, dtype=torch.uint8),
+            indices.new_empty(pairs, dtype=torch.int32), indices.new_empty(_tiles(m) * k + 1, dtype=torch.long),
+            indices.new_empty(pairs, dtype=torch.uint8), indices.new_empty(pairs, dtype=torch.int32))
+
+
+def conv_map(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, stride, padding
+             ) -> tuple[Tensor, Tensor, Plan, Plan]:
+    """A strided map with both plans the native kernels read it through: (table_t (N, K), the
+    output sites (M, 4) int32 (batch, z, y, x) in key order, the plan of ``table_t`` (the inverse
+    direction: :func:`plan` of it), the plan of the table (the forward direction:
+    :func:`plan_from_transposed` of ``table_t``)), equal to what :func:`conv_table`,
+    :func:`keys_to_coords` and those builders give, but made in the bitmap builder's own passes
+    (no pass over ``table_t``, no keys) where the output grid fits :data:`BITMAP_MAX_CELLS`."""
+    table_t, out, *p = torch.ops.mtlfw.conv_map(indices, *([int(v) for v in a] for a in (
+        spatial_shape, out_shape, kernel_size, stride, padding)))
+    n, k, m = table_t.shape[0], table_t.shape[1], out.shape[0]
+    return table_t, out, Plan(*p[:3], n, k, m), Plan(*p[3:], m, k, n)

@@ -8,6 +8,9 @@
 
 #include <stdint.h>
 
+/* rows of a plan's tile: its pairs are grouped by tile of this many output rows, then by offset */
+#define MTLFW_PLAN_TILE 128
+
 /* gather_gemm.c: fp32 gather-GEMM through plans (a kernel map's pairs grouped by output tile and offset) */
 int mtlfw_threads_used(int nthreads, int64_t n_rows);
 int mtlfw_tile_rows(void);
@@ -33,6 +36,10 @@ void mtlfw_conv_finish(int64_t *table_t, int64_t n, int64_t K, const int64_t *ra
 int64_t mtlfw_conv_table_bitmap(const int32_t *coords, int64_t n, int64_t batch_size, const int64_t *out_shape,
                                 const int64_t *ksize, const int64_t *stride, const int64_t *pad, int64_t *table_t,
                                 int64_t *out_keys, int nthreads);
+int64_t mtlfw_conv_map_bitmap(const int32_t *coords, int64_t n, int64_t batch_size, const int64_t *out_shape,
+                              const int64_t *ksize, const int64_t *stride, const int64_t *pad, int64_t *table_t,
+                              int64_t *out_keys, int64_t *t_offs, uint8_t *t_rows, int32_t *t_idx, int64_t *f_offs,
+                              uint8_t *f_rows, int32_t *f_idx, int64_t *info, int32_t *out_coords, int nthreads);
 void mtlfw_keys_to_coords(const int64_t *keys, int64_t m, int64_t D, int64_t H, int64_t W, int32_t *out);
 int64_t mtlfw_voxelize(const float *pts, int64_t n, int64_t C, const int64_t *bidx, const float *lo, const float *vs,
                        const int64_t *grid, int64_t B, int64_t max_pts, int64_t max_vox, int64_t *keys_out,
