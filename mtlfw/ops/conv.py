@@ -395,17 +395,18 @@ class _SparseConvBase(SparseModule):
 
     def _folded(self, bn: nn.BatchNorm1d | None, dtype: torch.dtype):
         """The weight with ``bn`` folded in, its shift, and (for bf16) the AMX-packed weight;
-        kept until a parameter or a running statistic changes (tensor version counters). Under
+        kept until a parameter or a running statistic changes (tensor version counters), one per
+        precision (a model run in fp32 and bf16 by turns folds each once). Under
         ``torch.compile`` / ``torch.export`` computed in the graph, never cached."""
         dt = torch.float64 if dtype == torch.float64 else torch.float32
-        key = None
+        slot = key = None
         if not tracing_graph():
             tensors = [self.weight, self.bias] + ([bn.weight, bn.bias, bn.running_mean, bn.running_var]
                                                   if bn is not None else [])
-            key = (dt, dtype == torch.bfloat16, id(bn), *version_key(tensors))
-            cache = getattr(self, "_fold_cache", None)
-            if cache is not None and cache[0] == key:
-                return cache[1], cache[2], cache[3]
+            slot, key = (dt, dtype == torch.bfloat16, id(bn)), version_key(tensors)
+            hit = self.__dict__.setdefault("_fold_cache", {}).get(slot)
+            if hit is not None and hit[0] == key:
+                return hit[1], hit[2], hit[3]
         w2, shift = _fold(self.weight2d(), self.bias, bn, dt)
         # weight2d() is a transposed view of the parameter and the product keeps its strides:
         # stored contiguous, the kernels do not copy it on every call
@@ -413,8 +414,8 @@ class _SparseConvBase(SparseModule):
         packed = None
         if dtype == torch.bfloat16 and native.usable_bf16(w2):
             packed = native.pack_weight_bf16(w2.view(self.num_offsets, self.in_channels, self.out_channels))
-        if key is not None:
-            self._fold_cache = (key, w2, shift, packed)
+        if slot is not None:
+            self._fold_cache[slot] = (key, w2, shift, packed)
         return w2, shift, packed
 
     def _map(self, x: SparseTensor) -> tuple[KernelMap, bool]:

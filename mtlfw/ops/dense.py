@@ -108,7 +108,8 @@ class FoldingSequential(nn.Sequential):
 
     The folded weights are kept, in the dtype the convolution computes in (the autocast dtype
     when autocast is on) and, on the CPU, channels_last (the layout oneDNN's convolutions run
-    fastest on), until a parameter or running statistic changes (tensor version counters)."""
+    fastest on), until a parameter or running statistic changes (tensor version counters), one
+    set per dtype and device (a model run in fp32 and bf16 by turns folds each once)."""
 
     def forward(self, x: Tensor) -> Tensor:  # type: ignore[override]
         if self.training or torch.is_grad_enabled():
@@ -140,8 +141,8 @@ class FoldingSequential(nn.Sequential):
         trace = tracing_graph()  # under torch.compile / torch.export: computed in the graph, not cached
         if not trace:
             tensors = [conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var]
-            key = (dt, x.device, *version_key(tensors))
-            hit = self.__dict__.setdefault("_fold_cache", {}).get(i)
+            slot, key = (i, dt, x.device), version_key(tensors)
+            hit = self.__dict__.setdefault("_fold_cache", {}).get(slot)
             if hit is not None and hit[0] == key:
                 return hit[1], hit[2]
         w, b = fuse_conv_bn(conv.weight.detach(), None if conv.bias is None else conv.bias.detach(), bn,
@@ -150,7 +151,7 @@ class FoldingSequential(nn.Sequential):
         if x.device.type == "cpu":
             w = w.contiguous(memory_format=torch.channels_last)
         if not trace:
-            self._fold_cache[i] = (key, w, b)
+            self._fold_cache[slot] = (key, w, b)
         return w, b
 
 
