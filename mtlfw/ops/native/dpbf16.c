@@ -210,8 +210,16 @@ static void *dp_wgrad_thread(void *p) {
                     const __m512i vb = gbr ? _mm512_maskz_loadu_epi16(m, gbr + 16 * t) : _mm512_setzero_si512();
                     _mm512_store_si512(gb + (q * ntile + t) * 32, _mm512_permutex2var_epi16(va, lo, vb));
                 }
+                /* the two input rows interleaved the same way, 16 channels a permute (a scalar loop
+                 * here cost as much as the products where C_in and C_out are 16) */
                 int32_t *xp = xb + q * (cin + 16);
-                for (int64_t c = 0; c < cin; ++c) xp[c] = (int32_t)((uint32_t)xa[c] | (uint32_t)(xbr ? xbr[c] : 0) << 16);
+                for (int64_t c = 0; c < cin; c += 16) {
+                    const int64_t w = cin - c < 16 ? cin - c : 16;
+                    const __mmask32 m = (__mmask32)((1u << w) - 1u);
+                    const __m512i va = _mm512_maskz_loadu_epi16(m, xa + c);
+                    const __m512i vb = xbr ? _mm512_maskz_loadu_epi16(m, xbr + c) : _mm512_setzero_si512();
+                    _mm512_storeu_si512(xp + c, _mm512_permutex2var_epi16(va, lo, vb));
+                }
             }
             float *gwk = J->gw + k * cin * cout;
             for (int64_t t = 0; t < ntile; ++t) {
