@@ -381,7 +381,7 @@ class _SparseConvBase(SparseModule):
         if low is not None and feats.dtype == torch.float32:
             feats = feats.to(low)
         if bn is not None or relu:
-            w2, shift, packed = self._folded(bn, feats.dtype)
+            w2, shift, packed = self._folded(bn, feats)
             f = _forward(feats, lambda: kmap.gather_table(transpose), w2, shift, relu, packed,
                          plan=lambda: kmap.plan(transpose))
             return SparseTensor(f, out_idx, out_shape, x.batch_size, x.indice_dict, validate=False)
@@ -393,11 +393,13 @@ class _SparseConvBase(SparseModule):
             f = f + self.bias.to(f.dtype)
         return SparseTensor(f, out_idx, out_shape, x.batch_size, x.indice_dict, validate=False)
 
-    def _folded(self, bn: nn.BatchNorm1d | None, dtype: torch.dtype):
-        """The weight with ``bn`` folded in, its shift, and (for bf16) the AMX-packed weight;
+    def _folded(self, bn: nn.BatchNorm1d | None, x: Tensor):
+        """The weight with ``bn`` folded in, its shift, and (for bf16 features ``x`` the bf16
+        kernels serve: AMX's or AVX512-BF16's) the packed weight;
         kept until a parameter or a running statistic changes (tensor version counters), one per
         precision (a model run in fp32 and bf16 by turns folds each once). Under
         ``torch.compile`` / ``torch.export`` computed in the graph, never cached."""
+        dtype = x.dtype
         dt = torch.float64 if dtype == torch.float64 else torch.float32
         slot = key = None
         if not tracing_graph():
@@ -412,7 +414,7 @@ class _SparseConvBase(SparseModule):
         # stored contiguous, the kernels do not copy it on every call
         w2 = w2.contiguous()
         packed = None
-        if dtype == torch.bfloat16 and native.usable_bf16(w2):
+        if _use_dp(x) or _use_amx(x, self.num_offsets):  # packed once, not by the kernel at every call
             packed = native.pack_weight_bf16(w2.view(self.num_offsets, self.in_channels, self.out_channels))
         if slot is not None:
             self._fold_cache[slot] = (key, w2, shift, packed)
