@@ -53,7 +53,9 @@ def test_a_first_build_says_so_and_the_native_command_builds_ahead(tmp_path):
     lines = [line for line in res.stderr.splitlines() if line.startswith("mtlfw:")]
     assert len(lines) == 2 and "compiling the native CPU kernels" in lines[0] and str(tmp_path) in lines[0]
     assert "native CPU kernels built in" in lines[1]
-    assert "14 custom operators" in res.stdout
+    from mtlfw.ops.native.library import registered
+
+    assert f"{len(registered())} custom operators" in res.stdout and "mtlfw::conv_map" in res.stdout
     again = _run("mtlfw.native", env, module=True)  # from the cache: nothing to say, nothing to wait for
     assert again.returncode == 0 and "compiling" not in again.stderr
     info = json.loads(_run("mtlfw.native", env, module=True, args=["--json"]).stdout)
