@@ -9,7 +9,7 @@ the model's voxel size. Inference = eval-mode forward + decoding (NMS included);
 = forward, losses, backward and an Adam step; bf16 = the same under ``torch.autocast`` with
 bfloat16 (what ``trainer.precision=bf16-mixed`` and ``precision=bf16`` run). Times are
 medians of interleaved repetitions (fp32, bf16, fp32, ...) after one warm-up run, so machine
-noise hits both alike.
+noise hits both alike; each repetition builds every kernel map, as a new frame does.
 
 GFLOP per frame counts the useful multiply-adds (x2) of every layer: sparse convolutions by
 their valid (output, input) pairs, dense convolutions and linear layers by their shapes,
@@ -45,6 +45,14 @@ MODELS = {
     "LidarMTL, CPU preset (small head, 0.2 m)": ["+task=lidarmtl"],
     "LidarBEV, CPU preset (small head, 0.2 m)": ["+task=od", "model=lidarbev"],
 }
+
+
+def new_frame(batch) -> None:
+    """Forget the kernel maps the last call left on ``batch``'s voxels, so each repetition builds
+    all of them, as a new frame does (the first one would otherwise stay cached on the batch)."""
+    cache = getattr(getattr(batch, "voxels", None), "indice_dict", None)
+    if cache is not None:
+        cache.clear()
 
 
 def warm_median_time(fn, reps: int) -> float:
@@ -184,6 +192,7 @@ def stage_times(model, batch, bf16: bool, reps: int) -> tuple[dict[str, float], 
     try:
         with split:
             for _ in range(reps + 1):
+                new_frame(batch)
                 with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                     model(batch)
                 got = split.take()  # the heads build no maps and run no sparse convs
@@ -216,11 +225,13 @@ def bench(name: str, overrides: list[str], reps: int, cache_dir: str) -> dict:
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
 
     def infer(bf16):
+        new_frame(batch)
         model.eval()
         with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             model.predict(batch)
 
     def train_step(bf16):
+        new_frame(batch)
         model.train()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             loss = sum(model.losses(model(batch), batch).values())

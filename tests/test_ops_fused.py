@@ -146,7 +146,9 @@ def test_a_strided_maps_plans_made_with_it_equal_the_plans_of_its_tables(ks, str
                                              ((3, 3, 3), 12000, (9, 40, 50))])
 def test_native_submanifold_map_equals_the_torch_builder_on_sorted_and_unsorted_sites(ks, sites, shape, monkeypatch):
     """The native builder's dense planes and merge-join (sorted sites) and its hash table
-    (unsorted sites) against the searchsorted builder, at every face of the grid."""
+    (unsorted sites) against the searchsorted builder, at every face of the grid; the plan each
+    hands over without a table, and the transposed plan mirrored from it, are the plans of the
+    tables, pair for pair."""
     if not native.available():
         pytest.skip("no native kernels")
     # dense enough (10-40 % of the cells) that every face and offset is hit
@@ -155,6 +157,10 @@ def test_native_submanifold_map_equals_the_torch_builder_on_sorted_and_unsorted_
     native_maps = [kernel_map.build_subm_map(x, shape, ks) for x in (idx, shuffled)]  # planes, hash table
     monkeypatch.setattr(native.kernel_map, "SUBM_PLANE_MAX_BYTES", 0)
     native_maps.append(kernel_map.build_subm_map(idx, shape, ks))  # the merge-join over sorted keys
+    for x, got in zip((idx, shuffled, idx), native_maps):
+        assert got._table is None  # the plan alone: the table is built on first use
+        assert _same_pairs(got.plan(), native.plan(got.table, x.shape[0])) > 0
+        assert _same_pairs(got.plan(transposed=True), native.plan(got.table_t, x.shape[0])) > 0
     monkeypatch.setattr(native, "usable", lambda *t: False)
     for x, got in zip((idx, shuffled, idx), native_maps):
         ref = kernel_map.build_subm_map(x, shape, ks)

@@ -15,8 +15,8 @@ from mtlfw.ops.native.library import registered
 pytestmark = pytest.mark.skipif(not native.available(), reason="no native kernels")
 
 OPERATORS = {"conv_fill", "conv_map", "conv_table", "dp_gather_gemm", "dp_gather_wgrad", "gather_gemm", "gather_gemm_bf16",
-             "gather_wgrad", "gather_wgrad_bf16", "keys_to_coords", "plan", "plan_from_transposed",
-             "points_in_boxes", "subm_table", "voxelize"}
+             "gather_wgrad", "gather_wgrad_bf16", "keys_to_coords", "plan", "plan_from_transposed", "plan_mirror",
+             "points_in_boxes", "subm_map", "subm_table", "voxelize"}
 
 
 def _check(op, args):
@@ -42,6 +42,9 @@ def test_kernel_map_and_voxelizer_operators_pass_opcheck():
     idx = random_sites(700, shape, 2, g)
     km = build_subm_map(idx, shape, (3, 3, 3))
     _check(torch.ops.mtlfw.subm_table.default, (idx, list(shape), [3, 3, 3]))
+    _check(torch.ops.mtlfw.subm_map.default, (idx, list(shape), [3, 3, 3]))
+    p = km.plan()
+    _check(torch.ops.mtlfw.plan_mirror.default, (p.offs, p.rows, p.idx, p.k))
     for with_table in (True, False):
         _check(torch.ops.mtlfw.conv_table.default, (idx, list(shape), [5, 10, 11], [3, 3, 3], [2, 2, 2], [1, 1, 1],
                                                     with_table))

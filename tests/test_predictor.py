@@ -441,7 +441,7 @@ def test_torch_export_program_equals_the_eager_network_bit_for_bit(all_tasks, tm
     program, meta = load_program(out)
     assert meta["outputs"] == names and meta["voxel_size"] == [0.2, 0.2, 0.2]
     ops = {str(n.target) for n in program.graph.nodes if n.op == "call_function"}
-    assert {"mtlfw.subm_table.default", "mtlfw.conv_map.default", "mtlfw.gather_gemm.default"} <= ops, ops
+    assert {"mtlfw.subm_map.default", "mtlfw.conv_map.default", "mtlfw.gather_gemm.default"} <= ops, ops
     feats, idx = voxel_inputs(predictor, scans[1])
     torch.save({"features": feats, "indices": idx}, tmp_path / "inputs.pt")
     code = ("import sys, torch, mtlfw.ops\n"

@@ -55,12 +55,14 @@ class KernelMap:
     """A gather table between an input and an output site set (see module docstring).
 
     ``table_t`` may be left None for submanifold maps: it is then derived on first use (the
-    offsets are symmetric, so it is ``table`` with the offsets reversed), which keeps
-    inference from paying for it. ``table`` may be left None for a strided map whose
+    offsets are symmetric, so it is ``table`` with the offsets reversed, and its plan is the
+    table's plan with each tile's offsets reversed), which keeps inference from paying for it.
+    The native submanifold builder leaves ``table`` None too, handing over the plan alone: it is
+    built on first use by a path that reads tables. ``table`` may be left None for a strided map whose
     ``table_t`` is given: it is filled from ``table_t`` on first use. The native strided
-    builder (:func:`native.conv_map`) hands over both plans with the map, made in its own
-    passes, so the native kernels need neither the table nor another pass over ``table_t``;
-    a map given without them builds its forward plan from ``table_t`` where the inputs' order
+    builder (:func:`native.conv_map`) hands over both plans and neither table: the plan kernels
+    read nothing else, and a path that reads tables (AMX, PyTorch) builds them on first use. A
+    map given ``table_t`` without plans builds its forward plan from it where the inputs' order
     allows it (:func:`native.plan_from_transposed`).
     """
 
@@ -78,14 +80,21 @@ class KernelMap:
 
     @property
     def table(self) -> Tensor:
-        if self._table is None:  # only the native strided builder leaves it: filled by the native kernel
-            self._table = native.conv_fill(self._table_t, self.out_indices.shape[0])
+        if self._table is None:  # only the native builders leave it, for a path that reads tables
+            if self.subm:
+                self._table = native.subm_table(self.in_indices, self.in_spatial_shape, self.kernel_size)
+            else:
+                self._table = native.conv_fill(self.table_t, self.out_indices.shape[0])
         return self._table
 
     @property
     def table_t(self) -> Tensor:
         if self._table_t is None:
-            self._table_t = self.table.flip(1).contiguous()
+            if self.subm:
+                self._table_t = self.table.flip(1).contiguous()
+            else:  # the native strided builder hands over its plans alone
+                self._table_t = native.conv_table(self.in_indices, self.in_spatial_shape, self.out_spatial_shape,
+                                                  self.kernel_size, self.stride, self.padding, with_table=False)[1]
         return self._table_t
 
     def plan(self, transposed: bool = False) -> native.Plan:
@@ -93,10 +102,12 @@ class KernelMap:
         on first use and kept: every layer through this map, forward and weight gradient, reads
         its pairs from it."""
         if transposed not in self._plans:
-            if transposed:
+            if transposed and self.subm:  # table_t is table with the offsets reversed: so is its plan
+                p = native.plan_mirror(self.plan())
+            elif transposed:
                 p = native.plan(self.table_t, self.out_indices.shape[0])
             elif self._table is None:
-                p = native.plan_from_transposed(self._table_t, self.out_indices.shape[0])
+                p = native.plan_from_transposed(self.table_t, self.out_indices.shape[0])
             else:
                 p = native.plan(self._table, self.in_indices.shape[0])
             self._plans[transposed] = p
@@ -121,9 +132,12 @@ def build_subm_map(indices: Tensor, spatial_shape: tuple[int, int, int], kernel_
     if any(k % 2 == 0 for k in kernel_size):
         raise ValueError(f"submanifold convolution needs odd kernel sizes, got {kernel_size}")
     if native.usable(indices):
-        table = native.subm_table(indices, spatial_shape, kernel_size)
-        return KernelMap(table, None, indices, indices, spatial_shape, spatial_shape, kernel_size,
-                         (1, 1, 1), (0, 0, 0), True)
+        # the plan only: the plan kernels read nothing else, and a path that reads the table
+        # (AMX, PyTorch) builds it on first use
+        km = KernelMap(None, None, indices, indices, spatial_shape, spatial_shape, kernel_size,
+                       (1, 1, 1), (0, 0, 0), True)
+        km._plans[False] = native.subm_map(indices, spatial_shape, kernel_size)
+        return km
     device = indices.device
     n = indices.shape[0]
     d, h, w = spatial_shape
@@ -193,8 +207,7 @@ def build_conv_map(
 
 
 def _build_conv_map_native(indices, spatial_shape, out_shape, kernel_size, stride, padding) -> KernelMap:
-    table_t, out_indices, plan_t, plan = native.conv_map(indices, spatial_shape, out_shape, kernel_size, stride, padding)
-    km = KernelMap(None, table_t, indices, out_indices, spatial_shape, out_shape,
-                   kernel_size, stride, padding, False)
-    km._plans[True], km._plans[False] = plan_t, plan  # made with the map: no pass over table_t for them
+    out_indices, plan_t, plan = native.conv_map(indices, spatial_shape, out_shape, kernel_size, stride, padding)
+    km = KernelMap(None, None, indices, out_indices, spatial_shape, out_shape, kernel_size, stride, padding, False)
+    km._plans[True], km._plans[False] = plan_t, plan  # the plans alone: a path that reads tables builds them
     return km

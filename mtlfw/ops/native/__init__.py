@@ -26,13 +26,21 @@ from mtlfw.ops.native.build import (
     threading_backend,
     usable,
 )
-from mtlfw.ops.native.gather_gemm import Plan, gather_gemm, gather_wgrad, plan, plan_from_transposed
+from mtlfw.ops.native.gather_gemm import (
+    Plan,
+    gather_gemm,
+    gather_wgrad,
+    plan,
+    plan_from_transposed,
+    plan_mirror,
+)
 from mtlfw.ops.native.kernel_map import (
     BITMAP_MAX_CELLS,
     conv_fill,
     conv_map,
     conv_table,
     keys_to_coords,
+    subm_map,
     subm_table,
     voxelize,
 )
@@ -61,7 +69,9 @@ __all__ = [
     "pack_weight_bf16",
     "plan",
     "plan_from_transposed",
+    "plan_mirror",
     "points_in_boxes",
+    "subm_map",
     "subm_table",
     "threading_backend",
     "usable",

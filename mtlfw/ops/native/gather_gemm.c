@@ -381,6 +381,23 @@ int64_t mtlfw_plan_build(const int64_t *table, int64_t n_out, int64_t K, int64_t
     return offs[groups];
 }
 
+/* The plan of a submanifold map's transposed table from the map's plan: table_t[j, k] is
+ * table[j, K-1-k] (the offsets are symmetric), so its groups are the plan's, each tile's in
+ * reverse offset order; a copy of the pairs, no pass over a table. */
+void mtlfw_plan_mirror(const int64_t *offs, const uint8_t *rows, const int32_t *idx, int64_t ntiles, int64_t K,
+                       int64_t *offs2, uint8_t *rows2, int32_t *idx2) {
+    int64_t at = 0;
+    offs2[0] = 0;
+    for (int64_t t = 0; t < ntiles; ++t)
+        for (int64_t k = 0; k < K; ++k) {
+            const int64_t g = t * K + (K - 1 - k), s = offs[g], c = offs[g + 1] - s;
+            memcpy(rows2 + at, rows + s, (size_t)c);
+            memcpy(idx2 + at, idx + s, (size_t)c * sizeof(int32_t));
+            at += c;
+            offs2[t * K + k + 1] = at;
+        }
+}
+
 /* The plan of the table whose transpose is table_t (n rows, K offsets; entries >= m: none)
  * without building that table: its pairs are (r = table_t[i, k], k, i). A plan lists a
  * group's rows ascending; scanning i ascending gives that wherever r grows with i at every

@@ -87,6 +87,29 @@ def _(table_t, n_out):
     return _plan_fake(table_t, n_out, table_t.shape[1])
 
 
+@op("mtlfw::plan_mirror")
+def _plan_mirror_op(offs: Tensor, rows: Tensor, idx: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
+    offs, rows, idx = offs.contiguous(), rows.contiguous(), idx.contiguous()
+    out = (torch.empty_like(offs), torch.empty_like(rows), torch.empty_like(idx))
+    require_lib().mtlfw_plan_mirror(_ptr(offs), _ptr(rows), _ptr(idx), (offs.shape[0] - 1) // max(k, 1), k,
+                                    *(_ptr(a) for a in out))
+    return out
+
+
+@_plan_mirror_op.register_fake
+def _(offs, rows, idx, k):
+    return torch.empty_like(offs), torch.empty_like(rows), torch.empty_like(idx)
+
+
+def plan_mirror(p: Plan) -> Plan:
+    """The plan of a submanifold map's transposed table from the map's plan ``p`` (the same pairs,
+    each tile's offsets in reverse order: the offsets are symmetric), without the table."""
+    if p.n_out != p.n_in:
+        raise ValueError(f"plan_mirror takes a submanifold map's plan (as many inputs as outputs), got a plan of "
+                         f"{p.n_out} outputs over {p.n_in} inputs")
+    return Plan(*torch.ops.mtlfw.plan_mirror(p.offs, p.rows, p.idx, p.k), p.n_out, p.k, p.n_in)
+
+
 def plan(table: Tensor, n_in: int) -> Plan:
     """The plan of a (N_out, K) int64 gather table whose entries >= ``n_in`` mean none. Built in
     one threaded pass over the table; a kernel map keeps its plans, so every convolution

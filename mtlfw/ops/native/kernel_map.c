@@ -81,7 +81,77 @@ typedef struct {
     int64_t kz, ky, kx; int64_t *table, *table_t; const hmap_t *h;
     int64_t j0, j1;
     int planes;  /* sorted sites and planes that fit: subm_rows_planes */
+    struct plan_acc *acc;  /* the map's plan, collected row by row (NULL: none) */
+    int64_t *scratch;      /* table NULL: each row is written here (K entries), for the plan only */
 } subm_job_t;
+
+/* A plan (gather_gemm.c's format: pairs grouped by tile of MTLFW_PLAN_TILE rows, then by offset,
+ * rows ascending) collected while a thread finds its rows' neighbours, each row's pairs taken
+ * while the row is in L1, so the plan needs no table: per tile, each offset's pairs in a buffer
+ * (every entry written, the cursor advancing on valid ones), copied out at the tile's end to the
+ * thread's share, which starts at its first row * K (the most pairs the rows before could have);
+ * plan_acc_finish moves each share down to its place. */
+#define PT MTLFW_PLAN_TILE
+typedef struct plan_acc {
+    int64_t *offs; uint8_t *rows; int32_t *idx; int64_t at;
+    uint8_t *tr; int32_t *ti; int64_t *tc;
+    int64_t first_row;  /* the thread's range starts at a tile's first row */
+} plan_acc_t;
+
+static int plan_acc_init(plan_acc_t *A, int64_t K, int64_t *offs, uint8_t *rows, int32_t *idx, int64_t j0) {
+    A->offs = offs; A->rows = rows; A->idx = idx; A->at = j0 * K; A->first_row = j0;
+    /* each on cache lines of its own: the threads write their cursors at every entry, and two
+     * threads' buffers sharing a line cost more than the rest of the map */
+    const size_t line = 64, nc = ((size_t)K * sizeof(int64_t) + line - 1) / line * line;
+    A->tr = (uint8_t *)aligned_alloc(line, ((size_t)(K * PT) + line - 1) / line * line);
+    A->ti = (int32_t *)aligned_alloc(line, (size_t)(K * PT) * sizeof(int32_t));
+    A->tc = (int64_t *)aligned_alloc(line, nc);
+    if (!A->tr || !A->ti || !A->tc) return -1;
+    memset(A->tc, 0, nc);
+    return 0;
+}
+static void plan_acc_free(plan_acc_t *A) { free(A->tr); free(A->ti); free(A->tc); }
+
+/* row j (K entries, >= none: none); last: j is the last row of the thread's range */
+static inline void plan_acc_row(plan_acc_t *A, int64_t j, const int64_t *t, int64_t K, int64_t none, int last) {
+    const uint8_t ri = (uint8_t)(j % PT);
+    /* local restrict pointers: a uint8_t store may alias anything, so through A every entry
+     * reloaded A's fields */
+    uint8_t *restrict tr = A->tr;
+    int32_t *restrict ti = A->ti;
+    int64_t *restrict tc = A->tc;
+    for (int64_t k = 0; k < K; ++k) {
+        const int64_t c = tc[k], v = t[k];
+        tr[k * PT + c] = ri;
+        ti[k * PT + c] = (int32_t)v;
+        tc[k] = c + (v < none);
+    }
+    if (j % PT == PT - 1 || last) {
+        int64_t *o = A->offs + 1 + (j / PT) * K;
+        for (int64_t k = 0; k < K; ++k) {
+            memcpy(A->rows + A->at, A->tr + k * PT, (size_t)A->tc[k]);
+            memcpy(A->idx + A->at, A->ti + k * PT, (size_t)A->tc[k] * sizeof(int32_t));
+            A->at += A->tc[k];
+            o[k] = A->tc[k];
+            A->tc[k] = 0;
+        }
+    }
+}
+
+/* after every thread's rows: the prefix sums over offs and each share moved down; returns the pairs */
+static int64_t plan_acc_finish(plan_acc_t *acc, int nthreads, int64_t ntiles, int64_t K) {
+    int64_t *offs = acc[0].offs;
+    offs[0] = 0;
+    for (int64_t q = 0; q < ntiles * K; ++q) offs[q + 1] += offs[q];
+    for (int t = 1; t < nthreads; ++t) {  /* destinations never pass their sources */
+        const int64_t from = acc[t].first_row * K, to = offs[acc[t].first_row / PT * K], len = acc[t].at - from;
+        if (from != to && len > 0) {
+            memmove(acc[0].rows + to, acc[0].rows + from, (size_t)len);
+            memmove(acc[0].idx + to, acc[0].idx + from, (size_t)len * sizeof(int32_t));
+        }
+    }
+    return offs[ntiles * K];
+}
 
 static int64_t lower_bound(const int64_t *a, int64_t n, int64_t q) {
     int64_t lo = 0, hi = n;
@@ -106,7 +176,7 @@ static void subm_rows_sorted(const subm_job_t *S) {
     for (int64_t j = S->j0; j < S->j1; ++j) {
         const int32_t *c = S->coords + 4 * j;
         const int64_t key = S->keys[j];
-        int64_t *t = S->table + j * K, *tt = S->table_t ? S->table_t + j * K : NULL;
+        int64_t *t = S->table ? S->table + j * K : S->scratch, *tt = S->table_t ? S->table_t + j * K : NULL;
         for (int64_t r = 0; r < R; ++r) {
             const int64_t q0 = key + roff[r];
             int64_t pk = p[r];
@@ -123,6 +193,7 @@ static void subm_rows_sorted(const subm_job_t *S) {
                 if (tt) tt[K - 1 - (r * kx + d)] = res;
             }
         }
+        if (S->acc) plan_acc_row(S->acc, j, t, K, n, j + 1 == S->j1);
     }
 }
 
@@ -138,7 +209,7 @@ static void subm_rows_hash(const subm_job_t *S) {
     }
     for (int64_t j = S->j0; j < S->j1; ++j) {
         const int32_t *c = S->coords + 4 * j;
-        int64_t *t = S->table + j * K, *tt = S->table_t ? S->table_t + j * K : NULL;
+        int64_t *t = S->table ? S->table + j * K : S->scratch, *tt = S->table_t ? S->table_t + j * K : NULL;
         for (int64_t k = 0; k < K; ++k) {
             int64_t r = n;
             const int64_t z = c[1] + dz[k], y = c[2] + dy[k], x = c[3] + dx[k];
@@ -149,6 +220,7 @@ static void subm_rows_hash(const subm_job_t *S) {
             t[k] = r;
             if (tt) tt[K - 1 - k] = r;
         }
+        if (S->acc) plan_acc_row(S->acc, j, t, K, n, j + 1 == S->j1);
     }
 }
 
@@ -229,7 +301,7 @@ static int subm_rows_planes(const subm_job_t *S) {
                 tag[slot] = s2;
             }
         }
-        int64_t *t = S->table + j * K, *tt = S->table_t ? S->table_t + j * K : NULL;
+        int64_t *t = S->table ? S->table + j * K : S->scratch, *tt = S->table_t ? S->table_t + j * K : NULL;
         const int64_t at = (int64_t)c[2] * pw + c[3];
         if (ky == 3 && kx == 3) {  /* the common 3 x 3 rows, unrolled */
             for (int64_t a = 0; a < kz; ++a, t += 9) {
@@ -250,6 +322,7 @@ static int subm_rows_planes(const subm_job_t *S) {
         }
         if (tt)
             for (int64_t k = 0; k < K; ++k) tt[K - 1 - k] = t[k];
+        if (S->acc) plan_acc_row(S->acc, j, t, K, n, j + 1 == S->j1);
     }
     for (int64_t q = 0; q < kz; ++q)
         if (tag[q] >= 0) plane_put(ring + q * ps, S->coords, lo[q], hi[q], pw, hy, hx, 0);
@@ -263,8 +336,12 @@ static void subm_rows(const subm_job_t *S) {
 }
 static void *subm_thread(void *p) { subm_rows((const subm_job_t *)p); return NULL; }
 
-int mtlfw_subm_table(const int32_t *coords, int64_t n, const int64_t *shape /* D,H,W */,
-                     const int64_t *ksize, int64_t *table, int64_t *table_t, int64_t plane_max, int nthreads) {
+/* With offs (tiles * K + 1), rows and idx (n * K each): the table's plan too (plan_acc_t), and
+ * table may then be NULL (the plan alone). Returns the plan's pairs (0 without one); -1: an
+ * allocation failed, -2: a kernel larger than supported. */
+int64_t mtlfw_subm_map(const int32_t *coords, int64_t n, const int64_t *shape /* D,H,W */, const int64_t *ksize,
+                       int64_t *table, int64_t *table_t, int64_t plane_max, int64_t *offs, uint8_t *rows, int32_t *idx,
+                       int nthreads) {
     const int64_t D = shape[0], H = shape[1], W = shape[2];
     const int64_t K = ksize[0] * ksize[1] * ksize[2];
     if (K > MAX_K) return -2;
@@ -292,16 +369,39 @@ int mtlfw_subm_table(const int32_t *coords, int64_t n, const int64_t *shape /* D
     const uint64_t plane_bytes = (uint64_t)ksize[0] * (uint64_t)(H + 2 * (ksize[1] / 2)) * (uint64_t)(W + 2 * (ksize[2] / 2)) * 4u;
     const int planes = !use_hash && inside && n > 0 && plane_bytes <= (uint64_t)(plane_max > 0 ? plane_max : 0) && n < INT32_MAX;
     subm_job_t jobs[64];
+    plan_acc_t acc[64];
     if (nthreads > 64) nthreads = 64;
-    for (int t = 0; t < nthreads; ++t) {
+    const int64_t ntiles = (n + PT - 1) / PT;
+    /* a row of scratch per thread, each on cache lines of its own (shared lines cost 4x the map) */
+    const int64_t srow = (K + 7) / 8 * 8 + 8;
+    int64_t *scratch = (int64_t *)aligned_alloc(64, (size_t)(nthreads * srow) * sizeof(int64_t));
+    int fail = !scratch;
+    for (int t = 0; t < nthreads; ++t) {  /* whole tiles a thread: the plan's groups are per tile */
+        const int64_t j0 = ntiles * t / nthreads * PT, j1 = ntiles * (t + 1) / nthreads * PT;
         subm_job_t S = {coords, keys, n, D, H, W, ksize[0], ksize[1], ksize[2], table, table_t,
-                        use_hash ? &h : NULL, n * t / nthreads, n * (t + 1) / nthreads, planes};
+                        use_hash ? &h : NULL, j0 < n ? j0 : n, j1 < n ? j1 : n, planes, NULL,
+                        scratch ? scratch + t * srow : NULL};
+        if (offs) {
+            if (plan_acc_init(&acc[t], K, offs, rows, idx, S.j0)) fail = 1;
+            S.acc = &acc[t];
+        }
         jobs[t] = S;
     }
-    par_run(nthreads, subm_thread, jobs, sizeof(subm_job_t));
+    if (!fail) par_run(nthreads, subm_thread, jobs, sizeof(subm_job_t));
+    int64_t pairs = 0;
+    if (offs) {
+        if (!fail) pairs = plan_acc_finish(acc, nthreads, ntiles, K);
+        for (int t = 0; t < nthreads; ++t) plan_acc_free(&acc[t]);
+    }
+    free(scratch);
     if (use_hash) hmap_free(&h);
     free(keys);
-    return 0;
+    return fail ? -1 : pairs;
+}
+
+int mtlfw_subm_table(const int32_t *coords, int64_t n, const int64_t *shape, const int64_t *ksize, int64_t *table,
+                     int64_t *table_t, int64_t plane_max, int nthreads) {
+    return (int)mtlfw_subm_map(coords, n, shape, ksize, table, table_t, plane_max, NULL, NULL, NULL, nthreads);
 }
 
 /* Strided conv: output o receives input at o*stride - pad + offset. Fills
@@ -376,12 +476,13 @@ void mtlfw_conv_finish(int64_t *table_t, int64_t n, int64_t K, const int64_t *ra
  *     the inputs, an offset's outputs grow with the input row wherever the inputs are sorted
  *     (the voxelizer's and every strided map's are); that is checked, and where it fails
  *     info[1] is 0 and the forward plan is left to the caller;
- * and, where out_coords is given (capacity n*K rows), the outputs' (batch, z, y, x) rows. Per
+ * and, where out_coords is given (capacity n*K rows), the outputs' (batch, z, y, x) rows. With
+ * plans, table_t may be NULL: the plan kernels read nothing else (the map's 8 bytes per input
+ * and offset are then neither written nor paged in). Per
  * row its taps are found once: the marking pass keeps them for the ranking pass.
  * The result does not depend on the thread count. */
 /* the most memory one bitmap per thread may take (beyond it: one bitmap, atomic ORs) */
 #define BM_PRIVATE_BYTES (64ull << 20)
-#define PT MTLFW_PLAN_TILE
 
 typedef struct {
     const int32_t *coords; int64_t i0, i1, K, kz, ky, kx, OD, OH, OW;
@@ -454,17 +555,20 @@ static void *bm_rank(bm_job_t *J) {
     const int64_t K = J->K, m = J->m;
     int64_t kk[MAX_K], key[MAX_K];
     uint8_t *tr = NULL; int32_t *ti = NULL; int64_t *tc = NULL;
-    if (J->t_offs) {
-        tr = (uint8_t *)malloc((size_t)(K * PT));
-        ti = (int32_t *)malloc((size_t)(K * PT) * sizeof(int32_t));
-        tc = (int64_t *)calloc((size_t)K, sizeof(int64_t));
+    if (J->t_offs) {  /* on cache lines of their own (see plan_acc_init) */
+        const size_t line = 64, nc = ((size_t)K * sizeof(int64_t) + line - 1) / line * line;
+        tr = (uint8_t *)aligned_alloc(line, ((size_t)(K * PT) + line - 1) / line * line);
+        ti = (int32_t *)aligned_alloc(line, (size_t)(K * PT) * sizeof(int32_t));
+        tc = (int64_t *)aligned_alloc(line, nc);
         if (!tr || !ti || !tc) { free(tr); free(ti); free(tc); J->fail = 1; return NULL; }
+        memset(tc, 0, nc);
         for (int64_t k = 0; k < K; ++k) { J->f_first[k] = -1; J->f_last[k] = -1; }
     }
     const int64_t *tp = J->taps;
     for (int64_t i = J->i0; i < J->i1; ++i) {
-        int64_t *t = J->table_t + i * K;
-        for (int64_t k = 0; k < K; ++k) t[k] = m;
+        int64_t *t = J->table_t ? J->table_t + i * K : NULL;  /* NULL: the plans alone */
+        if (t)
+            for (int64_t k = 0; k < K; ++k) t[k] = m;
         int cnt;
         if (tp) {  /* the taps the marking pass found */
             cnt = J->tap_n[i - J->i0];
@@ -479,7 +583,7 @@ static void *bm_rank(bm_job_t *J) {
         const uint8_t ri = (uint8_t)(i % PT);
         for (int q = 0; q < cnt; ++q) {  /* a row has one pair per offset at most: any order of its taps */
             const int64_t k = kk[q], r = bm_rank_of(J, key[q]);
-            t[k] = r;
+            if (t) t[k] = r;
             tr[k * PT + tc[k]] = ri; ti[k * PT + tc[k]] = (int32_t)r; ++tc[k];
             if (r <= J->f_last[k]) J->bad = 1;
             if (J->f_first[k] < 0) J->f_first[k] = r;

@@ -56,6 +56,43 @@ def subm_table(indices: torch.Tensor, spatial_shape, kernel_size) -> torch.Tenso
     return torch.ops.mtlfw.subm_table(indices, [int(v) for v in spatial_shape], [int(v) for v in kernel_size])
 
 
+@op("mtlfw::subm_map")
+def _subm_map_op(indices: Tensor, spatial_shape: list[int], kernel_size: list[int]) -> tuple[Tensor, Tensor, Tensor]:
+    lib = require_lib()
+    coords = indices.to(torch.int32).contiguous()
+    n = coords.shape[0]
+    if n >= 2**31:
+        raise ValueError(f"native kernels take fewer than 2^31 sites, got {n}")
+    k = math.prod(kernel_size)
+    offs = torch.empty(_tiles(n) * k + 1, dtype=torch.long)
+    rows, idx = torch.empty(max(n * k, 1), dtype=torch.uint8), torch.empty(max(n * k, 1), dtype=torch.int32)
+    shape, ks = _i64(spatial_shape), _i64(kernel_size)
+    pairs = lib.mtlfw_subm_map(_ptr(coords), n, _ptr(shape), _ptr(ks), None, None, SUBM_PLANE_MAX_BYTES,
+                               _ptr(offs), _ptr(rows), _ptr(idx), torch.get_num_threads())
+    if pairs == -2:
+        raise ValueError(f"submanifold kernel {tuple(kernel_size)} has more than 343 offsets")
+    if pairs < 0:
+        raise MemoryError(f"mtlfw native subm_map: allocation failed for {n} sites")
+    pairs = max(pairs, 1)
+    return offs, rows[:pairs], idx[:pairs]
+
+
+@_subm_map_op.register_fake
+def _(indices, spatial_shape, kernel_size):
+    pairs = dynamic_size(min=1)
+    return (indices.new_empty(_tiles(indices.shape[0]) * math.prod(kernel_size) + 1, dtype=torch.long),
+            indices.new_empty(pairs, dtype=torch.uint8), indices.new_empty(pairs, dtype=torch.int32))
+
+
+def subm_map(indices: torch.Tensor, spatial_shape, kernel_size) -> Plan:
+    """The plan of the submanifold map :func:`subm_table` gives (pair for pair the one
+    :func:`plan` makes of that table) without the table: each row's pairs are taken as its
+    neighbours are found."""
+    n, k = indices.shape[0], math.prod([int(v) for v in kernel_size])
+    p = torch.ops.mtlfw.subm_map(indices, [int(v) for v in spatial_shape], [int(v) for v in kernel_size])
+    return Plan(*p, n, k, n)
+
+
 #: largest output grid (cells, all frames) for the bitmap strided-map builder: 2^33 bits = 1 GiB
 BITMAP_MAX_CELLS = 1 << 33
 
@@ -193,8 +230,7 @@ def conv_table(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, str
 
 @op("mtlfw::conv_map")
 def _conv_map_op(indices: Tensor, spatial_shape: list[int], out_shape: list[int], kernel_size: list[int],
-                 stride: list[int], padding: list[int]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor,
-                                                                  Tensor]:
+                 stride: list[int], padding: list[int]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     lib = require_lib()
     coords = indices.to(torch.int32).contiguous()
     n = coords.shape[0]
@@ -203,7 +239,6 @@ def _conv_map_op(indices: Tensor, spatial_shape: list[int], out_shape: list[int]
     cells = batch * math.prod(out_shape)
     if cells <= BITMAP_MAX_CELLS and n < 2**31:
         cap = max(n * k, 1)
-        table_t = torch.empty(n, k, dtype=torch.long)
         keys = torch.empty(cap, dtype=torch.long)
         out = torch.empty(min(cap, cells), 4, dtype=torch.int32)
         t_offs = torch.empty(_tiles(n) * k + 1, dtype=torch.long)
@@ -212,19 +247,20 @@ def _conv_map_op(indices: Tensor, spatial_shape: list[int], out_shape: list[int]
         f_rows, f_idx = torch.empty(cap, dtype=torch.uint8), torch.empty(cap, dtype=torch.int32)
         info = torch.zeros(2, dtype=torch.long)
         args = [_i64(out_shape), _i64(kernel_size), _i64(stride), _i64(padding)]
-        m = lib.mtlfw_conv_map_bitmap(_ptr(coords), n, batch, *(_ptr(a) for a in args), _ptr(table_t), _ptr(keys),
+        m = lib.mtlfw_conv_map_bitmap(_ptr(coords), n, batch, *(_ptr(a) for a in args), None, _ptr(keys),
                                       *(_ptr(a) for a in (t_offs, t_rows, t_idx, f_offs, f_rows, f_idx, info, out)),
                                       torch.get_num_threads())
         if m >= 0:
             pairs = max(int(info[0]), 1)
+            t_plan = (t_offs, t_rows[:pairs], t_idx[:pairs])
             if info[1]:
-                fwd = (f_offs[: _tiles(m) * k + 1], f_rows[:pairs], f_idx[:pairs])
-            else:  # inputs out of key order: the forward plan through the table
-                fwd = _plan_t_op(table_t, m)
-            return table_t, out[:m], t_offs, t_rows[:pairs], t_idx[:pairs], *fwd
+                return out[:m], *t_plan, f_offs[: _tiles(m) * k + 1], f_rows[:pairs], f_idx[:pairs]
+            # inputs out of key order: the forward plan through the table
+            _, table_t, _ = _conv_table_op(indices, spatial_shape, out_shape, kernel_size, stride, padding, False)
+            return out[:m], *t_plan, *_plan_t_op(table_t, m)
     _, table_t, keys = _conv_table_op(indices, spatial_shape, out_shape, kernel_size, stride, padding, False)
     m = keys.shape[0]
-    return table_t, _keys_to_coords_op(keys, out_shape), *_plan_op(table_t, m), *_plan_t_op(table_t, m)
+    return _keys_to_coords_op(keys, out_shape), *_plan_op(table_t, m), *_plan_t_op(table_t, m)
 
 
 @_conv_map_op.register_fake
@@ -232,21 +268,21 @@ def _(indices, spatial_shape, out_shape, kernel_size, stride, padding):
     m = dynamic_size()
     pairs = dynamic_size(min=1)
     n, k = indices.shape[0], math.prod(kernel_size)
-    return (indices.new_empty(n, k, dtype=torch.long), indices.new_empty(m, 4, dtype=torch.int32),
+    return (indices.new_empty(m, 4, dtype=torch.int32),
             indices.new_empty(_tiles(n) * k + 1, dtype=torch.long), indices.new_empty(pairs, dtype=torch.uint8),
             indices.new_empty(pairs, dtype=torch.int32), indices.new_empty(_tiles(m) * k + 1, dtype=torch.long),
             indices.new_empty(pairs, dtype=torch.uint8), indices.new_empty(pairs, dtype=torch.int32))
 
 
 def conv_map(indices: torch.Tensor, spatial_shape, out_shape, kernel_size, stride, padding
-             ) -> tuple[Tensor, Tensor, Plan, Plan]:
-    """A strided map with both plans the native kernels read it through: (table_t (N, K), the
-    output sites (M, 4) int32 (batch, z, y, x) in key order, the plan of ``table_t`` (the inverse
-    direction: :func:`plan` of it), the plan of the table (the forward direction:
-    :func:`plan_from_transposed` of ``table_t``)), equal to what :func:`conv_table`,
-    :func:`keys_to_coords` and those builders give, but made in the bitmap builder's own passes
-    (no pass over ``table_t``, no keys) where the output grid fits :data:`BITMAP_MAX_CELLS`."""
-    table_t, out, *p = torch.ops.mtlfw.conv_map(indices, *([int(v) for v in a] for a in (
+             ) -> tuple[Tensor, Plan, Plan]:
+    """A strided map as the plan kernels read it, without its tables: (the output sites (M, 4)
+    int32 (batch, z, y, x) in key order, the plan of ``table_t`` (the inverse direction), the plan
+    of the table (the forward direction)), equal to what :func:`conv_table`,
+    :func:`keys_to_coords`, :func:`plan` and :func:`plan_from_transposed` give, but made in the
+    bitmap builder's own passes (no table written or read again, no keys) where the output grid
+    fits :data:`BITMAP_MAX_CELLS`."""
+    out, *p = torch.ops.mtlfw.conv_map(indices, *([int(v) for v in a] for a in (
         spatial_shape, out_shape, kernel_size, stride, padding)))
-    n, k, m = table_t.shape[0], table_t.shape[1], out.shape[0]
-    return table_t, out, Plan(*p[:3], n, k, m), Plan(*p[3:], m, k, n)
+    n, k, m = indices.shape[0], math.prod([int(v) for v in kernel_size]), out.shape[0]
+    return out, Plan(*p[:3], n, k, m), Plan(*p[3:], m, k, n)

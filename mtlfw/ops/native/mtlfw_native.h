@@ -16,6 +16,8 @@ int mtlfw_threads_used(int nthreads, int64_t n_rows);
 int mtlfw_tile_rows(void);
 int64_t mtlfw_plan_build(const int64_t *table, int64_t n_out, int64_t K, int64_t n_in, int64_t *offs, uint8_t *rows,
                          int32_t *idx, int nthreads);
+void mtlfw_plan_mirror(const int64_t *offs, const uint8_t *rows, const int32_t *idx, int64_t ntiles, int64_t K,
+                       int64_t *offs2, uint8_t *rows2, int32_t *idx2);
 int64_t mtlfw_plan_from_transposed(const int64_t *table_t, int64_t n, int64_t K, int64_t m, int64_t *offs,
                                    uint8_t *rows, int32_t *idx, int nthreads);
 void mtlfw_gather_gemm(const float *x, int64_t cin, const int64_t *poffs, const uint8_t *prows, const int32_t *pidx,
@@ -28,6 +30,8 @@ int mtlfw_openmp(void);
 /* kernel_map.c: submanifold and strided kernel maps, and the voxelizer */
 int mtlfw_subm_table(const int32_t *coords, int64_t n, const int64_t *shape, const int64_t *ksize, int64_t *table,
                      int64_t *table_t, int64_t plane_max, int nthreads);
+int64_t mtlfw_subm_map(const int32_t *coords, int64_t n, const int64_t *shape, const int64_t *ksize, int64_t *table,
+                       int64_t *table_t, int64_t plane_max, int64_t *offs, uint8_t *rows, int32_t *idx, int nthreads);
 int64_t mtlfw_conv_table(const int32_t *coords, int64_t n, const int64_t *in_shape, const int64_t *out_shape,
                          const int64_t *ksize, const int64_t *stride, const int64_t *pad, int64_t *table_t,
                          int64_t *out_keys);
