@@ -109,17 +109,19 @@ def _same_pairs(got, want) -> int:
 @pytest.mark.parametrize("ks,stride,pad", [((3, 3, 3), (2, 2, 2), (1, 1, 1)), ((3, 1, 1), (2, 1, 1), (0, 0, 0)),
                                            ((5, 3, 4), (3, 1, 2), (2, 0, 3))])
 @pytest.mark.parametrize("threads", [1, 2, 3])
-@pytest.mark.parametrize("builder", ["bitmap", "hash"])
+@pytest.mark.parametrize("builder", ["bitmap", "hash", "tables first"])
 def test_a_strided_maps_plans_made_with_it_equal_the_plans_of_its_tables(ks, stride, pad, threads, builder,
                                                                           monkeypatch):
     """Both plans a native strided map is built with (the forward one, and the transposed one of
     the inverse conv and the input gradient) are the plans of its two tables, pair for pair, on
-    any thread count and either builder; for inputs out of key order the forward plan cannot be
-    read down the inputs and is built through the table instead: the same pairs."""
+    any thread count and either builder, and so are the plans of a map built with its tables
+    (as on AMX CPUs); for inputs out of key order the forward plan cannot be read down the
+    inputs and is built through the table instead: the same pairs."""
     if not native.available():
         pytest.skip("no native kernels")
     if builder == "hash":
         monkeypatch.setattr(native.kernel_map, "BITMAP_MAX_CELLS", 0)
+    monkeypatch.setattr(kernel_map, "_tables_first", lambda: builder == "tables first")
     shape = (20, 64, 64)
     idx = random_sites(9000, shape, 3, torch.Generator().manual_seed(7))
     shuffled = idx[torch.randperm(idx.shape[0], generator=torch.Generator().manual_seed(8))]
@@ -157,12 +159,15 @@ def test_native_submanifold_map_equals_the_torch_builder_on_sorted_and_unsorted_
     native_maps = [kernel_map.build_subm_map(x, shape, ks) for x in (idx, shuffled)]  # planes, hash table
     monkeypatch.setattr(native.kernel_map, "SUBM_PLANE_MAX_BYTES", 0)
     native_maps.append(kernel_map.build_subm_map(idx, shape, ks))  # the merge-join over sorted keys
-    for x, got in zip((idx, shuffled, idx), native_maps):
-        assert got._table is None  # the plan alone: the table is built on first use
+    monkeypatch.setattr(kernel_map, "_tables_first", lambda: True)  # as on AMX CPUs: the table first
+    native_maps.append(kernel_map.build_subm_map(idx, shape, ks))
+    monkeypatch.setattr(kernel_map, "_tables_first", lambda: False)
+    assert all(m._table is None for m in native_maps[:3])  # plans alone: tables built when read
+    for x, got in zip((idx, shuffled, idx, idx), native_maps):
         assert _same_pairs(got.plan(), native.plan(got.table, x.shape[0])) > 0
         assert _same_pairs(got.plan(transposed=True), native.plan(got.table_t, x.shape[0])) > 0
     monkeypatch.setattr(native, "usable", lambda *t: False)
-    for x, got in zip((idx, shuffled, idx), native_maps):
+    for x, got in zip((idx, shuffled, idx, idx), native_maps):
         ref = kernel_map.build_subm_map(x, shape, ks)
         assert torch.equal(got.table, ref.table)
         assert torch.equal(got.table_t, ref.table_t)

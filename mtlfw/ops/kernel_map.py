@@ -132,8 +132,12 @@ def build_subm_map(indices: Tensor, spatial_shape: tuple[int, int, int], kernel_
     if any(k % 2 == 0 for k in kernel_size):
         raise ValueError(f"submanifold convolution needs odd kernel sizes, got {kernel_size}")
     if native.usable(indices):
+        if _tables_first():
+            table = native.subm_table(indices, spatial_shape, kernel_size)
+            return KernelMap(table, None, indices, indices, spatial_shape, spatial_shape, kernel_size,
+                             (1, 1, 1), (0, 0, 0), True)
         # the plan only: the plan kernels read nothing else, and a path that reads the table
-        # (AMX, PyTorch) builds it on first use
+        # (PyTorch) builds it on first use
         km = KernelMap(None, None, indices, indices, spatial_shape, spatial_shape, kernel_size,
                        (1, 1, 1), (0, 0, 0), True)
         km._plans[False] = native.subm_map(indices, spatial_shape, kernel_size)
@@ -206,7 +210,18 @@ def build_conv_map(
     return KernelMap(table, table_t, indices, out_indices, spatial_shape, out_shape, kernel_size, stride, padding, False)
 
 
+def _tables_first() -> bool:
+    """Whether native maps are built with their tables (plans on first use) rather than with their
+    plans alone: where the CPU has AMX, whose bf16 kernels read tables."""
+    return native.amx_available()
+
+
 def _build_conv_map_native(indices, spatial_shape, out_shape, kernel_size, stride, padding) -> KernelMap:
+    if _tables_first():
+        _, table_t, keys = native.conv_table(indices, spatial_shape, out_shape, kernel_size, stride, padding,
+                                             with_table=False)
+        return KernelMap(None, table_t, indices, keys_to_indices(keys, out_shape), spatial_shape, out_shape,
+                         kernel_size, stride, padding, False)
     out_indices, plan_t, plan = native.conv_map(indices, spatial_shape, out_shape, kernel_size, stride, padding)
     km = KernelMap(None, None, indices, out_indices, spatial_shape, out_shape, kernel_size, stride, padding, False)
     km._plans[True], km._plans[False] = plan_t, plan  # the plans alone: a path that reads tables builds them

@@ -78,6 +78,7 @@ _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _tried = False
 _error: str | None = None
+_amx = False  # the library's answer to mtlfw_amx_available(), asked once when it loads
 
 
 def _cache_dir() -> Path:
@@ -158,7 +159,7 @@ def library_path() -> Path | None:
 
 def get_lib() -> ctypes.CDLL | None:
     """The compiled library, or None when native kernels are disabled or unavailable."""
-    global _lib, _tried, _error
+    global _lib, _tried, _error, _amx
     if os.environ.get("MTLFW_NATIVE", "1") == "0":
         return None
     if _tried:
@@ -167,6 +168,7 @@ def get_lib() -> ctypes.CDLL | None:
         if not _tried:
             try:
                 _lib = _build()
+                _amx = bool(_lib.mtlfw_amx_available())
             except Exception as e:  # noqa: BLE001 - optional speed-up, fall back to torch
                 _error = str(e)
                 log.warning("mtlfw native CPU kernels unavailable, using the PyTorch path: %s", e)
@@ -212,8 +214,7 @@ def amx_available() -> bool:
     kernel granting this process the tile state, or the software model of the tile
     instructions (``MTLFW_AMX_EMULATE=1``). A CPU with AVX512-BF16 and no AMX runs bf16 on
     the plan kernels of dpbf16.c instead (:func:`bf16_units`)."""
-    lib = get_lib()
-    return lib is not None and bool(lib.mtlfw_amx_available())
+    return get_lib() is not None and _amx  # asked once: no foreign call, so torch.compile traces through it
 
 
 #: what runs the AMX kernels, by mtlfw_bf16_units()
