@@ -33,7 +33,7 @@ import torch
 log = logging.getLogger("mtlfw.ops.native")
 
 _SRCS = [Path(__file__).with_name(n) for n in ("gather_gemm.c", "kernel_map.c", "amx_bf16.c", "dpbf16.c", "boxes.c")]
-_HEADERS = [Path(__file__).with_name(n) for n in ("mtlfw_native.h", "parallel.h", "amx_emulate.h")]
+_HEADERS = [Path(__file__).with_name(n) for n in ("mtlfw_native.h", "parallel.h", "plan_acc.h", "amx_emulate.h")]
 _FLAGS = ["-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-shared", "-pthread"]
 # the kernels' threads are OpenMP's, the team torch's CPU ops use (see parallel.h); a compiler
 # without OpenMP builds the pthreads version instead

@@ -11,6 +11,7 @@
  */
 #include "mtlfw_native.h"
 #include "parallel.h"
+#include "plan_acc.h"
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -305,48 +306,17 @@ int mtlfw_threads_used(int nthreads, int64_t n_rows) {
  * result is bit for bit the same). offs[(t * K + k)] .. offs[t * K + k + 1] is group (t, k);
  * rows[] holds the row within the tile, idx[] the input row (int32: the caller checks that
  * n_in < 2^31). Built once per map and direction and used by every convolution through it
- * (forward, weight gradient), in one pass over the table split over threads by tile: each
- * thread writes its tiles' groups from the start of its worst-case share of rows[] / idx[]
- * (TILE * K slots a tile: the caller gives n_out * K of each) and counts them into offs;
- * after the prefix sum over offs each thread's run is moved down to its place (a pass over
- * the pairs, cheaper than the table-wide counting pass it replaces). */
-typedef struct {
-    const int64_t *table; int64_t n_out, K, n_in, tile0, tile1;
-    int64_t *offs; uint8_t *rows; int32_t *idx;
-} plan_job_t;
+ * (forward, weight gradient), in one pass over the table split over threads by tile
+ * (plan_acc.h: each tile's groups collected row by row, then copied to the thread's share of
+ * rows[] / idx[], the shares moved down to their places after the prefix sum over offs). */
+typedef struct { const int64_t *table; int64_t n_out, K, n_in, j0, j1; plan_acc_t *acc; } plan_job_t;
 
-/* Each tile's groups are built in a buffer of TILE slots per offset without a branch (every
- * entry is written, the cursor advances on valid ones: an unpredictable branch per entry cost
- * more than the writes), then copied out. */
 static void *plan_build_thread(void *p) {
     const plan_job_t *P = (const plan_job_t *)p;
-    const int64_t K = P->K > 0 ? P->K : 1;
-    int64_t *cnt = (int64_t *)malloc((size_t)K * sizeof(int64_t));
-    uint8_t *rr = (uint8_t *)malloc((size_t)K * TILE);
-    int32_t *ii = (int32_t *)malloc((size_t)K * TILE * sizeof(int32_t));
-    if (!cnt || !rr || !ii) { free(cnt); free(rr); free(ii); return (void *)1; }
-    int64_t at = P->tile0 * TILE * P->K;  /* this thread's share starts here */
-    for (int64_t t = P->tile0; t < P->tile1; ++t) {
-        memset(cnt, 0, (size_t)K * sizeof(int64_t));
-        const int64_t j0 = t * TILE, j1 = j0 + TILE < P->n_out ? j0 + TILE : P->n_out;
-        for (int64_t j = j0; j < j1; ++j) {
-            const int64_t *row = P->table + j * P->K;
-            for (int64_t k = 0; k < P->K; ++k) {
-                const int64_t i = row[k], c = cnt[k];
-                rr[k * TILE + c] = (uint8_t)(j - j0);
-                ii[k * TILE + c] = (int32_t)i;
-                cnt[k] = c + (i < P->n_in);
-            }
-        }
-        int64_t *o = P->offs + 1 + t * P->K;
-        for (int64_t k = 0; k < P->K; ++k) {
-            memcpy(P->rows + at, rr + k * TILE, (size_t)cnt[k]);
-            memcpy(P->idx + at, ii + k * TILE, (size_t)cnt[k] * sizeof(int32_t));
-            at += cnt[k];
-            o[k] = cnt[k];
-        }
-    }
-    free(cnt); free(rr); free(ii);
+    plan_acc_t A = *P->acc;  /* a copy on this thread's stack: the threads' accumulators share lines */
+    const int64_t *table = P->table, K = P->K, n_in = P->n_in, j1 = P->j1;
+    for (int64_t j = P->j0; j < j1; ++j) plan_acc_row(&A, j, table + j * K, K, n_in, j + 1 == j1);
+    *P->acc = A;
     return NULL;
 }
 
@@ -362,23 +332,21 @@ int64_t mtlfw_plan_build(const int64_t *table, int64_t n_out, int64_t K, int64_t
     if (nthreads > MAX_THREADS) nthreads = MAX_THREADS;
     if (ntiles < 8 * nthreads) nthreads = 1;
     plan_job_t jobs[MAX_THREADS];
+    plan_acc_t acc[MAX_THREADS];
+    int fail = 0;
     for (int t = 0; t < nthreads; ++t) {
-        plan_job_t P = {table, n_out, K, n_in, ntiles * t / nthreads, ntiles * (t + 1) / nthreads, offs, rows, idx};
+        const int64_t j0 = ntiles * t / nthreads * TILE, j1 = ntiles * (t + 1) / nthreads * TILE;
+        plan_job_t P = {table, n_out, K, n_in, j0 < n_out ? j0 : n_out, j1 < n_out ? j1 : n_out, &acc[t]};
+        if (plan_acc_init(&acc[t], K, offs, rows, idx, P.j0)) fail = 1;
         jobs[t] = P;
     }
-    offs[0] = 0;
-    if (par_run(nthreads, plan_build_thread, jobs, sizeof(plan_job_t))) return -1;
-    const int64_t groups = ntiles * K;
-    for (int64_t q = 0; q < groups; ++q) offs[q + 1] += offs[q];
-    for (int t = 1; t < nthreads; ++t) {  /* each run down to its place: destinations never pass their sources */
-        const int64_t from = jobs[t].tile0 * TILE * K, to = offs[jobs[t].tile0 * K];
-        const int64_t len = offs[jobs[t].tile1 * K] - to;
-        if (from != to && len > 0) {
-            memmove(rows + to, rows + from, (size_t)len);
-            memmove(idx + to, idx + from, (size_t)len * sizeof(int32_t));
-        }
+    int64_t pairs = -1;
+    if (!fail) {
+        par_run(nthreads, plan_build_thread, jobs, sizeof(plan_job_t));
+        pairs = plan_acc_finish(acc, nthreads, ntiles, K);
     }
-    return offs[groups];
+    for (int t = 0; t < nthreads; ++t) plan_acc_free(&acc[t]);
+    return pairs;
 }
 
 /* The plan of a submanifold map's transposed table from the map's plan: table_t[j, k] is
@@ -462,26 +430,13 @@ int64_t mtlfw_plan_from_transposed(const int64_t *table_t, int64_t n, int64_t K,
     }
     par_run(nthreads, tplan_thread, jobs, sizeof(tplan_job_t));
     int bad = 0;
-    for (int t = 0; t < nthreads; ++t) bad |= jobs[t].bad;
-    for (int64_t k = 0; k < K && !bad; ++k) {  /* and across the threads' row ranges */
-        int64_t prev = -1;
-        for (int t = 0; t < nthreads; ++t) {
-            if (jobs[t].first[k] < 0) continue;
-            if (jobs[t].first[k] <= prev) bad = 1;
-            prev = jobs[t].last[k];
-        }
+    int64_t *first[MAX_THREADS], *last[MAX_THREADS], *cnt[MAX_THREADS];
+    for (int t = 0; t < nthreads; ++t) {
+        bad |= jobs[t].bad;
+        first[t] = jobs[t].first; last[t] = jobs[t].last; cnt[t] = jobs[t].cnt;
     }
-    if (bad) { free(mem); return -2; }
-    int64_t at = 0;
-    for (int64_t g = 0; g < groups; ++g) {
-        offs[g] = at;
-        for (int t = 0; t < nthreads; ++t) {
-            const int64_t c = jobs[t].cnt[g];
-            jobs[t].cnt[g] = at;
-            at += c;
-        }
-    }
-    offs[groups] = at;
+    if (bad || !plan_threads_in_order(nthreads, first, last, K)) { free(mem); return -2; }
+    const int64_t at = plan_counts_to_cursors(nthreads, cnt, groups, offs);
     for (int t = 0; t < nthreads; ++t) jobs[t].phase = 1;
     par_run(nthreads, tplan_thread, jobs, sizeof(tplan_job_t));
     free(mem);

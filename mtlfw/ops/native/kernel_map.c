@@ -6,6 +6,7 @@
  */
 #include "mtlfw_native.h"
 #include "parallel.h"
+#include "plan_acc.h"
 #include <math.h>
 #include <pthread.h>
 #include <stdint.h>
@@ -81,77 +82,11 @@ typedef struct {
     int64_t kz, ky, kx; int64_t *table, *table_t; const hmap_t *h;
     int64_t j0, j1;
     int planes;  /* sorted sites and planes that fit: subm_rows_planes */
-    struct plan_acc *acc;  /* the map's plan, collected row by row (NULL: none) */
+    plan_acc_t *acc;       /* the map's plan, collected row by row (plan_acc.h; NULL: none) */
     int64_t *scratch;      /* table NULL: each row is written here (K entries), for the plan only */
 } subm_job_t;
 
-/* A plan (gather_gemm.c's format: pairs grouped by tile of MTLFW_PLAN_TILE rows, then by offset,
- * rows ascending) collected while a thread finds its rows' neighbours, each row's pairs taken
- * while the row is in L1, so the plan needs no table: per tile, each offset's pairs in a buffer
- * (every entry written, the cursor advancing on valid ones), copied out at the tile's end to the
- * thread's share, which starts at its first row * K (the most pairs the rows before could have);
- * plan_acc_finish moves each share down to its place. */
 #define PT MTLFW_PLAN_TILE
-typedef struct plan_acc {
-    int64_t *offs; uint8_t *rows; int32_t *idx; int64_t at;
-    uint8_t *tr; int32_t *ti; int64_t *tc;
-    int64_t first_row;  /* the thread's range starts at a tile's first row */
-} plan_acc_t;
-
-static int plan_acc_init(plan_acc_t *A, int64_t K, int64_t *offs, uint8_t *rows, int32_t *idx, int64_t j0) {
-    A->offs = offs; A->rows = rows; A->idx = idx; A->at = j0 * K; A->first_row = j0;
-    /* each on cache lines of its own: the threads write their cursors at every entry, and two
-     * threads' buffers sharing a line cost more than the rest of the map */
-    const size_t line = 64, nc = ((size_t)K * sizeof(int64_t) + line - 1) / line * line;
-    A->tr = (uint8_t *)aligned_alloc(line, ((size_t)(K * PT) + line - 1) / line * line);
-    A->ti = (int32_t *)aligned_alloc(line, (size_t)(K * PT) * sizeof(int32_t));
-    A->tc = (int64_t *)aligned_alloc(line, nc);
-    if (!A->tr || !A->ti || !A->tc) return -1;
-    memset(A->tc, 0, nc);
-    return 0;
-}
-static void plan_acc_free(plan_acc_t *A) { free(A->tr); free(A->ti); free(A->tc); }
-
-/* row j (K entries, >= none: none); last: j is the last row of the thread's range */
-static inline void plan_acc_row(plan_acc_t *A, int64_t j, const int64_t *t, int64_t K, int64_t none, int last) {
-    const uint8_t ri = (uint8_t)(j % PT);
-    /* local restrict pointers: a uint8_t store may alias anything, so through A every entry
-     * reloaded A's fields */
-    uint8_t *restrict tr = A->tr;
-    int32_t *restrict ti = A->ti;
-    int64_t *restrict tc = A->tc;
-    for (int64_t k = 0; k < K; ++k) {
-        const int64_t c = tc[k], v = t[k];
-        tr[k * PT + c] = ri;
-        ti[k * PT + c] = (int32_t)v;
-        tc[k] = c + (v < none);
-    }
-    if (j % PT == PT - 1 || last) {
-        int64_t *o = A->offs + 1 + (j / PT) * K;
-        for (int64_t k = 0; k < K; ++k) {
-            memcpy(A->rows + A->at, A->tr + k * PT, (size_t)A->tc[k]);
-            memcpy(A->idx + A->at, A->ti + k * PT, (size_t)A->tc[k] * sizeof(int32_t));
-            A->at += A->tc[k];
-            o[k] = A->tc[k];
-            A->tc[k] = 0;
-        }
-    }
-}
-
-/* after every thread's rows: the prefix sums over offs and each share moved down; returns the pairs */
-static int64_t plan_acc_finish(plan_acc_t *acc, int nthreads, int64_t ntiles, int64_t K) {
-    int64_t *offs = acc[0].offs;
-    offs[0] = 0;
-    for (int64_t q = 0; q < ntiles * K; ++q) offs[q + 1] += offs[q];
-    for (int t = 1; t < nthreads; ++t) {  /* destinations never pass their sources */
-        const int64_t from = acc[t].first_row * K, to = offs[acc[t].first_row / PT * K], len = acc[t].at - from;
-        if (from != to && len > 0) {
-            memmove(acc[0].rows + to, acc[0].rows + from, (size_t)len);
-            memmove(acc[0].idx + to, acc[0].idx + from, (size_t)len * sizeof(int32_t));
-        }
-    }
-    return offs[ntiles * K];
-}
 
 static int64_t lower_bound(const int64_t *a, int64_t n, int64_t q) {
     int64_t lo = 0, hi = n;
@@ -489,11 +424,11 @@ typedef struct {
     const int64_t *stride, *pad;
     int64_t *table_t; uint64_t *bits; const int64_t *base; int64_t m;
     int phase, atomic;  /* atomic: several threads mark the same bitmap */
-    /* plans (NULL: none): the transposed plan's offs / rows / idx, this thread's share of them
-     * starting at tat; the forward plan's counts (then cursors) per group and first / last
-     * output per offset (the order check), its rows / idx */
-    int64_t *t_offs; uint8_t *t_rows; int32_t *t_idx; int64_t tat;
-    int64_t *f_cnt, *f_first, *f_last; uint8_t *f_rows; int32_t *f_idx; int bad, fail;
+    /* plans (NULL: none): the transposed plan, collected per input tile (plan_acc.h); the
+     * forward plan's counts (then cursors) per group and first / last output per offset (the
+     * order check), its rows / idx */
+    plan_acc_t *acc;
+    int64_t *f_cnt, *f_first, *f_last; uint8_t *f_rows; int32_t *f_idx; int bad;
     /* the marking pass's taps, for the ranking pass: per row their count, then key << 9 | offset */
     uint16_t *tap_n; int64_t *taps;
 } bm_job_t;
@@ -551,19 +486,12 @@ static inline int64_t bm_rank_of(const bm_job_t *J, int64_t key) {
     return J->base[key >> 6] + __builtin_popcountll(below);
 }
 
-static void *bm_rank(bm_job_t *J) {
+static void bm_rank(bm_job_t *J) {
     const int64_t K = J->K, m = J->m;
     int64_t kk[MAX_K], key[MAX_K];
-    uint8_t *tr = NULL; int32_t *ti = NULL; int64_t *tc = NULL;
-    if (J->t_offs) {  /* on cache lines of their own (see plan_acc_init) */
-        const size_t line = 64, nc = ((size_t)K * sizeof(int64_t) + line - 1) / line * line;
-        tr = (uint8_t *)aligned_alloc(line, ((size_t)(K * PT) + line - 1) / line * line);
-        ti = (int32_t *)aligned_alloc(line, (size_t)(K * PT) * sizeof(int32_t));
-        tc = (int64_t *)aligned_alloc(line, nc);
-        if (!tr || !ti || !tc) { free(tr); free(ti); free(tc); J->fail = 1; return NULL; }
-        memset(tc, 0, nc);
+    plan_acc_t *A = J->acc;
+    if (A)
         for (int64_t k = 0; k < K; ++k) { J->f_first[k] = -1; J->f_last[k] = -1; }
-    }
     const int64_t *tp = J->taps;
     for (int64_t i = J->i0; i < J->i1; ++i) {
         int64_t *t = J->table_t ? J->table_t + i * K : NULL;  /* NULL: the plans alone */
@@ -576,33 +504,21 @@ static void *bm_rank(bm_job_t *J) {
         } else {
             cnt = bm_row(J, J->coords + 4 * i, kk, key);
         }
-        if (!tc) {
+        if (!A) {
             for (int q = 0; q < cnt; ++q) t[kk[q]] = bm_rank_of(J, key[q]);
             continue;
         }
-        const uint8_t ri = (uint8_t)(i % PT);
         for (int q = 0; q < cnt; ++q) {  /* a row has one pair per offset at most: any order of its taps */
             const int64_t k = kk[q], r = bm_rank_of(J, key[q]);
             if (t) t[k] = r;
-            tr[k * PT + tc[k]] = ri; ti[k * PT + tc[k]] = (int32_t)r; ++tc[k];
+            plan_acc_push(A, i, k, r);
             if (r <= J->f_last[k]) J->bad = 1;
             if (J->f_first[k] < 0) J->f_first[k] = r;
             J->f_last[k] = r;
             ++J->f_cnt[(r / PT) * K + k];
         }
-        if (i % PT == PT - 1 || i + 1 == J->i1) {  /* the end of an input tile: its groups out */
-            int64_t *o = J->t_offs + 1 + (i / PT) * K;
-            for (int64_t k = 0; k < K; ++k) {
-                memcpy(J->t_rows + J->tat, tr + k * PT, (size_t)tc[k]);
-                memcpy(J->t_idx + J->tat, ti + k * PT, (size_t)tc[k] * sizeof(int32_t));
-                J->tat += tc[k];
-                o[k] = tc[k];
-                tc[k] = 0;
-            }
-        }
+        if (i % PT == PT - 1 || i + 1 == J->i1) plan_acc_flush(A, i / PT, K);  /* the end of an input tile */
     }
-    free(tr); free(ti); free(tc);
-    return NULL;
 }
 
 /* the forward plan's pairs scattered: f_cnt holds this thread's cursor per group. The pairs are
@@ -611,13 +527,14 @@ static void *bm_rank(bm_job_t *J) {
  * come in ascending input row, the order the forward groups list them in. */
 static void bm_scatter(const bm_job_t *J) {
     const int64_t K = J->K;
+    const plan_acc_t *A = J->acc;
     for (int64_t tile = J->i0 / PT; tile * PT < J->i1; ++tile)
         for (int64_t k = 0; k < K; ++k) {
-            const int64_t g = tile * K + k, s = J->t_offs[g], e = J->t_offs[g + 1];
+            const int64_t g = tile * K + k, s = A->offs[g], e = A->offs[g + 1];
             for (int64_t q = s; q < e; ++q) {
-                const int64_t r = J->t_idx[q], at = J->f_cnt[(r / PT) * K + k]++;
+                const int64_t r = A->idx[q], at = J->f_cnt[(r / PT) * K + k]++;
                 J->f_rows[at] = (uint8_t)(r % PT);
-                J->f_idx[at] = (int32_t)(tile * PT + J->t_rows[q]);
+                J->f_idx[at] = (int32_t)(tile * PT + A->rows[q]);
             }
         }
 }
@@ -661,7 +578,7 @@ int64_t mtlfw_conv_map_bitmap(const int32_t *coords, int64_t n, int64_t batch_si
         bm_job_t J = {coords, i0 < n ? i0 : n, i1 < n ? i1 : n, K, ksize[0], ksize[1], ksize[2], OD, OH, OW,
                       stride, pad, table_t, private_maps ? bits + t * wcap : bits, base, 0, 0,
                       nthreads > 1 && !private_maps,
-                      NULL, NULL, NULL, (i0 < n ? i0 : n) * K, NULL, NULL, NULL, NULL, NULL, 0, 0,
+                      NULL, NULL, NULL, NULL, NULL, NULL, 0,
                       keep ? tap_n + (i0 < n ? i0 : n) : NULL, keep ? taps + (i0 < n ? i0 : n) * K : NULL};
         jobs[t] = J;
     }
@@ -679,63 +596,46 @@ int64_t mtlfw_conv_map_bitmap(const int32_t *coords, int64_t n, int64_t batch_si
     if (out_coords) mtlfw_keys_to_coords(out_keys, m, OD, OH, OW, out_coords);
     const int64_t groups = (m + PT - 1) / PT * K;
     int64_t *mem = NULL;
+    plan_acc_t acc[64];
+    int fail = 0;
     if (plans) {
         mem = (int64_t *)calloc((size_t)nthreads * (size_t)(groups + 2 * K + 1), sizeof(int64_t));
-        if (!mem) { free(bits); free(base); free(taps); free(tap_n); return -1; }
-        t_offs[0] = 0;
+        fail = !mem;
     }
     for (int t = 0; t < nthreads; ++t) {
         bm_job_t *J = &jobs[t];
         J->bits = bits; J->phase = 1; J->m = m;
         if (plans) {
-            int64_t *b = mem + (size_t)t * (size_t)(groups + 2 * K + 1);
-            J->t_offs = t_offs; J->t_rows = t_rows; J->t_idx = t_idx;
-            J->f_cnt = b; J->f_first = b + groups; J->f_last = b + groups + K; J->f_rows = f_rows; J->f_idx = f_idx;
+            if (plan_acc_init(&acc[t], K, t_offs, t_rows, t_idx, J->i0)) fail = 1;
+            J->acc = &acc[t];
+            if (mem) {
+                int64_t *b = mem + (size_t)t * (size_t)(groups + 2 * K + 1);
+                J->f_cnt = b; J->f_first = b + groups; J->f_last = b + groups + K;
+            }
+            J->f_rows = f_rows; J->f_idx = f_idx;
         }
     }
-    bm_run(jobs, nthreads);
+    if (!fail) bm_run(jobs, nthreads);
     free(bits); free(base); free(taps); free(tap_n);
     if (!plans) return m;
-    int fail = 0, bad = 0;
-    for (int t = 0; t < nthreads; ++t) { fail |= jobs[t].fail; bad |= jobs[t].bad; }
-    if (fail) { free(mem); return -1; }
-    /* the transposed plan: prefix sums, each thread's run down to its place */
-    for (int64_t q = 0; q < itiles * K; ++q) t_offs[q + 1] += t_offs[q];
-    for (int t = 1; t < nthreads; ++t) {
-        const int64_t from = jobs[t].i0 * K, to = t_offs[jobs[t].i0 / PT * K];
-        const int64_t len = jobs[t].tat - from;
-        if (from != to && len > 0) {
-            memmove(t_rows + to, t_rows + from, (size_t)len);
-            memmove(t_idx + to, t_idx + from, (size_t)len * sizeof(int32_t));
-        }
-    }
-    const int64_t pairs = t_offs[itiles * K];
-    info[0] = pairs;
-    for (int64_t k = 0; k < K && !bad; ++k) {  /* the order check across the threads' row ranges */
-        int64_t prev = -1;
+    if (!fail) {
+        info[0] = plan_acc_finish(acc, nthreads, itiles, K);  /* the transposed plan's pairs */
+        int bad = 0;
+        int64_t *first[64], *last[64], *cnt[64];
         for (int t = 0; t < nthreads; ++t) {
-            if (jobs[t].f_first[k] < 0) continue;
-            if (jobs[t].f_first[k] <= prev) bad = 1;
-            prev = jobs[t].f_last[k];
+            bad |= jobs[t].bad;
+            first[t] = jobs[t].f_first; last[t] = jobs[t].f_last; cnt[t] = jobs[t].f_cnt;
+        }
+        info[1] = !bad && plan_threads_in_order(nthreads, first, last, K);
+        if (info[1]) {  /* the forward plan: cursors per (group, thread), then the scatter */
+            plan_counts_to_cursors(nthreads, cnt, groups, f_offs);
+            for (int t = 0; t < nthreads; ++t) jobs[t].phase = 2;
+            bm_run(jobs, nthreads);
         }
     }
-    info[1] = !bad;
-    if (!bad) {  /* the forward plan: cursors per (group, thread), then the scatter */
-        int64_t at = 0;
-        for (int64_t g = 0; g < groups; ++g) {
-            f_offs[g] = at;
-            for (int t = 0; t < nthreads; ++t) {
-                const int64_t c = jobs[t].f_cnt[g];
-                jobs[t].f_cnt[g] = at;
-                at += c;
-            }
-        }
-        f_offs[groups] = at;
-        for (int t = 0; t < nthreads; ++t) jobs[t].phase = 2;
-        bm_run(jobs, nthreads);
-    }
+    for (int t = 0; t < nthreads && plans; ++t) plan_acc_free(&acc[t]);
     free(mem);
-    return m;
+    return fail ? -1 : m;
 }
 
 int64_t mtlfw_conv_table_bitmap(const int32_t *coords, int64_t n, int64_t batch_size, const int64_t *out_shape,
