@@ -470,10 +470,8 @@ static void bm_mark(const bm_job_t *J) {
     int64_t *tp = J->taps;
     for (int64_t i = J->i0; i < J->i1; ++i) {
         const int cnt = bm_row(J, J->coords + 4 * i, kk, key);
-        if (tp) {
-            J->tap_n[i - J->i0] = (uint16_t)cnt;
-            for (int q = 0; q < cnt; ++q) *tp++ = key[q] << 9 | kk[q];
-        }
+        J->tap_n[i - J->i0] = (uint16_t)cnt;
+        for (int q = 0; q < cnt; ++q) *tp++ = key[q] << 9 | kk[q];
         for (int q = 0; q < cnt; ++q) {
             if (J->atomic) __atomic_fetch_or(&J->bits[key[q] >> 6], 1ull << (key[q] & 63), __ATOMIC_RELAXED);
             else J->bits[key[q] >> 6] |= 1ull << (key[q] & 63);
@@ -497,13 +495,8 @@ static void bm_rank(bm_job_t *J) {
         int64_t *t = J->table_t ? J->table_t + i * K : NULL;  /* NULL: the plans alone */
         if (t)
             for (int64_t k = 0; k < K; ++k) t[k] = m;
-        int cnt;
-        if (tp) {  /* the taps the marking pass found */
-            cnt = J->tap_n[i - J->i0];
-            for (int q = 0; q < cnt; ++q, ++tp) { kk[q] = *tp & 511; key[q] = *tp >> 9; }
-        } else {
-            cnt = bm_row(J, J->coords + 4 * i, kk, key);
-        }
+        const int cnt = J->tap_n[i - J->i0];  /* the taps the marking pass found */
+        for (int q = 0; q < cnt; ++q, ++tp) { kk[q] = *tp & 511; key[q] = *tp >> 9; }
         if (!A) {
             for (int q = 0; q < cnt; ++q) t[kk[q]] = bm_rank_of(J, key[q]);
             continue;
@@ -567,11 +560,11 @@ int64_t mtlfw_conv_map_bitmap(const int32_t *coords, int64_t n, int64_t batch_si
     uint64_t *bits = (uint64_t *)calloc((size_t)(wcap * nmaps), sizeof(uint64_t));
     int64_t *base = (int64_t *)malloc((size_t)(words + 1) * sizeof(int64_t));
     if (!bits || !base) { free(bits); free(base); return -1; }
-    /* the taps kept between the passes (K < 512 and keys < 2^54: they pack into one int64) */
-    const int keep = K < 512 && cells < (1ll << 54);
-    int64_t *taps = keep ? (int64_t *)malloc((size_t)(n > 0 ? n * K : 1) * sizeof(int64_t)) : NULL;
-    uint16_t *tap_n = keep ? (uint16_t *)malloc((size_t)(n > 0 ? n : 1) * sizeof(uint16_t)) : NULL;
-    if (keep && (!taps || !tap_n)) { free(taps); free(tap_n); free(bits); free(base); return -1; }
+    /* the taps kept between the passes, key << 9 | offset in one int64: K <= MAX_K < 512, and the
+     * keys are below 2^54 wherever the bitmap (one bit a key) could be allocated */
+    int64_t *taps = (int64_t *)malloc((size_t)(n > 0 ? n * K : 1) * sizeof(int64_t));
+    uint16_t *tap_n = (uint16_t *)malloc((size_t)(n > 0 ? n : 1) * sizeof(uint16_t));
+    if (!taps || !tap_n) { free(taps); free(tap_n); free(bits); free(base); return -1; }
     bm_job_t jobs[64];
     for (int t = 0; t < nthreads; ++t) {
         int64_t i0 = itiles * t / nthreads * PT, i1 = itiles * (t + 1) / nthreads * PT;  /* whole input tiles */
@@ -579,7 +572,7 @@ int64_t mtlfw_conv_map_bitmap(const int32_t *coords, int64_t n, int64_t batch_si
                       stride, pad, table_t, private_maps ? bits + t * wcap : bits, base, 0, 0,
                       nthreads > 1 && !private_maps,
                       NULL, NULL, NULL, NULL, NULL, NULL, 0,
-                      keep ? tap_n + (i0 < n ? i0 : n) : NULL, keep ? taps + (i0 < n ? i0 : n) * K : NULL};
+                      tap_n + (i0 < n ? i0 : n), taps + (i0 < n ? i0 : n) * K};
         jobs[t] = J;
     }
     bm_run(jobs, nthreads);
